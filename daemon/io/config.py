@@ -15,6 +15,7 @@ Nested dataclass fields are loaded recursively; a tuple field accepts a TOML arr
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 import math
 import tomllib
 import typing
@@ -144,3 +145,14 @@ def load_section(cls: type[T], mapping: Mapping[str, Any] | None, key: str = "")
         raise
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{key or '<root>'}: {exc}") from exc
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """Zenoh session: loopback peer by default. Endpoints like 'tcp/127.0.0.1:7447'."""
+
+    mode: str = rule("peer", choices=("peer", "client", "router"))
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    config_file: str = ""  # a full Zenoh JSON5 config file, applied first

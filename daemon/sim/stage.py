@@ -33,7 +33,7 @@ import numpy as np
 
 from daemon import paper
 from daemon.errors import ConfigError, StageError
-from daemon.io.config import load_section, merge, read_toml, rule
+from daemon.io.config import ZenohConfig, load_section, merge, read_toml, rule
 from daemon.sim.camera import Camera, CameraConfig, FrameTruth
 
 AXES = ("x", "y")
@@ -107,17 +107,6 @@ class ProcessConfig:
 
 
 @dataclass(frozen=True)
-class ZenohConfig:
-    """Zenoh session: loopback peer by default. Endpoints like 'tcp/127.0.0.1:7447'."""
-
-    mode: str = rule("peer", choices=("peer", "client", "router"))
-    listen: tuple[str, ...] = ()
-    connect: tuple[str, ...] = ()
-    multicast_scouting: bool = False
-    config_file: str = ""  # a full Zenoh JSON5 config file, applied first
-
-
-@dataclass(frozen=True)
 class SimConfig:
     stage: StageConfig
     station: str = rule("sim1")
@@ -132,7 +121,10 @@ class SimConfig:
 
 
 _DEFAULTS: dict[str, Any] = {
-    "stage": {"x": {"profile": "paper"}, "y": {"profile": "paper"}},
+    "stage": {
+        "x": {"profile": "paper", "travel_um": [-paper.TRAVEL_UM["x"] / 2, paper.TRAVEL_UM["x"] / 2]},
+        "y": {"profile": "paper", "travel_um": [-paper.TRAVEL_UM["y"] / 2, paper.TRAVEL_UM["y"] / 2]},
+    },
 }
 
 

@@ -1,0 +1,73 @@
+"""Every Zenoh key expression of nanoalign, in one place (see docs/protocol.md).
+
+All keys live under ``nanoalign/<station>/``, so many stations share one Zenoh network and a
+fleet can be listed with a wildcard (``nanoalign/*/stage/alive``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from daemon.errors import ConfigError
+
+PREFIX = "nanoalign"
+PROTOCOL_VERSION = 1
+
+_FORBIDDEN = set("/*$?#@ ")
+
+
+def check_station(station: str) -> str:
+    """Return ``station`` if it is a valid single key chunk, else raise ConfigError."""
+    if not isinstance(station, str) or not station or _FORBIDDEN & set(station):
+        raise ConfigError(f"station = {station!r}: expected a non-empty name without / * $ ? # @ or spaces")
+    return station
+
+
+@dataclass(frozen=True)
+class StationKeys:
+    """The key expressions of one station."""
+
+    station: str
+
+    def __post_init__(self) -> None:
+        check_station(self.station)
+
+    @property
+    def root(self) -> str:
+        return f"{PREFIX}/{self.station}"
+
+    # stage process
+    @property
+    def stage_cmd(self) -> str:  # daemon -> stage: pulse/jog/stop/home commands (JSON)
+        return f"{self.root}/stage/cmd"
+
+    @property
+    def stage_state(self) -> str:  # stage -> all: encoder readings and output state (JSON)
+        return f"{self.root}/stage/state"
+
+    @property
+    def stage_event(self) -> str:  # stage -> all: rejections, dead-man stops, faults (JSON)
+        return f"{self.root}/stage/event"
+
+    @property
+    def stage_info(self) -> str:  # queryable: what the stage is (JSON)
+        return f"{self.root}/stage/info"
+
+    @property
+    def stage_alive(self) -> str:  # liveliness token of the stage process
+        return f"{self.root}/stage/alive"
+
+    # camera
+    @property
+    def camera_frame(self) -> str:  # camera -> all: raw frames with a binary header
+        return f"{self.root}/camera/frame"
+
+    # simulator ground truth: benchmarks and tests only, never read by anything that controls
+    @property
+    def sim_truth(self) -> str:
+        return f"{self.root}/sim/truth"
+
+
+def all_stations_alive() -> str:
+    """Wildcard over every station's stage liveliness token."""
+    return f"{PREFIX}/*/stage/alive"

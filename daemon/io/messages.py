@@ -1,0 +1,327 @@
+"""Wire messages, encoded and decoded in one place (protocol version 1; see docs/protocol.md).
+
+Small messages are UTF-8 JSON objects with ``"v": 1`` and a ``"type"``; frames are a 40-byte
+little-endian header followed by the raw pixels. Every message carries a sequence number and
+``stamp_ns``, its time of validity (the sender's CLOCK_REALTIME in ns). ``decode_*`` functions
+validate everything and raise ``ProtocolError`` naming the bad field: a malformed message
+changes nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from daemon.errors import ProtocolError
+from daemon.io.keys import PROTOCOL_VERSION
+
+COMMAND_OPS = ("pulse", "jog", "stop", "home")
+MAX_TTL_S = 10.0
+
+
+def _obj(payload: bytes | str, expected_type: str | tuple[str, ...]) -> dict[str, Any]:
+    try:
+        obj = json.loads(payload)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ProtocolError(f"not a JSON message: {exc}") from exc
+    if not isinstance(obj, dict):
+        raise ProtocolError(f"expected a JSON object, got {type(obj).__name__}")
+    if obj.get("v") != PROTOCOL_VERSION:
+        raise ProtocolError(f"v = {obj.get('v')!r}: expected protocol version {PROTOCOL_VERSION}")
+    types = (expected_type,) if isinstance(expected_type, str) else expected_type
+    if obj.get("type") not in types:
+        raise ProtocolError(f"type = {obj.get('type')!r}: expected {' or '.join(types)}")
+    return obj
+
+
+def _int(obj: dict[str, Any], key: str, lo: int = 0) -> int:
+    v = obj.get(key)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ProtocolError(f"{key} = {v!r}: expected an integer")
+    if v < lo:
+        raise ProtocolError(f"{key} = {v!r}: expected >= {lo}")
+    return v
+
+
+def _num(obj: dict[str, Any], key: str, lo: float | None = None, hi: float | None = None,
+         default: float | None = None, lo_open: bool = False) -> float:
+    if key not in obj and default is not None:
+        return default
+    v = obj.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ProtocolError(f"{key} = {v!r}: expected a finite number")
+    v = float(v)
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise ProtocolError(f"{key} = {v!r}: expected {'>' if lo_open else '>='} {lo}")
+    if hi is not None and v > hi:
+        raise ProtocolError(f"{key} = {v!r}: expected <= {hi}")
+    return v
+
+
+def _pair(obj: dict[str, Any], key: str, kind: type) -> tuple[Any, Any]:
+    v = obj.get(key)
+    if not isinstance(v, list) or len(v) != 2:
+        raise ProtocolError(f"{key} = {v!r}: expected an array of 2")
+    for x in v:
+        if kind is bool and not isinstance(x, bool):
+            raise ProtocolError(f"{key} = {v!r}: expected 2 booleans")
+        if kind is int and (isinstance(x, bool) or not isinstance(x, int)):
+            raise ProtocolError(f"{key} = {v!r}: expected 2 integers")
+        if kind is float and (isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)):
+            raise ProtocolError(f"{key} = {v!r}: expected 2 finite numbers")
+    return (kind(v[0]), kind(v[1]))
+
+
+def _dump(obj: dict[str, Any]) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+# --------------------------------------------------------------------------------- command
+@dataclass(frozen=True)
+class StageCommand:
+    """daemon -> stage.
+
+    op: ``pulse`` drives (vx, vy) for ``on_s`` then returns to 0 V; ``jog`` holds (vx, vy)
+    until ``ttl_s`` after receipt unless refreshed by another jog (the dead-man); ``stop``
+    goes to 0 V now and drops queued pulses; ``home`` finds the scales' reference.
+    A pulse not started within ``ttl_s`` of receipt expires unexecuted.
+    ``src`` names the sender so that a restarted sender may begin its ``seq`` again.
+    """
+
+    seq: int
+    op: str
+    vx: float = 0.0
+    vy: float = 0.0
+    on_s: float = 0.010
+    ttl_s: float = 0.1
+    stamp_ns: int = 0
+    src: str = ""
+
+    def __post_init__(self) -> None:
+        # Validate on construction as well, so a bad command cannot even be built.
+        decode_command(encode_command(self))
+
+
+def encode_command(cmd: StageCommand) -> bytes:
+    d = asdict(cmd)
+    if any(isinstance(v, float) and not math.isfinite(v) for v in d.values()):
+        raise ProtocolError(f"command {cmd!r}: non-finite value")
+    return _dump({"v": PROTOCOL_VERSION, "type": "cmd", **d})
+
+
+def decode_command(payload: bytes | str, max_on_s: float = 10.0) -> StageCommand:
+    o = _obj(payload, "cmd")
+    op = o.get("op")
+    if op not in COMMAND_OPS:
+        raise ProtocolError(f"op = {op!r}: expected one of {', '.join(COMMAND_OPS)}")
+    src = o.get("src", "")
+    if not isinstance(src, str) or len(src) > 64:
+        raise ProtocolError(f"src = {src!r}: expected a string of at most 64 characters")
+    known = {"v", "type", "seq", "op", "vx", "vy", "on_s", "ttl_s", "stamp_ns", "src"}
+    extra = sorted(set(o) - known)
+    if extra:
+        raise ProtocolError(f"unknown field {extra[0]!r} in command")
+    cmd = object.__new__(StageCommand)
+    vals = dict(
+        seq=_int(o, "seq"),
+        op=op,
+        vx=_num(o, "vx", -1.0, 1.0, default=0.0),
+        vy=_num(o, "vy", -1.0, 1.0, default=0.0),
+        on_s=_num(o, "on_s", 0.0, max_on_s, default=0.010, lo_open=True),
+        ttl_s=_num(o, "ttl_s", 0.0, MAX_TTL_S, default=0.1, lo_open=True),
+        stamp_ns=_int(o, "stamp_ns") if "stamp_ns" in o else 0,
+        src=src,
+    )
+    for k, v in vals.items():
+        object.__setattr__(cmd, k, v)
+    return cmd
+
+
+# ----------------------------------------------------------------------------------- state
+@dataclass(frozen=True)
+class StageState:
+    """stage -> all: what the stage reports, at ``state_rate_hz`` and after each command."""
+
+    seq: int
+    stamp_ns: int
+    t_s: float  # stage's own clock since it started (s)
+    counts: tuple[int, int]  # linear-scale counts from the reference mark
+    um_per_count: float
+    at_min: tuple[bool, bool]
+    at_max: tuple[bool, bool]
+    homed: bool
+    output_v: tuple[float, float]  # drive voltages applied right now
+    cmd_seq: int  # last executed command's seq (-1: none yet)
+    pulses: int  # pulses (on-time quanta) executed since start
+    fault: str = ""  # non-empty: the stage is in a fault state and holds 0 V
+
+    @property
+    def position_um(self) -> tuple[float, float]:
+        return (self.counts[0] * self.um_per_count, self.counts[1] * self.um_per_count)
+
+
+def encode_state(s: StageState) -> bytes:
+    d = asdict(s)
+    d["counts"], d["at_min"], d["at_max"], d["output_v"] = (
+        list(s.counts), list(s.at_min), list(s.at_max), list(s.output_v))
+    return _dump({"v": PROTOCOL_VERSION, "type": "state", **d})
+
+
+def decode_state(payload: bytes | str) -> StageState:
+    o = _obj(payload, "state")
+    fault = o.get("fault", "")
+    if not isinstance(fault, str):
+        raise ProtocolError(f"fault = {fault!r}: expected a string")
+    homed = o.get("homed")
+    if not isinstance(homed, bool):
+        raise ProtocolError(f"homed = {homed!r}: expected a boolean")
+    cmd_seq = o.get("cmd_seq")
+    if isinstance(cmd_seq, bool) or not isinstance(cmd_seq, int) or cmd_seq < -1:
+        raise ProtocolError(f"cmd_seq = {cmd_seq!r}: expected an integer >= -1")
+    return StageState(
+        seq=_int(o, "seq"),
+        stamp_ns=_int(o, "stamp_ns"),
+        t_s=_num(o, "t_s", 0.0),
+        counts=_pair(o, "counts", int),
+        um_per_count=_num(o, "um_per_count", 0.0, lo_open=True),
+        at_min=_pair(o, "at_min", bool),
+        at_max=_pair(o, "at_max", bool),
+        homed=homed,
+        output_v=_pair(o, "output_v", float),
+        cmd_seq=cmd_seq,
+        pulses=_int(o, "pulses"),
+        fault=fault,
+    )
+
+
+# ----------------------------------------------------------------------------------- event
+EVENT_KINDS = ("rejected", "expired", "stale", "deadman", "stopped", "limit", "homed", "fault", "started")
+
+
+@dataclass(frozen=True)
+class StageEvent:
+    """stage -> all: something an operator or the daemon must know about."""
+
+    seq: int
+    stamp_ns: int
+    kind: str
+    message: str
+    cmd_seq: int = -1
+    held_s: float = 0.0  # for deadman: how long the output was held since the last refresh
+
+
+def encode_event(e: StageEvent) -> bytes:
+    return _dump({"v": PROTOCOL_VERSION, "type": "event", **asdict(e)})
+
+
+def decode_event(payload: bytes | str) -> StageEvent:
+    o = _obj(payload, "event")
+    kind = o.get("kind")
+    if kind not in EVENT_KINDS:
+        raise ProtocolError(f"kind = {kind!r}: expected one of {', '.join(EVENT_KINDS)}")
+    msg = o.get("message", "")
+    if not isinstance(msg, str):
+        raise ProtocolError(f"message = {msg!r}: expected a string")
+    cmd_seq = o.get("cmd_seq", -1)
+    if isinstance(cmd_seq, bool) or not isinstance(cmd_seq, int) or cmd_seq < -1:
+        raise ProtocolError(f"cmd_seq = {cmd_seq!r}: expected an integer >= -1")
+    return StageEvent(seq=_int(o, "seq"), stamp_ns=_int(o, "stamp_ns"), kind=kind, message=msg,
+                      cmd_seq=cmd_seq, held_s=_num(o, "held_s", 0.0, default=0.0))
+
+
+# ----------------------------------------------------------------------------------- truth
+@dataclass(frozen=True)
+class SimTruth:
+    """Simulator ground truth (benchmarks and tests only; nothing that controls reads it)."""
+
+    source: str  # "state" or "frame"
+    seq: int  # the state's or frame's seq it belongs to
+    stamp_ns: int
+    position_um: tuple[float, float]
+    mark_center_px: tuple[float, float]
+
+
+def encode_truth(t: SimTruth) -> bytes:
+    d = asdict(t)
+    d["position_um"], d["mark_center_px"] = list(t.position_um), list(t.mark_center_px)
+    return _dump({"v": PROTOCOL_VERSION, "type": "truth", **d})
+
+
+def decode_truth(payload: bytes | str) -> SimTruth:
+    o = _obj(payload, "truth")
+    if o.get("source") not in ("state", "frame"):
+        raise ProtocolError(f"source = {o.get('source')!r}: expected 'state' or 'frame'")
+    return SimTruth(source=o["source"], seq=_int(o, "seq"), stamp_ns=_int(o, "stamp_ns"),
+                    position_um=_pair(o, "position_um", float),
+                    mark_center_px=_pair(o, "mark_center_px", float))
+
+
+# ------------------------------------------------------------------------------------ info
+def encode_info(info: dict[str, Any]) -> bytes:
+    return _dump({"v": PROTOCOL_VERSION, "type": "info", **info})
+
+
+def decode_info(payload: bytes | str) -> dict[str, Any]:
+    o = _obj(payload, "info")
+    for key in ("kind", "um_per_count", "axes", "camera"):
+        if key not in o:
+            raise ProtocolError(f"info is missing {key!r}")
+    return o
+
+
+# ----------------------------------------------------------------------------------- frame
+FRAME_MAGIC = b"NAFR"
+PIXEL_FORMATS = {0: ("mono8", np.uint8, 1), 1: ("mono16", np.uint16, 2)}
+_FORMAT_CODES = {name: code for code, (name, _, _) in PIXEL_FORMATS.items()}
+# magic, version u16, pixel format u16, seq u64, stamp_ns u64, width u32, height u32, stride u32, reserved u32
+_FRAME_HEADER = struct.Struct("<4sHHQQIIII")
+FRAME_HEADER_SIZE = _FRAME_HEADER.size  # 40 bytes
+
+
+@dataclass(frozen=True)
+class Frame:
+    seq: int
+    stamp_ns: int
+    image: np.ndarray = field(repr=False)  # (height, width), uint8 (mono8) or uint16 (mono16)
+
+    @property
+    def pixel_format(self) -> str:
+        return "mono16" if self.image.dtype == np.uint16 else "mono8"
+
+
+def encode_frame(f: Frame) -> bytes:
+    img = f.image
+    if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
+        raise ProtocolError(f"image of shape {img.shape} and dtype {img.dtype}: expected 2-D uint8 or uint16")
+    img = np.ascontiguousarray(img)
+    h, w = img.shape
+    header = _FRAME_HEADER.pack(FRAME_MAGIC, PROTOCOL_VERSION, _FORMAT_CODES[f.pixel_format],
+                                f.seq, f.stamp_ns, w, h, w * img.itemsize, 0)
+    return header + img.tobytes()
+
+
+def decode_frame(payload: bytes | memoryview) -> Frame:
+    buf = memoryview(payload)
+    if len(buf) < FRAME_HEADER_SIZE:
+        raise ProtocolError(f"frame of {len(buf)} bytes: shorter than its {FRAME_HEADER_SIZE}-byte header")
+    magic, ver, fmt, seq, stamp_ns, w, h, stride, _ = _FRAME_HEADER.unpack_from(buf)
+    if magic != FRAME_MAGIC:
+        raise ProtocolError(f"frame magic {magic!r}: expected {FRAME_MAGIC!r}")
+    if ver != PROTOCOL_VERSION:
+        raise ProtocolError(f"frame version {ver}: expected {PROTOCOL_VERSION}")
+    if fmt not in PIXEL_FORMATS:
+        raise ProtocolError(f"frame pixel format {fmt}: expected one of {sorted(PIXEL_FORMATS)}")
+    _, dtype, size = PIXEL_FORMATS[fmt]
+    if w == 0 or h == 0 or stride < w * size:
+        raise ProtocolError(f"frame shape {w}x{h} with stride {stride}: invalid")
+    need = FRAME_HEADER_SIZE + stride * h
+    if len(buf) != need:
+        raise ProtocolError(f"frame of {len(buf)} bytes: expected {need} for {w}x{h}")
+    rows = np.frombuffer(buf, dtype=np.uint8, count=stride * h, offset=FRAME_HEADER_SIZE).reshape(h, stride)
+    image = rows[:, : w * size].copy().view(dtype).reshape(h, w)
+    return Frame(seq=seq, stamp_ns=stamp_ns, image=image)

@@ -1,0 +1,160 @@
+"""The daemon's side of the stage protocol: send commands, keep the newest state and frame.
+
+Callbacks only decode and store the newest value (and append events); nothing here blocks the
+caller except the explicit ``wait_*`` helpers, which wait on a condition with a deadline.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from daemon.errors import ProtocolError, StageError
+from daemon.io import messages as msg
+from daemon.io.keys import StationKeys
+
+
+class StageClient:
+    """Command a stage (simulated or hardware) and observe it over a Zenoh session."""
+
+    def __init__(self, session: zenoh.Session, station: str, src: str | None = None,
+                 subscribe_frames: bool = True, subscribe_truth: bool = False):
+        self.session = session
+        self.keys = StationKeys(station)
+        self.src = src or f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self._seq = 0
+        self._cond = threading.Condition()
+        self.state: msg.StageState | None = None
+        self.frame: msg.Frame | None = None
+        self.truth: dict[str, msg.SimTruth] = {}
+        self.events: collections.deque[msg.StageEvent] = collections.deque(maxlen=1000)
+        self.bad_messages = 0
+        self.frames_received = 0
+        self.frame_latency_s: collections.deque[float] = collections.deque(maxlen=10_000)
+        self.alive = False
+        k = self.keys
+        self._pub = session.declare_publisher(k.stage_cmd)
+        self._subs = [
+            session.declare_subscriber(k.stage_state, self._on_state),
+            session.declare_subscriber(k.stage_event, self._on_event),
+            session.liveliness().declare_subscriber(k.stage_alive, self._on_alive, history=True),
+        ]
+        if subscribe_frames:
+            self._subs.append(session.declare_subscriber(k.camera_frame, self._on_frame))
+        if subscribe_truth:
+            self._subs.append(session.declare_subscriber(k.sim_truth, self._on_truth))
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._pub.undeclare()
+
+    # ------------------------------------------------------------------ callbacks
+    def _store(self, fn: Callable[[], None]) -> None:
+        with self._cond:
+            fn()
+            self._cond.notify_all()
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            st = msg.decode_state(sample.payload.to_bytes())
+        except ProtocolError:
+            self.bad_messages += 1
+            return
+        self._store(lambda: setattr(self, "state", st))
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        try:
+            ev = msg.decode_event(sample.payload.to_bytes())
+        except ProtocolError:
+            self.bad_messages += 1
+            return
+        self._store(lambda: self.events.append(ev))
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        try:
+            fr = msg.decode_frame(sample.payload.to_bytes())
+        except ProtocolError:
+            self.bad_messages += 1
+            return
+        self.frame_latency_s.append((time.time_ns() - fr.stamp_ns) * 1e-9)
+
+        def put() -> None:
+            self.frame = fr
+            self.frames_received += 1
+
+        self._store(put)
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        try:
+            t = msg.decode_truth(sample.payload.to_bytes())
+        except ProtocolError:
+            self.bad_messages += 1
+            return
+        self._store(lambda: self.truth.__setitem__(t.source, t))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        self._store(lambda: setattr(self, "alive", sample.kind == zenoh.SampleKind.PUT))
+
+    # ------------------------------------------------------------------ commands
+    def send(self, op: str, vx: float = 0.0, vy: float = 0.0, on_s: float = 0.010, ttl_s: float = 0.1) -> int:
+        """Publish one command; returns its seq. Invalid values raise ProtocolError, nothing sent."""
+        cmd = msg.StageCommand(seq=self._seq + 1, op=op, vx=vx, vy=vy, on_s=on_s, ttl_s=ttl_s,
+                               stamp_ns=time.time_ns(), src=self.src)
+        self._seq += 1
+        self._pub.put(msg.encode_command(cmd))
+        return cmd.seq
+
+    def pulse(self, vx: float, vy: float, on_s: float = 0.010, ttl_s: float = 0.1) -> int:
+        return self.send("pulse", vx, vy, on_s, ttl_s)
+
+    def stop(self) -> int:
+        return self.send("stop")
+
+    # ------------------------------------------------------------------ waiting
+    def wait_for(self, predicate: Callable[["StageClient"], Any], timeout_s: float, what: str = "condition") -> Any:
+        """Wait until ``predicate(self)`` is truthy; raise StageError naming ``what`` on timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                value = predicate(self)
+                if value:
+                    return value
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise StageError(f"timed out after {timeout_s} s waiting for {what}")
+                self._cond.wait(left)
+
+    def wait_alive(self, timeout_s: float = 10.0) -> None:
+        self.wait_for(lambda c: c.alive and c.state is not None, timeout_s, "the stage to come up")
+
+    def wait_done(self, cmd_seq: int, timeout_s: float = 2.0) -> msg.StageState:
+        """Wait for a state that reports ``cmd_seq`` executed and the output back at 0 V."""
+        return self.wait_for(
+            lambda c: c.state if (c.state is not None and c.state.cmd_seq >= cmd_seq
+                                  and c.state.output_v == (0.0, 0.0)) else None,
+            timeout_s, f"command {cmd_seq} to finish")
+
+    def wait_event(self, kind: str, timeout_s: float, after_seq: int = 0) -> msg.StageEvent:
+        return self.wait_for(
+            lambda c: next((e for e in c.events if e.kind == kind and e.seq > after_seq), None),
+            timeout_s, f"a {kind!r} event")
+
+    def wait_frame(self, after_seq: int, timeout_s: float = 2.0) -> msg.Frame:
+        return self.wait_for(lambda c: c.frame if c.frame is not None and c.frame.seq > after_seq else None,
+                             timeout_s, f"a frame after {after_seq}")
+
+    def query_info(self, timeout_s: float = 2.0) -> dict[str, Any]:
+        """Ask the stage what it is; raise StageError when nobody answers (gone or access denied)."""
+        for reply in self.session.get(self.keys.stage_info, timeout=timeout_s):
+            if reply.ok is not None:
+                return msg.decode_info(reply.ok.payload.to_bytes())
+            raise StageError(f"stage info query failed: {reply.err.payload.to_string()}")
+        raise StageError(f"no stage answered on {self.keys.stage_info} (not running, or access denied)")
