@@ -1,0 +1,26 @@
+"""Pure control: step models, rule tables, controllers, Kalman smoothing, positioning.
+
+Arrays and frozen dataclasses in, results out; no sockets, clocks, threads or globals.
+"""
+
+from daemon.control.steps import OnlineGainEstimator, StepModel
+from daemon.control.rules import Compensator, RuleTable
+from daemon.control.policy import (
+    CONTROLLERS,
+    AxisController,
+    DPController,
+    DPPolicy,
+    GreedyController,
+    PaperController,
+    StopRule,
+    candidate_voltages,
+    make_controller,
+)
+from daemon.control.kalman import AxisKalman, StageKalman, quantisation_variance_um2
+from daemon.control.positioning import (
+    PositioningResult,
+    Positioner,
+    PulseCommand,
+    VisionMeasurement,
+    run_positioning,
+)
