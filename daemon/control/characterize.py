@@ -11,7 +11,8 @@ one direction; before each block the direction is chosen *toward the starting po
 both voltages of the pair still need pulses), so the stage oscillates about the start instead
 of walking off along the travel even though the two directions step differently. After each
 pair, unrecorded return pulses bring the axis back near the start. A pulse that ends on a
-travel limit is not recorded (its displacement was cut short).
+travel limit is not recorded (its displacement was cut short); unrecorded pulses then bring the
+axis back toward the start before recording resumes.
 
 Estimation under encoder quantisation. The scale reads integer counts of q = 20 nm while the
 smallest steps are ~40 nm ± 20 nm, so each per-pulse displacement is measured as a count
@@ -190,6 +191,8 @@ class CharacterizationPlanner:
         self._block_voltage = 0.0
         self._returning = False
         self._return_pulses = 0
+        self._recover_left = 0
+        self._recover_v = 0.0
         self._start_counts: tuple[int, int] | None = None
         self._last: _Reading | None = None
         self._pending: PulseCommand | None = None
@@ -219,6 +222,16 @@ class CharacterizationPlanner:
         plan = self.plan
         while self._group_index < len(self._groups):
             axis, group = self._groups[self._group_index]
+            if self._recover_left > 0:
+                # After a pulse cut short by a travel limit: unrecorded pulses back toward the
+                # start, so the next recorded pulses have room.
+                off = self._axis_offset_counts(axis)
+                if abs(off) * self.um_per_count > 2.0:
+                    self._recover_left -= 1
+                    self.return_pulses_total += 1
+                    self._pending = self._command(axis, -math.copysign(self._recover_v, off), False)
+                    return self._pending
+                self._recover_left = 0
             if self._returning:
                 off = self._axis_offset_counts(axis)
                 if (
@@ -269,6 +282,8 @@ class CharacterizationPlanner:
             # Cut short by the end of travel: not a sample of the motor's step.
             self._limited[(axis, v)] += 1
             self._block_left = 0
+            self._recover_left = max(self.plan.max_return_pulses, 1)
+            self._recover_v = max(self.plan.return_voltage, abs(v))
             # Do not count it; the planner will ask for another pulse at this voltage, but
             # bound the retries so a stage parked at a limit cannot loop forever.
             if self._limited[(axis, v)] > self.plan.repetitions:
@@ -470,7 +485,8 @@ class CharacterizationResult:
             stats=MappingProxyType({a: tuple(rows) for a, rows in stats.items()}),
             counts=MappingProxyType(frozen_counts),
             um_per_count=float(um_per_count),
-            limited=MappingProxyType(dict(limited or {})),
+            # Every recorded (axis, voltage) gets an entry, so equal runs compare equal.
+            limited=MappingProxyType({k: int((limited or {}).get(k, 0)) for k in sorted(frozen_counts)}),
             return_pulses=int(return_pulses),
         )
 
@@ -500,7 +516,7 @@ class CharacterizationResult:
 
         if axis not in self.stats:
             raise KeyError(f"axis {axis!r} was not characterised (have {self.axes})")
-        return StepModel.from_table(self.table_rows(axis))
+        return StepModel.from_table(self.table_rows(axis), axis=axis)
 
     def to_step_models(self) -> dict[str, Any]:
         """StepModels for every characterised axis, keyed by axis name."""
