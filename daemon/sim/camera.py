@@ -115,22 +115,56 @@ def _erf(x: np.ndarray) -> np.ndarray:
     return s * y
 
 
+def _phi_cdf(z: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + _erf(z / _SQRT2))
+
+
 def edge_profile(u: np.ndarray, sigma_px: float) -> np.ndarray:
     """Fraction of a pixel covered by the half-plane {t < u}, after a Gaussian blur.
 
-    ``u`` is the signed distance (px) from the pixel centre to the edge, positive inside.
-    The pixel is a unit box; the result is box * Gaussian(sigma) of a step, in [0, 1].
+    ``u`` is the signed distance (px) from the pixel centre to the edge, positive inside, for an
+    edge parallel to a pixel side. The pixel is a unit box; the result is box * Gaussian(sigma)
+    of a step, in [0, 1].
     """
+    return oriented_edge_profile(u, np.ones_like(u), np.zeros_like(u), sigma_px)
+
+
+def _k(t: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Second antiderivative of the blurred step Phi(t / sigma) (of the step itself if sigma = 0)."""
     if sigma_px <= 1e-6:
-        return np.clip(u + 0.5, 0.0, 1.0)
+        return np.where(t > 0, 0.5 * t * t, 0.0)
+    z = t / sigma_px
+    return 0.5 * (t * t + sigma_px**2) * _phi_cdf(z) + 0.5 * t * sigma_px * _INV_SQRT_2PI * np.exp(-0.5 * z * z)
 
-    # G(t) = t*Phi(t/s) + s*phi(t/s) is the antiderivative of Phi(t/s); the box integral is
-    # G(u + 1/2) - G(u - 1/2).
-    def g(t: np.ndarray) -> np.ndarray:
-        z = t / sigma_px
-        return t * 0.5 * (1.0 + _erf(z / _SQRT2)) + sigma_px * _INV_SQRT_2PI * np.exp(-0.5 * z * z)
 
-    return g(u + 0.5) - g(u - 0.5)
+def _g(t: np.ndarray, sigma_px: float) -> np.ndarray:
+    """First antiderivative of the blurred step."""
+    if sigma_px <= 1e-6:
+        return np.maximum(t, 0.0)
+    z = t / sigma_px
+    return t * _phi_cdf(z) + sigma_px * _INV_SQRT_2PI * np.exp(-0.5 * z * z)
+
+
+def oriented_edge_profile(u: np.ndarray, a: np.ndarray, b: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Exact coverage of a unit square pixel by a blurred half-plane whose normal is (a, b).
+
+    Projected on the edge normal, the square becomes the sum of two uniform variables of widths
+    |a| and |b| (a trapezoid); the coverage is that trapezoid's CDF convolved with the Gaussian,
+    evaluated at ``u``: [K(u+p) - K(u+m) - K(u-m) + K(u-p)] / (|a| |b|) with p = (|a|+|b|)/2,
+    m = (|a|-|b|)/2 and K the blurred step's second antiderivative. When one width is tiny the
+    single-box form [G(u+1/2) - G(u-1/2)] is used (same limit, no cancellation).
+    """
+    a = np.abs(a)
+    b = np.abs(b)
+    hi = np.maximum(a, b)
+    lo = np.minimum(a, b)
+    p = 0.5 * (hi + lo)
+    m = 0.5 * (hi - lo)
+    thin = lo < 1e-3
+    lo_safe = np.where(thin, 1.0, lo)
+    two = (_k(u + p, sigma_px) - _k(u + m, sigma_px) - _k(u - m, sigma_px) + _k(u - p, sigma_px)) / (hi * lo_safe)
+    one = (_g(u + 0.5 * hi, sigma_px) - _g(u - 0.5 * hi, sigma_px)) / hi
+    return np.clip(np.where(thin, one, two), 0.0, 1.0)
 
 
 class Camera:
@@ -154,8 +188,19 @@ class Camera:
         n = c.dust_count
         self._dust_angle = self._rng.uniform(0.0, 2.0 * math.pi, n)
         self._dust_offset_px = self._rng.uniform(-0.7, 0.7, n) * c.dust_radius_px
-        self._signal = np.empty((h, w), np.float32)
+        # Static parts of the frame, computed once: background signal and its noise SD.
+        self._levels = (c.bright_level, c.dark_level) if c.polarity == "dark" else (c.dark_level, c.bright_level)
+        self._background = (self._levels[0] * self._illumination).astype(np.float32)
+        self._noisy = c.read_noise > 0 or c.shot_noise_gain > 0
+        self._sd_background = self._noise_sd(self._background)
+        self._sd = self._sd_background.copy()
+        self._signal = self._background.copy()
         self._noise = np.empty((h, w), np.float32)
+        self._last_roi: tuple[slice, slice] = (slice(0, 0), slice(0, 0))
+
+    def _noise_sd(self, signal: np.ndarray) -> np.ndarray:
+        c = self.config
+        return np.sqrt(c.read_noise**2 + c.shot_noise_gain * np.maximum(signal, 0.0)).astype(np.float32)
 
     def center_px_for(self, position_um: tuple[float, float] | np.ndarray) -> tuple[float, float]:
         """Image position (px) of the mark's centre for a stage position (µm, from the reference)."""
@@ -180,8 +225,13 @@ class Camera:
         ys = np.arange(r0, r1, dtype=np.float64) - y0
         sig = c.blur_sigma_px
         if c.mark == "circle":
-            d = np.sqrt(xs[None, :] ** 2 + ys[:, None] ** 2)
-            cov = edge_profile(self.radius_px - d, sig)
+            dx, dy = np.broadcast_arrays(xs[None, :], ys[:, None])
+            d = np.maximum(np.sqrt(dx * dx + dy * dy), 1e-9)
+            u = self.radius_px - d
+            # only the edge band needs the exact profile; the rest is fully in or out
+            band = np.abs(u) < 0.75 + 7.0 * sig
+            cov = (u > 0).astype(np.float64)
+            cov[band] = oriented_edge_profile(u[band], dx[band] / d[band], dy[band] / d[band], sig)
             for ang, off in zip(self._dust_angle, self._dust_offset_px):
                 dx = (self.radius_px + off) * math.cos(ang)
                 dy = (self.radius_px + off) * math.sin(ang)
@@ -217,29 +267,27 @@ class Camera:
         if c.vibration_sd_px > 0:
             jx, jy = rng.normal(0.0, c.vibration_sd_px, 2)
             cx, cy = cx + float(jx), cy + float(jy)
-        if c.polarity == "dark":
-            bg, mk = c.bright_level, c.dark_level
-        else:
-            bg, mk = c.dark_level, c.bright_level
-        sig = self._signal
-        sig.fill(bg)
+        bg, mk = self._levels
+        sig, sd = self._signal, self._sd
+        # restore the previous frame's region of interest to the static background
+        prev = self._last_roi
+        sig[prev] = self._background[prev]
+        sd[prev] = self._sd_background[prev]
         cov, roi = self.coverage((cx, cy))
+        self._last_roi = roi
         if cov.size:
-            sig[roi] = (bg + (mk - bg) * cov).astype(np.float32)
-        np.multiply(sig, self._illumination, out=sig)
-        if c.read_noise > 0 or c.shot_noise_gain > 0:
-            sd = np.sqrt(c.read_noise**2 + c.shot_noise_gain * np.maximum(sig, 0.0))
+            sig[roi] = ((bg + (mk - bg) * cov) * self._illumination[roi]).astype(np.float32)
+            sd[roi] = self._noise_sd(sig[roi])
+        if self._noisy:
             # OpenCV's generator is per thread; seeding it from our Generator right before use
             # keeps frames reproducible for a seed.
             cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
             cv2.randn(self._noise, 0.0, 1.0)
-            np.multiply(self._noise, sd, out=self._noise)
-            np.add(sig, self._noise, out=self._noise)
-            out = self._noise
+            cv2.multiply(self._noise, sd, dst=self._noise)
+            # add, round to nearest and saturate to [0, 255] in one pass
+            image = cv2.add(sig, self._noise, dtype=cv2.CV_8U)
         else:
-            out = sig.copy()
-        np.clip(out, 0.0, 255.0, out=out)
-        image = np.rint(out).astype(np.uint8)
+            image = cv2.add(sig, 0.0, dtype=cv2.CV_8U)
         truth = FrameTruth(center_px=(cx, cy), radius_px=self._truth_radius(), mark=c.mark)
         return image, truth
 
