@@ -335,7 +335,7 @@ def identify_characteristic_matrix(
 
 
 def default_move_pattern(
-    sizes_um: tuple[float, ...] = (2.0, 5.0, 10.0),
+    sizes_um: tuple[float, ...] = (5.0, 10.0, 20.0),
     diagonals: bool = True,
 ) -> np.ndarray:
     """A default identification move pattern: ±X, ±Y and the four diagonals at several sizes.
