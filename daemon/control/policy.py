@@ -113,8 +113,7 @@ def candidate_voltages(model: StepModel, step_v: float = 0.01) -> np.ndarray:
     if not 0.0 < step_v <= 0.5:
         raise ConfigError(f"voltage_step_v = {step_v!r}: expected a value in (0, 0.5]")
     out = set(float(v) for v in model.voltages_v)
-    for lo in (model.min_positive_v, -model.min_negative_v):
-        sign = 1.0 if lo == model.min_positive_v else -1.0
+    for sign, lo in ((1.0, model.min_positive_v), (-1.0, -model.min_negative_v)):
         n = int(math.floor((1.0 - lo) / step_v + 1e-9))
         out.update(round(sign * (lo + k * step_v), 6) for k in range(n + 1))
         out.add(sign * 1.0)
