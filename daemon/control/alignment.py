@@ -278,7 +278,7 @@ class AlignmentResult:
     Attributes:
         success: the vision-measured residual is within tolerance (− margin) on both axes.
         reason: "within tolerance", "max iterations", "max pulses", "mark not found: …",
-            "travel limit".
+            "travel limit" (or what ``abort`` was given).
         pulses: pulses commanded in total.
         iterations: measure → move cycles (the final measurement counts as one).
         residual_um: last vision-measured residual (x, y), µm; NaN if never measured.
@@ -411,6 +411,7 @@ class AlignmentStepper:
 
     def _measured(self, m: MarkMeasurement) -> PulseCommand | AwaitFrame | AlignmentResult:
         cfg = self.config
+        self._close_iteration(None)  # book the previous iteration's pulses (a vision-directed one)
         center = np.asarray(m.center_px)
         enc_um = np.asarray(m.counts, dtype=float) * self.um_per_count
         self._offsets_um.append(enc_um - self.matrix.stage_from_image(center))
@@ -443,16 +444,22 @@ class AlignmentStepper:
         if isinstance(out, PulseCommand):
             self._positioner = positioner
             return self._pulse(out)
-        # The positioner is already satisfied (its encoder sees the target within a count) but
-        # the camera is not: one pulse chosen on the camera's residual, by the same controllers.
+        # The positioner is already satisfied (its encoder sees the target within a count, or
+        # its tolerance is looser than tolerance − margin) but the camera is not: one pulse
+        # chosen on the camera's residual by the same controllers, or, where they would hold,
+        # the smallest characterised voltage toward the target (as Table 2 does at its band).
         self._close_iteration(out)
         self._current = self._history[-1]
         volts = []
         for i in range(2):
             e = float(residual_um[i])
-            volts.append(0.0 if abs(e) <= band else float(positioner.controllers[i].choose(e, 0.0)))
-        if volts == [0.0, 0.0]:
-            return self._finish(False, "positioning cannot reduce the residual")
+            v = 0.0
+            if abs(e) > band:
+                v = float(positioner.controllers[i].choose(e, 0.0))
+                if v == 0.0:
+                    model = positioner.models[i]
+                    v = model.min_positive_v if e > 0 else model.min_negative_v
+            volts.append(v)
         return self._pulse(PulseCommand((volts[0], volts[1]), (float(residual_um[0]), float(residual_um[1])), (0.0, 0.0), 1))
 
     @staticmethod
