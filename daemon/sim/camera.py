@@ -255,6 +255,19 @@ class Camera:
     def radius_px(self) -> float:
         return self.config.radius_px
 
+    def expected_signal(self, center_px: tuple[float, float]) -> np.ndarray:
+        """Noise-free signal (grey levels, float32 (height, width)) of the mark at ``center_px``.
+
+        The mean of ``render``'s frames before noise and rounding, without vibration; touches
+        neither the generator nor the frame buffers (for Fisher information / Cramér-Rao bounds).
+        """
+        bg, mk = self._levels
+        sig = self._background.copy()
+        cov, roi = self.coverage((float(center_px[0]), float(center_px[1])))
+        if cov.size:
+            sig[roi] = ((bg + (mk - bg) * cov) * self._illumination[roi]).astype(np.float32)
+        return sig
+
     def render(self, center_px: tuple[float, float]) -> tuple[np.ndarray, FrameTruth]:
         """Render one frame with the mark centred at ``center_px`` (x, y) plus vibration.
 
