@@ -1,0 +1,29 @@
+"""Machine vision, pure: 8-bit frames in, the fiducial mark's centre (with covariance) out.
+
+Coordinates are (x = column, y = row) in image pixels with pixel centres at integers (OpenCV's
+convention). Nothing here opens sockets, reads clocks, starts threads or keeps state.
+
+- ``find_fiducial(image, config=None)`` -> ``FiducialResult`` (``found``, ``reason``, ``center_px``,
+  ``radius_px``, ``covariance_px2``, ``n_edge_points``, ``rms_residual_px``, ``coverage``)
+- ``fit_circle_kasa(points)``, ``fit_circle(points, method=...)`` -> ``Circle(x_px, y_px, radius_px)``
+- ``VisionConfig``: the pipeline's knobs; ``TargetPoint`` and ``teach_target`` for the target.
+- ``pipeline``: the paper's steps one by one (lookup table, threshold, invert, morphology, ...).
+"""
+
+from daemon.vision.config import VisionConfig
+from daemon.vision.fiducial import FiducialResult, Intermediates, find_fiducial
+from daemon.vision.fit import METHODS, Circle, GeometricFit, fit_circle, fit_circle_geometric, fit_circle_kasa, fit_circle_robust
+
+__all__ = [
+    "METHODS",
+    "Circle",
+    "FiducialResult",
+    "GeometricFit",
+    "Intermediates",
+    "VisionConfig",
+    "find_fiducial",
+    "fit_circle",
+    "fit_circle_geometric",
+    "fit_circle_kasa",
+    "fit_circle_robust",
+]

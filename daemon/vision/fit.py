@@ -1,0 +1,253 @@
+"""Circle fits to edge points: the paper's Kåsa fit (Eq. 12), Taubin, Hyper and the geometric fit.
+
+Points are an (N, 2) array of (x, y) in pixels (x = column, y = row). Every fit returns a
+``Circle(x_px, y_px, radius_px)`` (a named tuple, so ``cx, cy, r = fit_circle(points)`` works).
+
+Fewer than 3 points, non-finite coordinates, or (nearly) collinear points raise ``FitError``.
+
+Why several fits: the Kåsa fit is linear and fast but biased towards small circles when the
+points cover only part of the circumference; Taubin and Hyper (Al-Sharadqa & Chernov 2009) are
+algebraic fits with less (Hyper: no second-order) bias; the geometric fit minimises the sum of
+squared distances to the circle, is the maximum-likelihood fit for isotropic point noise, and
+gives the covariance of the centre through its Jacobian. All algebraic fits work on centred
+coordinates so that points far from the origin do not lose precision.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from daemon.errors import FitError
+
+#: The methods ``fit_circle`` accepts.
+METHODS = ("kasa", "taubin", "hyper", "geometric")
+
+# Points whose spread across their best line is below this fraction of the spread along it
+# are treated as collinear: a circle through them would be (numerically) a straight line.
+_COLLINEAR_RATIO = 1e-9
+
+
+class Circle(NamedTuple):
+    """A circle in pixel coordinates: centre (x_px, y_px) and radius_px."""
+
+    x_px: float
+    y_px: float
+    radius_px: float
+
+
+@dataclass(frozen=True, eq=False)
+class GeometricFit:
+    """The geometric (least-distance) fit with its uncertainty.
+
+    ``covariance_px2`` is the 3x3 covariance of (x_px, y_px, radius_px), sigma^2 (J^T J)^-1 with
+    sigma^2 the residual variance (n - 3 degrees of freedom) times ``variance_factor``;
+    ``residuals_px`` the signed distances of the points from the circle (outside positive).
+    """
+
+    circle: Circle
+    covariance_px2: np.ndarray  # (3, 3)
+    residuals_px: np.ndarray  # (N,)
+    rms_residual_px: float
+    iterations: int
+
+
+def _as_points(points: np.ndarray) -> np.ndarray:
+    try:
+        p = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise FitError(f"points: expected an (N, 2) array of numbers ({exc})") from exc
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise FitError(f"points: expected an (N, 2) array of (x, y), got shape {p.shape}")
+    if p.shape[0] < 3:
+        raise FitError(f"points: a circle needs at least 3 points, got {p.shape[0]}")
+    if not np.all(np.isfinite(p)):
+        raise FitError("points: contain NaN or infinite coordinates")
+    return p
+
+
+def _centred(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points minus their centroid, after checking that they are not collinear."""
+    mean = p.mean(axis=0)
+    q = p - mean
+    # singular values of the centred cloud: the smaller one is the spread across the best line
+    s = np.linalg.svd(q, compute_uv=False)
+    if s[0] == 0.0 or s[1] <= _COLLINEAR_RATIO * s[0]:
+        raise FitError("points: are collinear (or coincident); no circle passes through them")
+    return q, mean
+
+
+def _circle_from_algebraic(a: np.ndarray, mean: np.ndarray) -> Circle:
+    """Circle from A (x^2 + y^2) + B x + C y + D = 0 in centred coordinates."""
+    big_a, b, c, d = (float(v) for v in a)
+    disc = b * b + c * c - 4.0 * big_a * d
+    if abs(big_a) < 1e-300 or not disc > 0.0:
+        raise FitError("points: are collinear or degenerate; the algebraic fit gave no circle")
+    r = math.sqrt(disc) / (2.0 * abs(big_a))
+    x = -b / (2.0 * big_a) + float(mean[0])
+    y = -c / (2.0 * big_a) + float(mean[1])
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(r)):
+        raise FitError("points: are nearly collinear; the circle's radius is not finite")
+    return Circle(x, y, r)
+
+
+def fit_circle_kasa(points: np.ndarray) -> Circle:
+    """The paper's best-fit circle (Section 5, Eq. 12): minimise S = sum (x^2 + y^2 + A x + B y + D)^2.
+
+    S is quadratic in (A, B, D), so the minimum solves a 3x3 linear system (solved here by least
+    squares on centred coordinates, which has the same solution and better conditioning).
+    Centre (-A/2, -B/2), radius sqrt(A^2 + B^2 - 4 D) / 2. Points (N, 2) of (x, y) px.
+    """
+    p = _as_points(points)
+    q, mean = _centred(p)
+    z = q[:, 0] ** 2 + q[:, 1] ** 2
+    m = np.column_stack([q[:, 0], q[:, 1], np.ones(len(q))])
+    sol, *_ = np.linalg.lstsq(m, -z, rcond=None)
+    return _circle_from_algebraic(np.array([1.0, sol[0], sol[1], sol[2]]), mean)
+
+
+def _fit_taubin(p: np.ndarray) -> Circle:
+    # Taubin's fit through the SVD of the centred, z-normalised design matrix (Chernov's
+    # "TaubinSVD"): the constraint becomes a plain norm, so the solution is a singular vector.
+    q, mean = _centred(p)
+    z = q[:, 0] ** 2 + q[:, 1] ** 2
+    z_mean = float(z.mean())
+    z0 = (z - z_mean) / (2.0 * math.sqrt(z_mean))
+    _, _, vt = np.linalg.svd(np.column_stack([z0, q[:, 0], q[:, 1]]), full_matrices=False)
+    a = vt[2].copy()
+    a0 = a[0] / (2.0 * math.sqrt(z_mean))
+    return _circle_from_algebraic(np.array([a0, a[1], a[2], -z_mean * a0]), mean)
+
+
+def _fit_hyper(p: np.ndarray) -> Circle:
+    # Hyper fit (Al-Sharadqa & Chernov 2009, "HyperSVD"): minimise a^T M a subject to
+    # a^T N a = 1 with N = 2 N_Taubin - N_Pratt, which removes the essential bias to second order.
+    q, mean = _centred(p)
+    z = q[:, 0] ** 2 + q[:, 1] ** 2
+    design = np.column_stack([z, q[:, 0], q[:, 1], np.ones(len(q))])
+    _, s, vt = np.linalg.svd(design, full_matrices=False)
+    if s[3] < 1e-12 * s[0]:
+        # exact fit: the design matrix has a null vector, which is the circle itself
+        return _circle_from_algebraic(vt[3], mean)
+    z_mean = float(z.mean())
+    n = np.array(
+        [[8.0 * z_mean, 0.0, 0.0, 2.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [2.0, 0.0, 0.0, 0.0]]
+    )
+    w = vt.T @ np.diag(s) @ vt
+    eigval, eigvec = np.linalg.eigh(w @ np.linalg.inv(n) @ w)
+    # N has exactly one negative eigenvalue, so the smallest *positive* one is the second.
+    a_star = eigvec[:, np.argsort(eigval)[1]]
+    return _circle_from_algebraic(np.linalg.solve(w, a_star), mean)
+
+
+def fit_circle_geometric(
+    points: np.ndarray,
+    initial: Circle | None = None,
+    *,
+    max_iterations: int = 20,
+    tolerance_px: float = 1e-10,
+    variance_factor: float = 1.0,
+) -> GeometricFit:
+    """Least-distance circle fit (Gauss-Newton with a Levenberg fallback), with covariance.
+
+    Minimises sum (|p_i - c| - r)^2 over centre c and radius r, starting from ``initial`` (the
+    Hyper fit when None). ``variance_factor`` inflates the residual variance, e.g. for
+    correlation between neighbouring points. Points (N, 2) of (x, y) px.
+    """
+    p = _as_points(points)
+    if len(p) == 3 and initial is None:
+        c = _fit_hyper(p)
+        return GeometricFit(c, np.full((3, 3), np.inf), np.zeros(3), 0.0, 0)
+    start = initial if initial is not None else _fit_hyper(p)
+    x, y, r = (float(v) for v in start)
+    lam = 0.0
+    it = 0
+    for it in range(1, max_iterations + 1):
+        dx = p[:, 0] - x
+        dy = p[:, 1] - y
+        d = np.hypot(dx, dy)
+        if np.any(d == 0.0):
+            raise FitError("points: a point lies exactly on the centre; the fit is degenerate")
+        res = d - r
+        jac = np.column_stack([-dx / d, -dy / d, -np.ones_like(d)])
+        jtj = jac.T @ jac
+        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)), -jac.T @ res)
+        x_new, y_new, r_new = x + step[0], y + step[1], r + step[2]
+        new_cost = float(np.sum((np.hypot(p[:, 0] - x_new, p[:, 1] - y_new) - r_new) ** 2))
+        if new_cost <= float(res @ res) * (1.0 + 1e-12):
+            x, y, r = x_new, y_new, r_new
+            lam *= 0.1
+            if float(np.max(np.abs(step))) < tolerance_px:
+                break
+        else:
+            # the Gauss-Newton step went uphill (far from the minimum): damp and retry
+            lam = max(lam * 10.0, 1e-3)
+    dx = p[:, 0] - x
+    dy = p[:, 1] - y
+    d = np.hypot(dx, dy)
+    res = d - r
+    jac = np.column_stack([-dx / d, -dy / d, -np.ones_like(d)])
+    dof = max(len(p) - 3, 1)
+    sigma2 = float(res @ res) / dof * variance_factor
+    try:
+        cov = sigma2 * np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError as exc:
+        raise FitError("points: the geometric fit is singular (points cover too little arc)") from exc
+    if r <= 0 or not np.all(np.isfinite([x, y, r])):
+        raise FitError("points: the geometric fit diverged (points are nearly collinear)")
+    return GeometricFit(Circle(float(x), float(y), float(r)), cov, res, float(np.sqrt(np.mean(res * res))), it)
+
+
+def fit_circle(points: np.ndarray, method: str = "geometric") -> Circle:
+    """Fit a circle to (N, 2) points (x, y) px with ``method`` in ``METHODS``.
+
+    - ``"kasa"``: the paper's Eq. 12 (fast, biased to small radii on short arcs),
+    - ``"taubin"``, ``"hyper"``: algebraic fits with less bias,
+    - ``"geometric"`` (default): least distances, started from the Hyper fit.
+    """
+    if method == "kasa":
+        return fit_circle_kasa(points)
+    p = _as_points(points)
+    if method == "taubin":
+        return _fit_taubin(p)
+    if method == "hyper":
+        return _fit_hyper(p)
+    if method == "geometric":
+        return fit_circle_geometric(p).circle
+    raise FitError(f"method = {method!r}: expected one of {', '.join(METHODS)}")
+
+
+def fit_circle_robust(
+    points: np.ndarray,
+    outlier_sd: float = 3.5,
+    *,
+    max_iterations: int = 8,
+    min_scale_px: float = 1e-4,
+) -> tuple[GeometricFit, np.ndarray]:
+    """Geometric fit that rejects outlying points (dust, scratches, a hidden part of the edge).
+
+    Iterates: fit the inliers, measure every point's distance from the circle, take the robust
+    SD of the inliers' distances (1.4826 * median absolute deviation) and keep the points within
+    ``outlier_sd`` robust SDs of the median distance; stop when the inlier set stops changing.
+    Returns the fit to the inliers and the (N,) boolean inlier mask.
+    """
+    p = _as_points(points)
+    inliers = np.ones(len(p), bool)
+    start = _fit_hyper(p)
+    fit = fit_circle_geometric(p, start)
+    for _ in range(max_iterations):
+        x, y, r = fit.circle
+        res = np.hypot(p[:, 0] - x, p[:, 1] - y) - r
+        med = float(np.median(res[inliers]))
+        scale = max(1.4826 * float(np.median(np.abs(res[inliers] - med))), min_scale_px)
+        new = np.abs(res - med) <= outlier_sd * scale
+        if new.sum() < 3:
+            raise FitError("points: fewer than 3 remain after rejecting outliers")
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+        fit = fit_circle_geometric(p[inliers], fit.circle)
+    return fit, inliers

@@ -1,0 +1,280 @@
+"""The paper's image-processing steps (Section 5), each usable on its own, and the coarse search.
+
+Section 5 of Kuo et al.: capture -> lookup-table contrast stretch -> threshold -> invert ->
+binary morphology -> spoke edge detection -> best-fit circle. The first five steps live here
+and find the mark *coarsely* (to about a pixel); spokes and fits (``edges.py``, ``fit.py``) then
+refine it to a hundredth of a pixel on the full-resolution frame.
+
+Two steps are added in front of the paper's, because a global threshold fails on a real ring
+light with low contrast: the frame is shrunk (``decimate``, which also averages the noise down)
+and its smooth illumination is measured and subtracted (``estimate_background``, ``flatten``).
+
+Conventions: images are (rows, cols) arrays; binary images are uint8 0/1; pixel coordinates
+are (x = column, y = row) with pixel centres at integers. A pixel (i, j) of a frame shrunk by
+``factor`` covers full-resolution pixels [factor*j, factor*j + factor) and its centre sits at
+x = factor * (j + 0.5) - 0.5.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+# Offset and scale of the flattened frame's 8-bit encoding: 128 + (frame - background) / 2,
+# so that both polarities and the full 8-bit contrast fit.
+FLAT_OFFSET = 128.0
+FLAT_SCALE = 0.5
+
+# Background pixels: residual within this many robust SDs of the illumination surface.
+_BACKGROUND_SD = 3.0
+
+
+def decimate(image: np.ndarray, factor: int) -> np.ndarray:
+    """Shrink a frame by an integer ``factor`` by averaging factor x factor blocks.
+
+    Returns float32 (rows // factor, cols // factor); the last rows/cols that do not fill a
+    block are dropped (cv2.INTER_AREA is fast only for exact integer factors).
+    """
+    if factor == 1:
+        return image.astype(np.float32)
+    h, w = image.shape[0] // factor * factor, image.shape[1] // factor * factor
+    small = cv2.resize(image[:h, :w], (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+    return small.astype(np.float32)
+
+
+def small_to_full_px(xy_small: np.ndarray, factor: int) -> np.ndarray:
+    """Pixel coordinates on a frame shrunk by ``factor`` -> full-resolution coordinates."""
+    return (np.asarray(xy_small, dtype=np.float64) + 0.5) * factor - 0.5
+
+
+@dataclass(frozen=True, eq=False)
+class Background:
+    """The smooth illumination under the mark: a quadratic surface fitted robustly.
+
+    ``surface`` has the shape of the image it was fitted to (grey levels); ``noise_sd`` is the
+    robust SD of the pixels around it (grey levels); ``coefficients`` multiply
+    (1, u, v, u^2, u v, v^2) with u, v the coordinates scaled to [-1, 1].
+    """
+
+    surface: np.ndarray
+    noise_sd: float
+    coefficients: np.ndarray
+
+
+def _scaled_coordinates(n: int) -> np.ndarray:
+    """Pixel indices 0..n-1 scaled to about [-1, 1] (keeps the quadratic fit well conditioned)."""
+    return (np.arange(n, dtype=np.float64) - (n - 1) / 2.0) / max(n / 2.0, 1.0)
+
+
+def estimate_background(image: np.ndarray, iterations: int = 3, step: int = 3) -> Background:
+    """Fit a quadratic illumination surface to an image, ignoring the mark as outliers.
+
+    Each iteration refits to the pixels within 3 robust SDs of the previous surface, so the mark
+    (a minority of the pixels, far from the surface) stops pulling it. The fit uses every
+    ``step``-th pixel in each direction: six coefficients need few pixels, and this keeps it
+    cheap. Image (rows, cols).
+    """
+    img = np.asarray(image, dtype=np.float32)
+    h, w = img.shape
+    u_all, v_all = _scaled_coordinates(w), _scaled_coordinates(h)
+    u, v = np.meshgrid(u_all[::step], v_all[::step])
+    u, v = u.ravel(), v.ravel()
+    basis = np.column_stack([np.ones_like(u), u, v, u * u, u * v, v * v])
+    values = img[::step, ::step].ravel().astype(np.float64)
+    keep = np.ones(values.shape, bool)
+    coef = np.zeros(6)
+    sd = 0.0
+    for _ in range(iterations):
+        b = basis[keep]
+        coef = np.linalg.solve(b.T @ b + 1e-9 * np.eye(6), b.T @ values[keep])
+        res = values - basis @ coef
+        med = float(np.median(res[keep]))
+        sd = 1.4826 * float(np.median(np.abs(res[keep] - med)))
+        keep = np.abs(res - med) <= _BACKGROUND_SD * max(sd, 0.5)
+        if keep.sum() < 6:
+            break
+    # the surface, separably: rows carry the v terms, columns the u terms, plus the u v term
+    c = coef
+    rows = (c[0] + c[2] * v_all + c[5] * v_all * v_all).astype(np.float32)
+    cols = (c[1] * u_all + c[3] * u_all * u_all).astype(np.float32)
+    surface = rows[:, None] + cols[None, :] + np.float32(c[4]) * np.outer(v_all, u_all).astype(np.float32)
+    return Background(surface=surface, noise_sd=sd, coefficients=coef)
+
+
+def flatten(image: np.ndarray, background: Background) -> np.ndarray:
+    """The frame with its illumination removed, encoded in 8 bits: 128 + (image - surface) / 2."""
+    flat = (np.asarray(image, dtype=np.float32) - background.surface) * FLAT_SCALE + FLAT_OFFSET
+    return np.clip(np.rint(flat), 0, 255).astype(np.uint8)
+
+
+def stretch_contrast(image: np.ndarray, low: float, high: float) -> np.ndarray:
+    """Paper step 2, the lookup table: map grey level ``low`` -> 0 and ``high`` -> 255, linearly.
+
+    Levels outside [low, high] saturate. ``high`` may be below ``low`` (an inverting table).
+    Image uint8 (rows, cols); returns uint8 of the same shape.
+    """
+    if image.dtype != np.uint8:
+        raise ValueError(f"image: expected uint8, got {image.dtype}")
+    if low == high:
+        raise ValueError(f"low = high = {low!r}: expected two different levels")
+    levels = np.arange(256, dtype=np.float64)
+    lut = np.clip(np.rint((levels - low) * 255.0 / (high - low)), 0, 255).astype(np.uint8)
+    return cv2.LUT(image, lut)
+
+
+def threshold(image: np.ndarray, level: float = 127.5) -> np.ndarray:
+    """Paper step 3: pixels above ``level`` -> 1 (object), the others -> 0. Returns uint8 0/1."""
+    return (np.asarray(image) > level).astype(np.uint8)
+
+
+def invert(binary: np.ndarray) -> np.ndarray:
+    """Paper step 4: swap object and background of a 0/1 image."""
+    return (1 - np.asarray(binary, dtype=np.uint8)).astype(np.uint8)
+
+
+def morphology(binary: np.ndarray, radius_px: int = 1) -> np.ndarray:
+    """Paper step 5: opening (removes specks, small protrusions) then closing (fills small holes).
+
+    ``radius_px`` is the radius of the elliptical structuring element; 0 returns a copy.
+    """
+    if radius_px <= 0:
+        return np.array(binary, dtype=np.uint8)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
+    opened = cv2.morphologyEx(binary, cv2.MORPH_OPEN, k)
+    return cv2.morphologyEx(opened, cv2.MORPH_CLOSE, k)
+
+
+@dataclass(frozen=True)
+class Region:
+    """A connected object region of a binary image (coordinates in that image's pixels)."""
+
+    label: int
+    area_px: int
+    centroid_px: tuple[float, float]  # (x, y)
+    bbox: tuple[int, int, int, int]  # x, y, width, height
+    touches_border: bool
+
+
+def find_regions(binary: np.ndarray, min_area_px: int) -> tuple[np.ndarray, list[Region]]:
+    """Connected components (8-connected) of a 0/1 image with at least ``min_area_px`` pixels.
+
+    Returns the label image (int32) and the regions, largest first.
+    """
+    n, labels, stats, centroids = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    h, w = binary.shape
+    regions = []
+    for k in range(1, n):
+        x, y, bw, bh, area = (int(v) for v in stats[k])
+        if area < min_area_px:
+            continue
+        border = x == 0 or y == 0 or x + bw == w or y + bh == h
+        regions.append(Region(k, area, (float(centroids[k][0]), float(centroids[k][1])), (x, y, bw, bh), border))
+    regions.sort(key=lambda r: -r.area_px)
+    return labels, regions
+
+
+def region_outline(labels: np.ndarray, region: Region) -> np.ndarray:
+    """Outline pixels (x, y) of a region, without those on the image border (cut by the frame).
+
+    Returns an (N, 2) float64 array in the labels image's pixel coordinates.
+    """
+    x, y, bw, bh = region.bbox
+    h, w = labels.shape
+    # one pixel of margin so that findContours sees the region closed
+    x0, y0 = max(x - 1, 0), max(y - 1, 0)
+    x1, y1 = min(x + bw + 1, w), min(y + bh + 1, h)
+    mask = (labels[y0:y1, x0:x1] == region.label).astype(np.uint8)
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return np.zeros((0, 2))
+    pts = np.concatenate([c.reshape(-1, 2) for c in contours]).astype(np.float64) + (x0, y0)
+    inside = (pts[:, 0] > 0) & (pts[:, 0] < w - 1) & (pts[:, 1] > 0) & (pts[:, 1] < h - 1)
+    return pts[inside]
+
+
+@dataclass(frozen=True, eq=False)
+class CoarseSearch:
+    """The coarse search's outcome and intermediates (shrunk-frame images, for display).
+
+    ``region`` is the mark's region on the shrunk frame (None when not found, then ``reason``
+    says why). ``polarity`` is "dark" or "bright"; ``contrast`` the mark's level minus the
+    background's (grey levels, signed); ``noise_sd`` the background's robust SD on the shrunk
+    frame (grey levels).
+    """
+
+    factor: int
+    decimated: np.ndarray
+    background: Background
+    flattened: np.ndarray
+    stretched: np.ndarray | None
+    binary: np.ndarray | None  # after threshold (and inversion, for a dark mark)
+    cleaned: np.ndarray | None  # after morphology
+    labels: np.ndarray | None
+    regions: tuple[Region, ...]
+    region: Region | None
+    polarity: str
+    contrast: float
+    noise_sd: float
+    reason: str
+
+
+def coarse_search(
+    image: np.ndarray,
+    *,
+    factor: int,
+    polarity: str,
+    min_contrast: float,
+    min_contrast_sd: float,
+    min_area_px: int,
+    morphology_radius_px: int,
+    second_area_fraction: float,
+) -> CoarseSearch:
+    """Steps 1-5 on the shrunk frame: find the one region that is the mark.
+
+    ``min_area_px`` is in shrunk pixels. ``polarity`` is "dark", "bright" or "auto" (the sign of
+    the larger set of pixels that stand out from the background).
+    """
+    small = decimate(image, factor)
+    bg = estimate_background(small)
+    dev = small - bg.surface
+    # what counts as "standing out": above the noise and above the configured floor
+    level = max(min_contrast * 0.5, min_contrast_sd * bg.noise_sd)
+    n_dark = int(np.count_nonzero(dev < -level))
+    n_bright = int(np.count_nonzero(dev > level))
+    if polarity == "auto":
+        polarity = "dark" if n_dark >= n_bright else "bright"
+    sign = -1.0 if polarity == "dark" else 1.0
+    flat = flatten(small, bg)
+
+    def miss(reason: str, **kw: object) -> CoarseSearch:
+        base = dict(stretched=None, binary=None, cleaned=None, labels=None, regions=(), region=None)
+        base.update(kw)
+        return CoarseSearch(factor, small, bg, flat, polarity=polarity, contrast=0.0,
+                            noise_sd=bg.noise_sd, reason=reason, **base)  # type: ignore[arg-type]
+
+    standing = dev[sign * dev > level] * sign
+    if standing.size < min_area_px:
+        return miss(f"no mark: no {polarity} region stands out from the background by {level:.1f} grey levels")
+    # the mark's level: a high percentile of the deviations, i.e. its interior, not its blurred rim
+    contrast = float(np.percentile(standing, 90.0))
+    if contrast < min_contrast:
+        return miss(f"no mark: contrast {contrast:.1f} below min_contrast {min_contrast:.1f} grey levels")
+    bg_code = FLAT_OFFSET
+    mark_code = FLAT_OFFSET + sign * contrast * FLAT_SCALE
+    low, high = (mark_code, bg_code) if polarity == "dark" else (bg_code, mark_code)
+    stretched = stretch_contrast(flat, low, high)
+    binary = threshold(stretched)
+    if polarity == "dark":
+        binary = invert(binary)  # the paper's dark hole becomes the object
+    cleaned = morphology(binary, morphology_radius_px)
+    labels, regions = find_regions(cleaned, min_area_px)
+    kw = dict(stretched=stretched, binary=binary, cleaned=cleaned, labels=labels, regions=tuple(regions))
+    if not regions:
+        return miss(f"no mark: no region of at least {min_area_px} px after morphology", **kw)
+    big = [r for r in regions if r.area_px >= second_area_fraction * regions[0].area_px]
+    if len(big) > 1:
+        return miss(f"{len(big)} mark-like regions in the frame; expected one", **kw)
+    return CoarseSearch(factor, small, bg, flat, stretched, binary, cleaned, labels, tuple(regions),
+                        regions[0], polarity, sign * contrast, bg.noise_sd, "")
