@@ -98,6 +98,7 @@ class Positioner:
         encoder_noise_um: encoder reading noise for the filter, µm.
         controller_factory: with ``adapt_gain``: builds a controller for (axis index, model).
         adapt_gain: follow a drifting step gain online (needs ``controller_factory``).
+        gain_estimator: the initial gain estimator per axis (its weight sets the memory).
         rebuild_gain_change: rebuild a controller when its axis' gain moved by this fraction.
         motion_threshold_sds: a vision-measured move larger than this many SDs of the difference
             counts as motion for the compensator even when the count did not change.
@@ -117,6 +118,7 @@ class Positioner:
         encoder_noise_um: float = 0.0,
         controller_factory: Callable[[int, StepModel], AxisController] | None = None,
         adapt_gain: bool = False,
+        gain_estimator: OnlineGainEstimator = OnlineGainEstimator(),
         rebuild_gain_change: float = 0.02,
         motion_threshold_sds: float = 4.0,
     ):
@@ -145,8 +147,8 @@ class Positioner:
         self.adapt_gain = adapt_gain
         self.rebuild_gain_change = rebuild_gain_change
         self.motion_threshold_sds = motion_threshold_sds
-        self.gains = [OnlineGainEstimator(), OnlineGainEstimator()]
-        self._built_gain = [1.0, 1.0]
+        self.gains = [gain_estimator, gain_estimator]
+        self._built_gain = [gain_estimator.gain, gain_estimator.gain]
         self.filter: StageKalman | None = None
         self.pulses = 0
         self.result: PositioningResult | None = None
