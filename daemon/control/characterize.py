@@ -413,33 +413,39 @@ def estimate_voltage_stats(
     raw_sd = math.sqrt(max(raw_var, 0.0))
     z = float(np.mean(k == 0))
 
-    # Fixed point for (p, μ, σ): start from "all zero readings are stalls".
+    # Fixed point for (p, μ, σ): start from "all zero readings are stalls". p is *not* clipped
+    # at 0 inside the fit: on a row without stalls it scatters around 0, and clipping it would
+    # bias μ up and σ down (by ~0.3 standard errors on Table 1's rows). Only the reported stall
+    # fraction is clipped to [0, 1).
+    def moments(p: float) -> tuple[float, float]:
+        mean = m1 / (1.0 - p)
+        n_moving = max(n * (1.0 - p), 2.0)
+        # m2 is a population moment; n/(n−1) makes the variance unbiased, as ddof=1 would.
+        var = (m2 / (1.0 - p) - mean * mean) * n_moving / (n_moving - 1.0) - quant_var
+        return mean, math.sqrt(max(var, 0.0))
+
     p = z
-    mean = sd = 0.0
     for _ in range(max_iterations):
         if p >= 1.0 - 1e-9:
-            mean, sd, p = 0.0, 0.0, 1.0
             break
-        mean = m1 / (1.0 - p)
-        var = m2 / (1.0 - p) - mean * mean - quant_var
-        sd = math.sqrt(max(var, 0.0))
+        mean, sd = moments(p)
         p0 = _p_zero_moving(mean, sd, q)
-        p_new = 0.0 if p0 >= 1.0 else min(max((z - p0) / (1.0 - p0), 0.0), z)
+        p_new = 0.0 if p0 >= 1.0 else min(max((z - p0) / (1.0 - p0), -0.5), z)
         if abs(p_new - p) < 1e-10:
             p = p_new
             break
         p = p_new
-    # Recompute μ, σ for the final p so the three are consistent.
-    if p < 1.0:
-        mean = m1 / (1.0 - p)
-        sd = math.sqrt(max(m2 / (1.0 - p) - mean * mean - quant_var, 0.0))
+    if p >= 1.0 - 1e-9:
+        mean, sd, p = 0.0, 0.0, 1.0
+    else:
+        mean, sd = moments(p)  # consistent with the final p
     return VoltageStats(
         axis=axis,
         voltage=float(voltage),
         n=n,
         mean_um=float(mean),
         sd_um=float(sd),
-        stall_fraction=float(p),
+        stall_fraction=float(min(max(p, 0.0), 1.0)),
         raw_mean_um=m1,
         raw_sd_um=raw_sd,
         zero_fraction=z,
