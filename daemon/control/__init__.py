@@ -24,3 +24,31 @@ from daemon.control.positioning import (
     VisionMeasurement,
     run_positioning,
 )
+from daemon.control.characteristic import (
+    CharacteristicMatrix,
+    IdentificationLimits,
+    check_characteristic_matrix,
+    default_move_pattern,
+    identify_characteristic_matrix,
+)
+from daemon.control.characterize import (
+    CharacterizationPlan,
+    CharacterizationPlanner,
+    CharacterizationResult,
+    VoltageStats,
+    estimate_voltage_stats,
+    run_characterization,
+)
+from daemon.control.alignment import (
+    AlignmentConfig,
+    AlignmentIteration,
+    AlignmentResult,
+    AlignmentStepper,
+    AwaitFrame,
+    IdentificationResult,
+    IdentificationStepper,
+    MarkMeasurement,
+    paper_positioner_factory,
+    run_alignment,
+    run_identification,
+)
