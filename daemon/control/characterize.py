@@ -524,6 +524,13 @@ class CharacterizationResult:
             raise KeyError(f"axis {axis!r} was not characterised (have {self.axes})")
         return StepModel.from_table(self.table_rows(axis), axis=axis)
 
+    def to_rule_table(self, axis: str, tolerance_um: float = paper.TOLERANCE_UM) -> Any:
+        """Table 2-like rules for one axis derived from these 95 % ranges
+        (``RuleTable.from_step_model``; needs four voltages per direction)."""
+        from daemon.control.rules import RuleTable
+
+        return RuleTable.from_step_model(self.to_step_model(axis), tolerance_um)
+
     def to_step_models(self) -> dict[str, Any]:
         """StepModels for every characterised axis, keyed by axis name."""
         return {a: self.to_step_model(a) for a in self.axes}

@@ -164,6 +164,10 @@ def test_to_step_model() -> None:
     assert set(result.to_step_models()) == {"x", "y"}
     with pytest.raises(KeyError, match="'z'"):
         result.to_step_model("z")
+    # Rules derived from the measured 95 % ranges: the 0 V band is the tolerance.
+    rules = result.to_rule_table("y")
+    assert rules.thresholds_um[3:5] == (-0.02, 0.02)
+    assert rules.voltage(0.0) == 0.0 and rules.voltage(5.0) == 1.0
 
 
 def test_result_rows_and_displacements() -> None:
