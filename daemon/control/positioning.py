@@ -98,7 +98,10 @@ class Positioner:
         encoder_noise_um: encoder reading noise for the filter, µm.
         controller_factory: with ``adapt_gain``: builds a controller for (axis index, model).
         adapt_gain: follow a drifting step gain online (needs ``controller_factory``).
-        gain_estimator: the initial gain estimator per axis (its weight sets the memory).
+        gain_estimators: the gain estimator per axis to start from (its weight sets the memory;
+            pass the previous positioning's ``gains`` to carry what was learnt). With
+            ``adapt_gain`` the filter predicts with ``models`` scaled by these gains, and
+            ``controllers`` are taken to be built for those scaled models.
         rebuild_gain_change: rebuild a controller when its axis' gain moved by this fraction.
         motion_threshold_sds: a vision-measured move larger than this many SDs of the difference
             counts as motion for the compensator even when the count did not change.
@@ -118,7 +121,7 @@ class Positioner:
         encoder_noise_um: float = 0.0,
         controller_factory: Callable[[int, StepModel], AxisController] | None = None,
         adapt_gain: bool = False,
-        gain_estimator: OnlineGainEstimator = OnlineGainEstimator(),
+        gain_estimators: Sequence[OnlineGainEstimator] = (OnlineGainEstimator(), OnlineGainEstimator()),
         rebuild_gain_change: float = 0.02,
         motion_threshold_sds: float = 4.0,
     ):
@@ -136,7 +139,11 @@ class Positioner:
         self.target_um = target
         self.controllers = list(controllers)
         self.base_models = tuple(models)
-        self.models = list(models)
+        self.gains = list(gain_estimators)
+        if len(self.gains) != 2:
+            raise ConfigError("gain_estimators: expected one per axis (x, y)")
+        self.models = [m.scaled(g.gain) if adapt_gain else m for m, g in zip(models, self.gains)]
+        self._built_gain = [g.gain for g in self.gains]
         self.stop_on = stop_on
         self.max_pulses = max_pulses
         self.compensators = None if compensators is None else list(compensators)
@@ -147,8 +154,6 @@ class Positioner:
         self.adapt_gain = adapt_gain
         self.rebuild_gain_change = rebuild_gain_change
         self.motion_threshold_sds = motion_threshold_sds
-        self.gains = [gain_estimator, gain_estimator]
-        self._built_gain = [gain_estimator.gain, gain_estimator.gain]
         self.filter: StageKalman | None = None
         self.pulses = 0
         self.result: PositioningResult | None = None
@@ -192,7 +197,7 @@ class Positioner:
             if self.compensators is not None:
                 self.compensators[i] = self.compensators[i].next(v, moved)
             if self.adapt_gain and v != 0.0:
-                self._adapt(i, v, step_um if moved else 0.0)
+                self._adapt(i, v, step_um)
 
     def _adapt(self, i: int, v: float, step_um: float) -> None:
         base = self.base_models[i]

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -283,31 +283,35 @@ class OnlineGainEstimator:
     step: g ← g + w·m·(s − g·m) / m̄² per moving pulse, where m is the characterised mean at the
     commanded voltage, s the observed step and m̄² a running mean of m² (so a small step counts
     less than a large one, as its relative noise is larger). Stalls (|s| below the threshold)
-    are skipped: they say nothing about the gain.
+    are skipped: they say nothing about the gain. So are pulses whose characterised mean is
+    below ``min_step_um``: at the smallest voltages a stall and a short step cannot be told
+    apart through the measurement noise, and either way of guessing biases the gain.
 
     Attributes:
         gain: current estimate (dimensionless, starts at 1).
         weight: forgetting weight per pulse (0..1]; 0.05 follows drift over ~20 pulses.
         stall_threshold_um: a smaller observed |step| counts as a stall.
+        min_step_um: pulses with a smaller characterised |mean| are not used.
         mean_m2_um2: running mean of m², µm² (0 before the first observation).
     """
 
     gain: float = 1.0
     weight: float = 0.05
     stall_threshold_um: float = 0.005
+    min_step_um: float = 0.1
     mean_m2_um2: float = 0.0
 
     def observe(self, model: StepModel, v: float, observed_step_um: float) -> "OnlineGainEstimator":
         """The estimator after one pulse at v that moved the axis by ``observed_step_um`` µm."""
         m = float(model.mean(v))
-        if m == 0.0 or abs(observed_step_um) < self.stall_threshold_um:
+        if abs(m) < max(self.min_step_um, 1e-12) or abs(observed_step_um) < self.stall_threshold_um:
             return self
         w = self.weight
         m2 = m * m if self.mean_m2_um2 == 0.0 else (1 - w) * self.mean_m2_um2 + w * m * m
         g = self.gain + w * m * (observed_step_um - self.gain * m) / m2
         # A gain outside [0.2, 5] is a fault of the measurement, not drift: clamp it.
         g = min(max(g, 0.2), 5.0)
-        return OnlineGainEstimator(gain=g, weight=w, stall_threshold_um=self.stall_threshold_um, mean_m2_um2=m2)
+        return replace(self, gain=g, mean_m2_um2=m2)
 
     def model(self, base: StepModel) -> StepModel:
         """``base`` scaled by the current gain."""

@@ -139,7 +139,7 @@ def test_online_gain_adapts_to_a_weaker_motor():
     ctrls = [factory(i, m) for i, m in enumerate(MODELS)]
     built.clear()
     pos = Positioner(
-        (0.0, 0.0), ctrls, MODELS, controller_factory=factory, adapt_gain=True, gain_estimator=OnlineGainEstimator(weight=0.3)
+        (0.0, 0.0), ctrls, MODELS, controller_factory=factory, adapt_gain=True, gain_estimators=(OnlineGainEstimator(weight=0.3),) * 2
     )
     x = 2.0
     for _ in range(30):
