@@ -43,8 +43,11 @@ class VisionConfig:
     #: sample step along a spoke (px).
     spoke_step_px: float = rule(0.75, gt=0.0, max=4.0)
     #: half-width of the sub-pixel edge window: ``edge_window_px + edge_window_sigmas * blur``.
-    edge_window_px: float = rule(1.5, min=0.0, max=20.0)
-    edge_window_sigmas: float = rule(3.5, min=1.0, max=10.0)
+    edge_window_px: float = rule(8.0, min=0.0, max=40.0)
+    edge_window_sigmas: float = rule(5.0, min=1.0, max=10.0)
+    #: spoke passes with model fits, each from the previous pass's circle; all but the last
+    #: use a quarter of the spokes (they only have to predict the edges for the last).
+    refinements: int = rule(2, min=1, max=5)
     #: an edge point further than this many robust SDs from the circle is an outlier.
     outlier_sd: float = rule(3.5, gt=1.0)
     #: give up when more than this fraction of the seen edge points are outliers.

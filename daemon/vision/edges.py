@@ -12,12 +12,12 @@ Two edge estimators:
 
 - ``edges_by_area``: the step position that balances the area under the profile between the
   levels at the window's ends. Needs no blur width; robust; used for the first pass.
-- ``edges_by_fit``: per-spoke least squares of the model
-  ``y(t) = (a + b t) (1 + c S((t - t0) / s))``, S a smooth symmetric step (logistic, close to
-  the Gaussian-blurred edge), by Gauss-Newton vectorised over all spokes. The factor ``a + b t``
-  absorbs an illumination gradient along the spoke, which would otherwise move opposite edges
-  in opposite directions; because the model is symmetric about t0, a wrong ``s`` or a
-  symmetric blur of any shape leaves t0 unbiased.
+- ``edges_linearised``: per-spoke least squares of the model
+  ``y(t) = alpha + beta t (1 + k S) + gamma S((t - t0) / s)``, S a smooth symmetric step
+  (logistic, close to the Gaussian-blurred edge), linearised about the predicted edge so that
+  all spokes share one design matrix. The slope term absorbs an illumination gradient along
+  the spoke, which would otherwise move opposite edges in opposite directions; because the
+  model is symmetric about t0, a symmetric blur of any shape leaves t0 unbiased.
 """
 
 from __future__ import annotations
@@ -133,64 +133,81 @@ def edges_by_area(spokes: Spokes, end_samples: int = 3) -> EdgeEstimates:
     return EdgeEstimates(radius, contrast, sigma, np.zeros(len(p)), ok)
 
 
-def edges_by_fit(
-    spokes: Spokes,
-    sigma_px: float | np.ndarray,
-    *,
-    initial_radius_px: np.ndarray | None = None,
-    fit_sigma: bool = False,
-    iterations: int = 3,
-) -> EdgeEstimates:
-    """Edge radius per spoke by Gauss-Newton fits of ``(a + b t) (1 + c S((t - t0) / s))``.
+@dataclass(frozen=True, eq=False)
+class EdgeModel:
+    """Per-spoke edge model ``y(t) = alpha + beta t (1 + k S) + gamma S((t - t0) / s)``.
 
-    The illumination multiplies both levels, so its gradient along the spoke is a factor
-    ``a + b t`` of the whole profile (an additive slope would leave a bias that grows with the
-    blur). ``sigma_px`` is the edge width to start from (fixed unless ``fit_sigma``);
-    ``initial_radius_px`` (n,) the starting edge radii (default: the window's centre).
-    ``contrast`` is returned in grey levels (outer minus inner level at the edge).
+    ``t`` is the radius minus ``radius_ref_px`` (px); alpha, gamma in grey levels, beta in grey
+    levels per px; S the logistic step of width ``sigma_px``; ``k`` the relative step
+    (outer / inner level - 1) shared by all spokes, so that an illumination gradient scales
+    the outer level's slope with the level, as a multiplicative field does. Arrays (n,), one
+    entry per spoke. ``misfit`` is the profile's RMS residual from the model (grey levels).
     """
-    p = spokes.profiles.astype(np.float64)
-    n, m = p.shape
+
+    radius_ref_px: float
+    alpha: np.ndarray
+    beta: np.ndarray
+    gamma: np.ndarray
+    t0_px: np.ndarray
+    sigma_px: float
+    misfit: np.ndarray
+
+    @property
+    def radius_px(self) -> np.ndarray:
+        return self.radius_ref_px + self.t0_px
+
+    @property
+    def contrast(self) -> np.ndarray:
+        """Outer minus inner level at the edge (grey levels; its sign is the polarity)."""
+        return self.gamma
+
+
+def _step(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """S(u) and dS/du of the logistic step."""
+    th = np.tanh(_K * u)
+    return 0.5 * (1.0 + th), (0.5 * _K) * (1.0 - th * th)
+
+
+def edges_linearised(
+    spokes: Spokes, sigma_px: float, relative_step: float = 0.0, *, width_iterations: int = 2
+) -> EdgeModel:
+    """Edge model of every spoke by linear least squares, the edge near t = 0.
+
+    The spokes' sample radii must be centred on the predicted edge radius. Linearised around
+    t0 = 0 and the width s, the model is linear in (alpha, beta, gamma, eps, zeta) with columns
+    (1, t (1 + k S), S, S', S' t / s): one design matrix shared by all spokes, so a single
+    matrix product solves them all. Then t0 = -eps s / gamma, accurate to third order in
+    t0 / s because the profile is symmetric, *if* s is the profile's width; so the width is
+    first corrected ``width_iterations`` times by the median of -zeta s / gamma (a wrong width
+    scales every t0). ``sigma_px`` is the starting width, ``relative_step`` is k.
+    Wide windows are cheap here and pin the levels down, which is what makes t0 precise.
+    """
+    p = spokes.profiles.astype(np.float64).T  # (m, n)
     r = spokes.radii_px
-    r_mid = 0.5 * float(r[0] + r[-1])
-    t = (r - r_mid)[None, :]  # centred so a and b are nearly uncorrelated
-    half_window = 0.5 * float(r[-1] - r[0])
-    k = max(1, m // 8)
-    a = p[:, :k].mean(axis=1)
-    a = np.where(np.abs(a) > 1e-6, a, 1e-6)
-    c = p[:, -k:].mean(axis=1) / a - 1.0
-    b = np.zeros(n)
-    t0 = np.zeros(n) if initial_radius_px is None else np.asarray(initial_radius_px, float) - r_mid
-    t0 = np.where(np.isfinite(t0), t0, 0.0)
-    s = np.broadcast_to(np.asarray(sigma_px, dtype=np.float64), (n,)).copy()
-    n_par = 5 if fit_sigma else 4
-    ridge = 1e-9 * np.eye(n_par)
-    tb = np.broadcast_to(t, (n, m))
-    for _ in range(iterations):
-        u = (t - t0[:, None]) / s[:, None]
-        th = np.tanh(_K * u)
-        step = 0.5 * (1.0 + th)
-        level = a[:, None] + b[:, None] * t
-        gain = 1.0 + c[:, None] * step
-        res = p - level * gain
-        g = (-(0.5 * _K) * c / s)[:, None] * level * (1.0 - th * th)  # d model / d t0
-        cols = [gain, tb * gain, level * step, g]
-        if fit_sigma:
-            cols.append(g * u)  # d model / d s
-        jac = np.stack(cols, axis=1)  # (n, p, m)
-        normal = jac @ jac.transpose(0, 2, 1) + ridge
-        delta = np.linalg.solve(normal, jac @ res[:, :, None])[:, :, 0]
-        a = a + delta[:, 0]
-        b = b + delta[:, 1]
-        c = c + delta[:, 2]
-        # a step much larger than the edge width means the fit is lost; limit it
-        t0 = t0 + np.clip(delta[:, 3], -s, s)
-        if fit_sigma:
-            s = np.clip(s + np.clip(delta[:, 4], -0.5 * s, 0.5 * s), 0.2, 2.0 * half_window)
-    u = (t - t0[:, None]) / s[:, None]
-    model = (a[:, None] + b[:, None] * t) * (1.0 + c[:, None] * 0.5 * (1.0 + np.tanh(_K * u)))
-    misfit = np.sqrt(np.mean((p - model) ** 2, axis=1))
-    radius = r_mid + t0
-    contrast = (a + b * t0) * c
-    ok = spokes.inside & np.isfinite(radius) & np.isfinite(c) & (np.abs(t0) < half_window - s) & (c != 0.0)
-    return EdgeEstimates(radius, contrast, s, misfit, ok)
+    r_ref = 0.5 * float(r[0] + r[-1])
+    t = r - r_ref
+    s = float(sigma_px)
+    for it in range(width_iterations + 1):
+        u = t / s
+        step, dstep = _step(u)
+        design = np.column_stack([np.ones_like(t), t * (1.0 + relative_step * step), step, dstep, dstep * u])
+        coef = np.linalg.solve(design.T @ design, design.T @ p)  # (5, n)
+        alpha, beta, gamma, eps, zeta = coef
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # the model's d/dt0 is -gamma S' / s and its d/ds is -gamma S' u / s
+            t0 = -eps * s / gamma
+            ds = -zeta * s / gamma
+        if it == width_iterations:
+            break
+        good = np.isfinite(t0) & spokes.inside & (np.abs(t0) < s) & np.isfinite(ds)
+        if not good.any():
+            break
+        s = float(np.clip(s + _median(ds[good]), 0.7 * s, 1.5 * s))
+    misfit = np.sqrt(np.mean((p - design @ coef) ** 2, axis=0))
+    return EdgeModel(r_ref, alpha, beta, gamma, np.where(np.isfinite(t0), t0, np.nan), s, misfit)
+
+
+def _median(values: np.ndarray) -> float:
+    v = np.ravel(values)
+    k = v.size // 2
+    return float(np.partition(v, k)[k])

@@ -8,8 +8,10 @@ The circle pipeline:
    threshold, inversion, morphology, components) and a Kåsa fit to the region's outline;
 2. first spoke pass from that centre: wide windows, area-balance edges, a first estimate of the
    edge width, robust geometric fit;
-3. second spoke pass from the refined centre: narrow windows, per-spoke model fits, rejection of
-   spokes whose profile does not look like an edge (dust), robust geometric fit;
+3. model passes, each from the previous pass's circle: wide windows, per-spoke model fits
+   linearised about the predicted edge (``edges.edges_linearised``), rejection of spokes whose
+   profile does not look like an edge (dust), robust geometric fit; the last pass uses all the
+   spokes, the earlier ones a quarter of them;
 4. the covariance sigma^2 (J^T J)^-1 of the geometric fit, inflated for the correlation of
    neighbouring spokes (they share pixels through the interpolation).
 
@@ -25,7 +27,15 @@ import numpy as np
 
 from daemon.errors import FitError
 from daemon.vision.config import VisionConfig
-from daemon.vision.edges import EdgeEstimates, Spokes, edges_by_area, edges_by_fit, sample_spokes, spoke_angles
+from daemon.vision.edges import (
+    EdgeEstimates,
+    EdgeModel,
+    Spokes,
+    edges_by_area,
+    edges_linearised,
+    sample_spokes,
+    spoke_angles,
+)
 from daemon.vision.fit import Circle, GeometricFit, fit_circle_kasa, fit_circle_robust
 from daemon.vision.pipeline import CoarseSearch, coarse_search, region_outline, small_to_full_px
 
@@ -43,23 +53,28 @@ _CORRELATION_LAGS = 3
 
 
 @dataclass(frozen=True, eq=False)
+class SpokePass:
+    """One pass of spokes: the spokes, their edge estimates, the (n,) mask of edge points the
+    pass's circle fit used, and that circle (None when the pass gave up)."""
+
+    spokes: Spokes
+    edges: EdgeEstimates | EdgeModel
+    inliers: np.ndarray
+    circle: Circle | None
+
+
+@dataclass(frozen=True, eq=False)
 class Intermediates:
     """Everything the pipeline computed on the way, for display (e.g. in Rerun).
 
     ``coarse`` holds the shrunk-frame images (decimated, background, flattened, stretched,
-    thresholded/inverted, cleaned, labels); the spokes hold their sample radii and profiles;
-    ``edge_points_px`` (n, 2) are the second pass's edge points (NaN where a spoke gave none)
-    and ``inliers`` (n,) those the final fit used.
+    thresholded/inverted, cleaned) and regions; ``coarse_circle`` is the Kåsa fit to the mark's
+    outline (full-resolution px); ``passes`` the spoke passes in order, the last one final.
     """
 
     coarse: CoarseSearch
     coarse_circle: Circle | None = None
-    pass1_spokes: Spokes | None = None
-    pass1_edges: EdgeEstimates | None = None
-    pass2_spokes: Spokes | None = None
-    pass2_edges: EdgeEstimates | None = None
-    edge_points_px: np.ndarray | None = None
-    inliers: np.ndarray | None = None
+    passes: tuple[SpokePass, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,10 +157,6 @@ def _inflation(residuals: np.ndarray, inliers: np.ndarray) -> float:
     return max(factor, 1.0)
 
 
-def _not_found(reason: str, config: VisionConfig, inter: Intermediates | None, **kw: object) -> FiducialResult:
-    return FiducialResult(False, reason, mark=config.mark, intermediates=inter, **kw)  # type: ignore[arg-type]
-
-
 def find_fiducial(
     image: np.ndarray, config: VisionConfig | None = None, *, keep_intermediates: bool = False
 ) -> FiducialResult:
@@ -163,140 +174,179 @@ def find_fiducial(
 
         return find_cross(img, cfg, keep_intermediates=keep_intermediates)
     coarse = run_coarse_search(img, cfg)
-    inter = Intermediates(coarse) if keep_intermediates else None
+    keeping = keep_intermediates
+    passes: list[SpokePass] = []
+    c0: Circle | None = None
 
-    def keep(**kw: object) -> Intermediates | None:
-        nonlocal inter
-        if inter is not None:
-            inter = Intermediates(**{**inter.__dict__, **kw})  # type: ignore[arg-type]
-        return inter
+    def miss(reason: str, coverage: float = 0.0) -> FiducialResult:
+        inter = Intermediates(coarse, c0, tuple(passes)) if keeping else None
+        return FiducialResult(False, reason, coverage=coverage, mark=cfg.mark, intermediates=inter)
 
     if coarse.region is None:
-        return _not_found(coarse.reason, cfg, inter)
+        return miss(coarse.reason)
     d = coarse.factor
-    outline = region_outline(coarse.labels, coarse.region)  # type: ignore[arg-type]
+    outline = region_outline(coarse.region, coarse.decimated.shape)
     if len(outline) < 6:
-        return _not_found("the mark's outline is too short to fit a circle", cfg, inter)
+        return miss("the mark's outline is too short to fit a circle")
     try:
         c0 = fit_circle_kasa(small_to_full_px(outline, d))
     except FitError as exc:
-        return _not_found(f"the mark's outline is not a circle ({exc})", cfg, inter)
-    keep(coarse_circle=c0)
+        return miss(f"the mark's outline is not a circle ({exc})")
     if not cfg.min_radius_px <= c0.radius_px <= cfg.max_radius_px:
-        return _not_found(
-            f"the mark's radius {c0.radius_px:.1f} px is outside "
-            f"[{cfg.min_radius_px}, {cfg.max_radius_px}] px",
-            cfg,
-            inter,
+        return miss(
+            f"the mark's radius {c0.radius_px:.1f} px is outside [{cfg.min_radius_px}, {cfg.max_radius_px}] px"
         )
-    h, w = img.shape
+    n_final = int(np.clip(round(2.0 * math.pi * c0.radius_px / cfg.spoke_spacing_px), cfg.min_spokes, cfg.max_spokes))
+    n_early = max(cfg.min_spokes, n_final // 4)
 
-    # -- first pass: wide windows from the coarse centre
-    half1 = max(_PASS1_HALF_WINDOW_PX, 1.5 * d)
-    radii1 = np.arange(max(c0.radius_px - half1, 1.0), c0.radius_px + half1 + 0.5, 1.0)
-    n2 = int(np.clip(round(2.0 * math.pi * c0.radius_px / cfg.spoke_spacing_px), cfg.min_spokes, cfg.max_spokes))
-    n1 = max(cfg.min_spokes, n2 // 4)
-    s1 = sample_spokes(img, (c0.x_px, c0.y_px), spoke_angles(n1), radii1)
+    # -- first pass: wide windows from the coarse centre, area-balance edges
+    half1 = min(max(_PASS1_HALF_WINDOW_PX, 1.5 * d), 0.8 * c0.radius_px)
+    radii1 = c0.radius_px + np.arange(-half1, half1 + 0.5, 1.0)
+    s1 = sample_spokes(img, (c0.x_px, c0.y_px), spoke_angles(n_early), radii1)
     e1 = edges_by_area(s1)
-    keep(pass1_spokes=s1, pass1_edges=e1)
     ok1 = e1.ok & (e1.contrast * coarse.contrast < 0)  # outer minus inner = -(mark - background)
-    if ok1.sum() < max(6, cfg.min_coverage * n1 * 0.5):
-        return _not_found(f"the mark's edge was found on only {int(ok1.sum())} of {n1} spokes", cfg, inter)
-    sigma = float(np.clip(np.median(e1.sigma_px[ok1]), 0.3, _MAX_SIGMA_PX))
+    if ok1.sum() < max(6, 0.5 * cfg.min_coverage * n_early):
+        passes.append(SpokePass(s1, e1, ok1, None))
+        return miss(f"the mark's edge was found on only {int(ok1.sum())} of {n_early} spokes")
+    sigma = float(np.clip(_median(e1.sigma_px[ok1]), 0.3, _MAX_SIGMA_PX))
     try:
-        fit1, _ = fit_circle_robust(s1.points_px(e1.radius_px)[ok1], cfg.outlier_sd)
+        fit, inl = fit_circle_robust(s1.points_px(e1.radius_px)[ok1], cfg.outlier_sd)
     except FitError as exc:
-        return _not_found(f"the first circle fit failed ({exc})", cfg, inter)
-    c1 = fit1.circle
+        passes.append(SpokePass(s1, e1, ok1, None))
+        return miss(f"the first circle fit failed ({exc})")
+    passes.append(SpokePass(s1, e1, _expand(ok1, inl), fit.circle))
 
-    # -- second pass: narrow windows from the refined centre, per-spoke model fits
-    half2 = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, c1.radius_px - 1.0)
-    m_half = max(3, int(math.ceil(half2 / cfg.spoke_step_px)))
-    radii2 = c1.radius_px + cfg.spoke_step_px * np.arange(-m_half, m_half + 1)
-    s2 = sample_spokes(img, (c1.x_px, c1.y_px), spoke_angles(n2), radii2)
-    coverage = float(np.count_nonzero(s2.inside)) / n2
-    if coverage < cfg.min_coverage:
-        keep(pass2_spokes=s2)
-        return _not_found(
-            f"the mark is mostly outside the frame (coverage {coverage:.2f} < min_coverage {cfg.min_coverage})",
-            cfg,
-            inter,
-            coverage=coverage,
-        )
-    e2 = edges_by_fit(s2, sigma, initial_radius_px=np.full(n2, c1.radius_px), iterations=3)
-    ok2 = e2.ok & (e2.contrast * coarse.contrast < 0)
-    if ok2.sum() >= 3:
-        # dust and scratches bend the profile even where they barely move the edge
-        med_misfit = float(np.median(e2.misfit[ok2]))
-        ok2 &= e2.misfit <= _MISFIT_FACTOR * max(med_misfit, 1e-3)
-    points = s2.points_px(e2.radius_px)
-    keep(pass2_spokes=s2, pass2_edges=e2, edge_points_px=np.where(ok2[:, None], points, np.nan))
-    n_seen = int(np.count_nonzero(s2.inside))
-    if ok2.sum() < cfg.min_edge_points:
-        return _not_found(
-            f"only {int(ok2.sum())} edge points (min_edge_points {cfg.min_edge_points})", cfg, inter, coverage=coverage
-        )
-    try:
-        fit2, inl = fit_circle_robust(points[ok2], cfg.outlier_sd)
-    except FitError as exc:
-        return _not_found(f"the circle fit failed ({exc})", cfg, inter, coverage=coverage)
-    inliers = np.zeros(n2, bool)
-    inliers[np.flatnonzero(ok2)[inl]] = True
-    keep(inliers=inliers)
+    # -- model passes, each from the previous circle; the last with the full number of spokes
+    relative_step = _relative_step(coarse)
+    circle = fit.circle
+    for k in range(cfg.refinements):
+        last = k == cfg.refinements - 1
+        n = n_final if last else n_early
+        half = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, 0.5 * circle.radius_px)
+        out = _model_pass(img, circle, n, half, sigma, relative_step, coarse, cfg)
+        passes.append(out.record)
+        if out.coverage < cfg.min_coverage:
+            return miss(
+                f"the mark is mostly outside the frame (coverage {out.coverage:.2f} < min_coverage {cfg.min_coverage})",
+                out.coverage,
+            )
+        if out.fit is None:
+            return miss(out.reason, out.coverage)
+        circle, sigma, fit = out.fit.circle, out.model.sigma_px, out.fit
+    n_seen = int(np.count_nonzero(out.record.spokes.inside))
+    inliers = out.record.inliers
     n_used = int(inliers.sum())
     outlier_fraction = 1.0 - n_used / max(n_seen, 1)
     if outlier_fraction > cfg.max_outlier_fraction:
-        return _not_found(
+        return miss(
             f"{outlier_fraction:.0%} of the seen edge is not on one circle "
             f"(max_outlier_fraction {cfg.max_outlier_fraction})",
-            cfg,
-            inter,
-            coverage=coverage,
+            out.coverage,
         )
     if n_used < cfg.min_edge_points:
-        return _not_found(
-            f"only {n_used} edge points after outlier rejection (min_edge_points {cfg.min_edge_points})",
-            cfg,
-            inter,
-            coverage=coverage,
-        )
-    if fit2.rms_residual_px > cfg.max_rms_residual_px:
-        return _not_found(
-            f"edge points scatter {fit2.rms_residual_px:.3f} px RMS about the circle "
+        return miss(_reason_few(n_used, n_final, cfg), out.coverage)
+    if fit.rms_residual_px > cfg.max_rms_residual_px:
+        return miss(
+            f"edge points scatter {fit.rms_residual_px:.3f} px RMS about the circle "
             f"(max_rms_residual_px {cfg.max_rms_residual_px}); not a clean circle",
-            cfg,
-            inter,
-            coverage=coverage,
+            out.coverage,
         )
-    return _result(fit2, inliers, points, coverage, coarse, sigma, cfg, inter)
-
-
-def _result(
-    fit: GeometricFit,
-    inliers: np.ndarray,
-    points: np.ndarray,
-    coverage: float,
-    coarse: CoarseSearch,
-    sigma: float,
-    cfg: VisionConfig,
-    inter: Intermediates | None,
-) -> FiducialResult:
     x, y, r = fit.circle
-    residuals = np.full(len(points), np.nan)
-    residuals[inliers] = np.hypot(points[inliers, 0] - x, points[inliers, 1] - y) - r
+    pts = out.points
+    residuals = np.full(len(pts), np.nan)
+    residuals[inliers] = np.hypot(pts[inliers, 0] - x, pts[inliers, 1] - y) - r
     cov = fit.covariance_px2[:2, :2] * _inflation(residuals, inliers)
     return FiducialResult(
-        True,
-        "",
-        (x, y),
-        r,
-        ((float(cov[0, 0]), float(cov[0, 1])), (float(cov[1, 0]), float(cov[1, 1]))),
-        int(inliers.sum()),
-        fit.rms_residual_px,
-        coverage,
-        cfg.mark,
-        coarse.polarity,
-        coarse.contrast,
-        sigma,
-        inter,
+        found=True,
+        reason="",
+        center_px=(x, y),
+        radius_px=r,
+        covariance_px2=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[1, 0]), float(cov[1, 1]))),
+        n_edge_points=n_used,
+        rms_residual_px=fit.rms_residual_px,
+        coverage=out.coverage,
+        mark=cfg.mark,
+        polarity=coarse.polarity,
+        contrast=coarse.contrast,
+        blur_sigma_px=sigma,
+        intermediates=Intermediates(coarse, c0, tuple(passes)) if keeping else None,
     )
+
+
+def _expand(mask: np.ndarray, sub: np.ndarray) -> np.ndarray:
+    """A mask over all spokes from a mask ``sub`` over the spokes where ``mask`` is True."""
+    out = np.zeros(len(mask), bool)
+    out[np.flatnonzero(mask)[sub]] = True
+    return out
+
+
+def _median(values: np.ndarray) -> float:
+    v = np.ravel(values)
+    k = v.size // 2
+    return float(np.partition(v, k)[k])
+
+
+def _reason_few(n: int, n_spokes: int, cfg: VisionConfig) -> str:
+    return f"only {n} of {n_spokes} spokes gave a clean edge point (min_edge_points {cfg.min_edge_points})"
+
+
+def _relative_step(coarse: CoarseSearch) -> float:
+    """Outer level / inner level - 1 at the edge, from the coarse search's levels."""
+    assert coarse.region is not None
+    surface = coarse.background.surface
+    h, w = surface.shape
+    cx, cy = coarse.region.centroid_px
+    background = float(surface[min(max(int(round(cy)), 0), h - 1), min(max(int(round(cx)), 0), w - 1)])
+    mark = background + coarse.contrast
+    if mark <= 1.0:
+        return 0.0
+    return background / mark - 1.0
+
+
+@dataclass(frozen=True, eq=False)
+class _PassOutcome:
+    record: SpokePass
+    model: EdgeModel
+    points: np.ndarray
+    fit: GeometricFit | None
+    coverage: float
+    reason: str
+
+
+def _model_pass(
+    img: np.ndarray,
+    circle: Circle,
+    n_spokes: int,
+    half_window_px: float,
+    sigma_px: float,
+    relative_step: float,
+    coarse: CoarseSearch,
+    cfg: VisionConfig,
+) -> _PassOutcome:
+    """Spokes from ``circle``'s centre with windows centred on its radius, one model-fitted edge
+    per spoke, rejection of spokes whose profile is not a clean edge, robust geometric fit."""
+    m_half = max(3, int(math.ceil(half_window_px / cfg.spoke_step_px)))
+    radii = circle.radius_px + cfg.spoke_step_px * np.arange(-m_half, m_half + 1)
+    spokes = sample_spokes(img, (circle.x_px, circle.y_px), spoke_angles(n_spokes), radii)
+    coverage = float(np.count_nonzero(spokes.inside)) / n_spokes
+    model = edges_linearised(spokes, sigma_px, relative_step)
+    sign_ok = model.contrast * coarse.contrast < 0  # outer minus inner = -(mark - background)
+    ok = spokes.inside & sign_ok & np.isfinite(model.t0_px)
+    ok &= np.abs(np.where(ok, model.t0_px, 0.0)) < half_window_px - model.sigma_px
+    points = spokes.points_px(model.radius_px)
+
+    def give_up(reason: str) -> _PassOutcome:
+        return _PassOutcome(SpokePass(spokes, model, ok, None), model, points, None, coverage, reason)
+
+    if ok.sum() < cfg.min_edge_points:
+        return give_up(_reason_few(int(ok.sum()), n_spokes, cfg))
+    # dust and scratches bend the profile even where they barely move the edge
+    ok &= model.misfit <= _MISFIT_FACTOR * max(_median(model.misfit[ok]), 1e-3)
+    if ok.sum() < cfg.min_edge_points:
+        return give_up(_reason_few(int(ok.sum()), n_spokes, cfg))
+    try:
+        fit, inl = fit_circle_robust(points[ok], cfg.outlier_sd, initial=circle)
+    except FitError as exc:
+        return give_up(f"the circle fit failed ({exc})")
+    inliers = _expand(ok, inl)
+    return _PassOutcome(SpokePass(spokes, model, inliers, fit.circle), model, points, fit, coverage, "")

@@ -55,6 +55,13 @@ class GeometricFit:
     iterations: int
 
 
+def _median(values: np.ndarray) -> float:
+    # by partition: several times faster than np.median on a few hundred values
+    v = np.ravel(values)
+    k = v.size // 2
+    return float(np.partition(v, k)[k])
+
+
 def _as_points(points: np.ndarray) -> np.ndarray:
     try:
         p = np.asarray(points, dtype=np.float64)
@@ -147,58 +154,65 @@ def fit_circle_geometric(
     points: np.ndarray,
     initial: Circle | None = None,
     *,
-    max_iterations: int = 20,
-    tolerance_px: float = 1e-10,
+    max_iterations: int = 30,
+    tolerance_px: float = 1e-7,
     variance_factor: float = 1.0,
 ) -> GeometricFit:
-    """Least-distance circle fit (Gauss-Newton with a Levenberg fallback), with covariance.
+    """Least-distance circle fit (Gauss-Newton, damped as Levenberg-Marquardt when it must be),
+    with covariance.
 
     Minimises sum (|p_i - c| - r)^2 over centre c and radius r, starting from ``initial`` (the
     Hyper fit when None). ``variance_factor`` inflates the residual variance, e.g. for
     correlation between neighbouring points. Points (N, 2) of (x, y) px.
     """
     p = _as_points(points)
-    if len(p) == 3 and initial is None:
+    if len(p) == 3:
         c = _fit_hyper(p)
         return GeometricFit(c, np.full((3, 3), np.inf), np.zeros(3), 0.0, 0)
-    start = initial if initial is not None else _fit_hyper(p)
-    x, y, r = (float(v) for v in start)
+    px, py = p[:, 0], p[:, 1]
+    n = float(len(p))
+    x, y, r = (float(v) for v in (initial if initial is not None else _fit_hyper(p)))
+
+    def residuals(x: float, y: float, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        dx, dy = px - x, py - y
+        d = np.hypot(dx, dy)
+        if not np.all(d > 0.0):
+            raise FitError("points: a point lies exactly on the centre; the fit is degenerate")
+        return dx / d, dy / d, d - r
+
+    cos, sin, res = residuals(x, y, r)
+    cost = float(res @ res)
     lam = 0.0
     it = 0
     for it in range(1, max_iterations + 1):
-        dx = p[:, 0] - x
-        dy = p[:, 1] - y
-        d = np.hypot(dx, dy)
-        if np.any(d == 0.0):
-            raise FitError("points: a point lies exactly on the centre; the fit is degenerate")
-        res = d - r
-        jac = np.column_stack([-dx / d, -dy / d, -np.ones_like(d)])
-        jtj = jac.T @ jac
-        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)), -jac.T @ res)
-        x_new, y_new, r_new = x + step[0], y + step[1], r + step[2]
-        new_cost = float(np.sum((np.hypot(p[:, 0] - x_new, p[:, 1] - y_new) - r_new) ** 2))
-        if new_cost <= float(res @ res) * (1.0 + 1e-12):
-            x, y, r = x_new, y_new, r_new
+        # J = [-cos, -sin, -1]; normal equations written out (3x3)
+        sc, ss = float(cos.sum()), float(sin.sum())
+        jtj = np.array(
+            [[float(cos @ cos), float(cos @ sin), sc], [float(cos @ sin), float(sin @ sin), ss], [sc, ss, n]]
+        )
+        jtr = -np.array([float(cos @ res), float(sin @ res), float(res.sum())])
+        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)), -jtr)
+        trial = x + float(step[0]), y + float(step[1]), r + float(step[2])
+        c2, s2, r2 = residuals(*trial)
+        new_cost = float(r2 @ r2)
+        if new_cost <= cost * (1.0 + 1e-12):
+            x, y, r = trial
+            cos, sin, res, cost = c2, s2, r2, new_cost
             lam *= 0.1
             if float(np.max(np.abs(step))) < tolerance_px:
                 break
         else:
             # the Gauss-Newton step went uphill (far from the minimum): damp and retry
             lam = max(lam * 10.0, 1e-3)
-    dx = p[:, 0] - x
-    dy = p[:, 1] - y
-    d = np.hypot(dx, dy)
-    res = d - r
-    jac = np.column_stack([-dx / d, -dy / d, -np.ones_like(d)])
-    dof = max(len(p) - 3, 1)
-    sigma2 = float(res @ res) / dof * variance_factor
+    if r <= 0 or not np.all(np.isfinite([x, y, r])):
+        raise FitError("points: the geometric fit diverged (points are nearly collinear)")
+    jac = np.column_stack([-cos, -sin, -np.ones_like(cos)])
+    sigma2 = cost / max(len(p) - 3, 1) * variance_factor
     try:
         cov = sigma2 * np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError as exc:
         raise FitError("points: the geometric fit is singular (points cover too little arc)") from exc
-    if r <= 0 or not np.all(np.isfinite([x, y, r])):
-        raise FitError("points: the geometric fit diverged (points are nearly collinear)")
-    return GeometricFit(Circle(float(x), float(y), float(r)), cov, res, float(np.sqrt(np.mean(res * res))), it)
+    return GeometricFit(Circle(x, y, r), cov, res, math.sqrt(cost / n), it)
 
 
 def fit_circle(points: np.ndarray, method: str = "geometric") -> Circle:
@@ -224,6 +238,7 @@ def fit_circle_robust(
     points: np.ndarray,
     outlier_sd: float = 3.5,
     *,
+    initial: Circle | None = None,
     max_iterations: int = 8,
     min_scale_px: float = 1e-4,
 ) -> tuple[GeometricFit, np.ndarray]:
@@ -232,17 +247,17 @@ def fit_circle_robust(
     Iterates: fit the inliers, measure every point's distance from the circle, take the robust
     SD of the inliers' distances (1.4826 * median absolute deviation) and keep the points within
     ``outlier_sd`` robust SDs of the median distance; stop when the inlier set stops changing.
+    ``initial`` is a starting circle (default: the Hyper fit of all points).
     Returns the fit to the inliers and the (N,) boolean inlier mask.
     """
     p = _as_points(points)
     inliers = np.ones(len(p), bool)
-    start = _fit_hyper(p)
-    fit = fit_circle_geometric(p, start)
+    fit = fit_circle_geometric(p, initial if initial is not None else _fit_hyper(p))
     for _ in range(max_iterations):
         x, y, r = fit.circle
         res = np.hypot(p[:, 0] - x, p[:, 1] - y) - r
-        med = float(np.median(res[inliers]))
-        scale = max(1.4826 * float(np.median(np.abs(res[inliers] - med))), min_scale_px)
+        med = _median(res[inliers])
+        scale = max(1.4826 * _median(np.abs(res[inliers] - med)), min_scale_px)
         new = np.abs(res - med) <= outlier_sd * scale
         if new.sum() < 3:
             raise FitError("points: fewer than 3 remain after rejecting outliers")

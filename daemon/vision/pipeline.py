@@ -17,6 +17,7 @@ x = factor * (j + 0.5) - 0.5.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -32,15 +33,16 @@ _BACKGROUND_SD = 3.0
 
 
 def decimate(image: np.ndarray, factor: int) -> np.ndarray:
-    """Shrink a frame by an integer ``factor`` by averaging factor x factor blocks.
+    """Shrink a frame by an integer ``factor``: each output pixel is the bilinear value at its
+    block's centre (the mean of the 2 x 2 pixels there), which is 4x cheaper than averaging the
+    whole block and enough for a coarse search.
 
-    Returns float32 (rows // factor, cols // factor); the last rows/cols that do not fill a
-    block are dropped (cv2.INTER_AREA is fast only for exact integer factors).
+    Returns float32 (rows // factor, cols // factor).
     """
     if factor == 1:
         return image.astype(np.float32)
-    h, w = image.shape[0] // factor * factor, image.shape[1] // factor * factor
-    small = cv2.resize(image[:h, :w], (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+    h, w = image.shape[0] // factor, image.shape[1] // factor
+    small = cv2.resize(image[: h * factor, : w * factor], (w, h), interpolation=cv2.INTER_LINEAR)
     return small.astype(np.float32)
 
 
@@ -63,44 +65,50 @@ class Background:
     coefficients: np.ndarray
 
 
-def _scaled_coordinates(n: int) -> np.ndarray:
-    """Pixel indices 0..n-1 scaled to about [-1, 1] (keeps the quadratic fit well conditioned)."""
-    return (np.arange(n, dtype=np.float64) - (n - 1) / 2.0) / max(n / 2.0, 1.0)
-
-
-def estimate_background(image: np.ndarray, iterations: int = 3, step: int = 3) -> Background:
+def estimate_background(image: np.ndarray, iterations: int = 3, cell_px: int = 6) -> Background:
     """Fit a quadratic illumination surface to an image, ignoring the mark as outliers.
 
-    Each iteration refits to the pixels within 3 robust SDs of the previous surface, so the mark
-    (a minority of the pixels, far from the surface) stops pulling it. The fit uses every
-    ``step``-th pixel in each direction: six coefficients need few pixels, and this keeps it
-    cheap. Image (rows, cols).
+    The fit runs on ``cell_px`` x ``cell_px`` block means (six coefficients need few points);
+    each iteration refits to the blocks within 3 robust SDs of the previous surface, so the mark
+    (a minority of the blocks, far from the surface) stops pulling it. The noise SD is measured
+    on the image itself, from differences of horizontal neighbours (robust to the few edges).
+    Image (rows, cols).
     """
     img = np.asarray(image, dtype=np.float32)
     h, w = img.shape
-    u_all, v_all = _scaled_coordinates(w), _scaled_coordinates(h)
-    u, v = np.meshgrid(u_all[::step], v_all[::step])
+    hc, wc = max(h // cell_px, 1), max(w // cell_px, 1)
+    cells = cv2.resize(img[: hc * cell_px, : wc * cell_px], (wc, hc), interpolation=cv2.INTER_AREA)
+    # block centres in the image's pixel coordinates, scaled like the full grid below
+    xs = (np.arange(wc) + 0.5) * cell_px - 0.5
+    ys = (np.arange(hc) + 0.5) * cell_px - 0.5
+    u_c = (xs - (w - 1) / 2.0) / max(w / 2.0, 1.0)
+    v_c = (ys - (h - 1) / 2.0) / max(h / 2.0, 1.0)
+    u, v = np.meshgrid(u_c, v_c)
     u, v = u.ravel(), v.ravel()
     basis = np.column_stack([np.ones_like(u), u, v, u * u, u * v, v * v])
-    values = img[::step, ::step].ravel().astype(np.float64)
+    values = cells.ravel().astype(np.float64)
     keep = np.ones(values.shape, bool)
     coef = np.zeros(6)
-    sd = 0.0
     for _ in range(iterations):
         b = basis[keep]
         coef = np.linalg.solve(b.T @ b + 1e-9 * np.eye(6), b.T @ values[keep])
         res = values - basis @ coef
-        med = float(np.median(res[keep]))
-        sd = 1.4826 * float(np.median(np.abs(res[keep] - med)))
+        med = median(res[keep])
+        sd = 1.4826 * median(np.abs(res[keep] - med))
         keep = np.abs(res - med) <= _BACKGROUND_SD * max(sd, 0.5)
         if keep.sum() < 6:
             break
+    rows_sub = img[::3]
+    diff = np.abs(rows_sub[:, 1:] - rows_sub[:, :-1])
+    noise_sd = 1.4826 * median(diff) / math.sqrt(2.0)
     # the surface, separably: rows carry the v terms, columns the u terms, plus the u v term
+    u_all = (np.arange(w) - (w - 1) / 2.0) / max(w / 2.0, 1.0)
+    v_all = (np.arange(h) - (h - 1) / 2.0) / max(h / 2.0, 1.0)
     c = coef
     rows = (c[0] + c[2] * v_all + c[5] * v_all * v_all).astype(np.float32)
     cols = (c[1] * u_all + c[3] * u_all * u_all).astype(np.float32)
-    surface = rows[:, None] + cols[None, :] + np.float32(c[4]) * np.outer(v_all, u_all).astype(np.float32)
-    return Background(surface=surface, noise_sd=sd, coefficients=coef)
+    surface = rows[:, None] + cols[None, :] + np.outer((c[4] * v_all).astype(np.float32), u_all.astype(np.float32))
+    return Background(surface=surface, noise_sd=noise_sd, coefficients=coef)
 
 
 def flatten(image: np.ndarray, background: Background) -> np.ndarray:
@@ -146,50 +154,59 @@ def morphology(binary: np.ndarray, radius_px: int = 1) -> np.ndarray:
     return cv2.morphologyEx(opened, cv2.MORPH_CLOSE, k)
 
 
-@dataclass(frozen=True)
-class Region:
-    """A connected object region of a binary image (coordinates in that image's pixels)."""
+def median(values: np.ndarray) -> float:
+    """Median of a 1-D array by partition (several times faster than np.median on small arrays;
+    for an even count it is the upper of the two middle values, which is fine for robust scales)."""
+    v = np.asarray(values).ravel()
+    k = v.size // 2
+    return float(np.partition(v, k)[k])
 
-    label: int
-    area_px: int
+
+@dataclass(frozen=True, eq=False)
+class Region:
+    """A connected object region of a binary image (coordinates in that image's pixels).
+
+    ``outline_px`` (N, 2) are its outer boundary pixels (x, y), in order.
+    """
+
+    area_px: float
     centroid_px: tuple[float, float]  # (x, y)
     bbox: tuple[int, int, int, int]  # x, y, width, height
     touches_border: bool
+    outline_px: np.ndarray
 
 
-def find_regions(binary: np.ndarray, min_area_px: int) -> tuple[np.ndarray, list[Region]]:
-    """Connected components (8-connected) of a 0/1 image with at least ``min_area_px`` pixels.
-
-    Returns the label image (int32) and the regions, largest first.
-    """
-    n, labels, stats, centroids = cv2.connectedComponentsWithStats(binary, connectivity=8)
+def find_regions(binary: np.ndarray, min_area_px: float) -> list[Region]:
+    """Object regions (8-connected outer boundaries) of a 0/1 image with at least ``min_area_px``
+    pixels, largest first. The area is the outline polygon's plus half its perimeter (the
+    polygon runs through boundary pixel centres), close to the pixel count."""
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     h, w = binary.shape
     regions = []
-    for k in range(1, n):
-        x, y, bw, bh, area = (int(v) for v in stats[k])
+    for c in contours:
+        if len(c) < 3:
+            continue
+        area = cv2.contourArea(c) + 0.5 * cv2.arcLength(c, True) + 1.0
         if area < min_area_px:
             continue
+        pts = c.reshape(-1, 2)
+        x, y, bw, bh = cv2.boundingRect(c)
+        mom = cv2.moments(c)
+        if mom["m00"] > 0:
+            centroid = (mom["m10"] / mom["m00"], mom["m01"] / mom["m00"])
+        else:
+            centroid = (float(pts[:, 0].mean()), float(pts[:, 1].mean()))
         border = x == 0 or y == 0 or x + bw == w or y + bh == h
-        regions.append(Region(k, area, (float(centroids[k][0]), float(centroids[k][1])), (x, y, bw, bh), border))
+        regions.append(Region(float(area), centroid, (x, y, bw, bh), border, pts.astype(np.float64)))
     regions.sort(key=lambda r: -r.area_px)
-    return labels, regions
+    return regions
 
 
-def region_outline(labels: np.ndarray, region: Region) -> np.ndarray:
-    """Outline pixels (x, y) of a region, without those on the image border (cut by the frame).
-
-    Returns an (N, 2) float64 array in the labels image's pixel coordinates.
-    """
-    x, y, bw, bh = region.bbox
-    h, w = labels.shape
-    # one pixel of margin so that findContours sees the region closed
-    x0, y0 = max(x - 1, 0), max(y - 1, 0)
-    x1, y1 = min(x + bw + 1, w), min(y + bh + 1, h)
-    mask = (labels[y0:y1, x0:x1] == region.label).astype(np.uint8)
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not contours:
-        return np.zeros((0, 2))
-    pts = np.concatenate([c.reshape(-1, 2) for c in contours]).astype(np.float64) + (x0, y0)
+def region_outline(region: Region, shape: tuple[int, int]) -> np.ndarray:
+    """A region's outline pixels (x, y) without those on the border of an image of ``shape``
+    (rows, cols): there the frame, not the mark, cut the region. (N, 2) float64."""
+    h, w = shape
+    pts = region.outline_px
     inside = (pts[:, 0] > 0) & (pts[:, 0] < w - 1) & (pts[:, 1] > 0) & (pts[:, 1] < h - 1)
     return pts[inside]
 
@@ -211,7 +228,6 @@ class CoarseSearch:
     stretched: np.ndarray | None
     binary: np.ndarray | None  # after threshold (and inversion, for a dark mark)
     cleaned: np.ndarray | None  # after morphology
-    labels: np.ndarray | None
     regions: tuple[Region, ...]
     region: Region | None
     polarity: str
@@ -249,7 +265,7 @@ def coarse_search(
     flat = flatten(small, bg)
 
     def miss(reason: str, **kw: object) -> CoarseSearch:
-        base = dict(stretched=None, binary=None, cleaned=None, labels=None, regions=(), region=None)
+        base = dict(stretched=None, binary=None, cleaned=None, regions=(), region=None)
         base.update(kw)
         return CoarseSearch(factor, small, bg, flat, polarity=polarity, contrast=0.0,
                             noise_sd=bg.noise_sd, reason=reason, **base)  # type: ignore[arg-type]
@@ -269,12 +285,12 @@ def coarse_search(
     if polarity == "dark":
         binary = invert(binary)  # the paper's dark hole becomes the object
     cleaned = morphology(binary, morphology_radius_px)
-    labels, regions = find_regions(cleaned, min_area_px)
-    kw = dict(stretched=stretched, binary=binary, cleaned=cleaned, labels=labels, regions=tuple(regions))
+    regions = find_regions(cleaned, min_area_px)
+    kw = dict(stretched=stretched, binary=binary, cleaned=cleaned, regions=tuple(regions))
     if not regions:
         return miss(f"no mark: no region of at least {min_area_px} px after morphology", **kw)
     big = [r for r in regions if r.area_px >= second_area_fraction * regions[0].area_px]
     if len(big) > 1:
         return miss(f"{len(big)} mark-like regions in the frame; expected one", **kw)
-    return CoarseSearch(factor, small, bg, flat, stretched, binary, cleaned, labels, tuple(regions),
+    return CoarseSearch(factor, small, bg, flat, stretched, binary, cleaned, tuple(regions),
                         regions[0], polarity, sign * contrast, bg.noise_sd, "")
