@@ -211,6 +211,7 @@ def run_drift(adapt: bool, trials: int, seed: int, settings: Settings, drift_rat
             gains, ctrls = list(pos.gains), list(pos.controllers)
         pulses.append(r.pulses)
         ok.append(bool(np.all(np.abs(target - np.array(stage.truth().position_um)) <= tol)))
+    # Simulator internals, for the report only: the gain the stage really had at the end.
     true_gain = [ax.gain for ax in stage._axes]
     return {
         "adapt": adapt,
