@@ -67,6 +67,7 @@ class StageProcess:
         self._limits = ((False, False), (False, False))
         self.frames_published = 0
         self.lateness_s: collections.deque[float] = collections.deque(maxlen=10_000)
+        self._overruns = 0
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
@@ -126,12 +127,25 @@ class StageProcess:
             "max_on_s": c.process.max_on_s,
             "default_ttl_s": c.process.default_ttl_s,
             "state_rate_hz": c.process.state_rate_hz,
+            "output_tick": self.tick_stats(),
             "camera": {
                 "width": c.camera.width_px,
                 "height": c.camera.height_px,
                 "pixel_format": "mono8",
                 "frame_rate_hz": c.camera.frame_rate_hz,
             },
+        }
+
+    def tick_stats(self) -> dict[str, float]:
+        """Lateness of the output tick's wake-ups (ms) and the overrun count, since start."""
+        lat = sorted(self.lateness_s)
+        if not lat:
+            return {"ticks": 0, "lateness_p50_ms": 0.0, "lateness_p99_ms": 0.0, "overruns": 0}
+        return {
+            "ticks": len(lat),
+            "lateness_p50_ms": 1e3 * lat[len(lat) // 2],
+            "lateness_p99_ms": 1e3 * lat[min(len(lat) - 1, int(0.99 * len(lat)))],
+            "overruns": self._overruns,
         }
 
     # ------------------------------------------------------------------ publishing
@@ -237,6 +251,7 @@ class StageProcess:
         tick = 0
         while not self._stop.is_set():
             self.lateness_s.append(timer.wait())
+            self._overruns = timer.overruns
             now = time.monotonic()
             self._take_commands(now)
             out = self._select_output(now)
