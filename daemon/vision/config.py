@@ -41,7 +41,7 @@ class VisionConfig:
     min_spokes: int = rule(64, min=8, max=4096)
     max_spokes: int = rule(720, min=8, max=8192)
     #: sample step along a spoke (px).
-    spoke_step_px: float = rule(0.75, gt=0.0, max=4.0)
+    spoke_step_px: float = rule(1.0, gt=0.0, max=4.0)
     #: half-width of the sub-pixel edge window: ``edge_window_px + edge_window_sigmas * blur``.
     edge_window_px: float = rule(8.0, min=0.0, max=40.0)
     edge_window_sigmas: float = rule(5.0, min=1.0, max=10.0)

@@ -47,12 +47,11 @@ class Spokes:
     profiles: np.ndarray
     inside: np.ndarray
 
-    def points_px(self, radius_px: np.ndarray) -> np.ndarray:
-        """(n, 2) points (x, y) at ``radius_px`` (n,) along each spoke."""
+    def points_px(self, radius_px: np.ndarray, index: np.ndarray | None = None) -> np.ndarray:
+        """(k, 2) points (x, y) at ``radius_px`` (k,) along the spokes ``index`` (default all)."""
         cx, cy = self.center_px
-        return np.column_stack(
-            [cx + radius_px * np.cos(self.angles_rad), cy + radius_px * np.sin(self.angles_rad)]
-        )
+        th = self.angles_rad if index is None else self.angles_rad[index]
+        return np.column_stack([cx + radius_px * np.cos(th), cy + radius_px * np.sin(th)])
 
 
 def spoke_angles(n: int) -> np.ndarray:
@@ -71,28 +70,26 @@ def sample_spokes(
     angles = np.asarray(angles_rad, dtype=np.float64)
     radii = np.asarray(radii_px, dtype=np.float64)
     cx, cy = float(center_px[0]), float(center_px[1])
-    xs = cx + np.cos(angles)[:, None] * radii[None, :]
-    ys = cy + np.sin(angles)[:, None] * radii[None, :]
     h, w = image.shape[:2]
-    # bilinear interpolation reads the pixel at floor(x) + 1; keep every sample strictly inside
-    inside = (
-        (xs.min(axis=1) >= 0.0) & (xs.max(axis=1) <= w - 1.0) & (ys.min(axis=1) >= 0.0) & (ys.max(axis=1) <= h - 1.0)
-    )
-    x0 = int(max(np.floor(xs.min()) - 1, 0))
-    y0 = int(max(np.floor(ys.min()) - 1, 0))
-    x1 = int(min(np.ceil(xs.max()) + 2, w))
-    y1 = int(min(np.ceil(ys.max()) + 2, h))
+    r_max = float(radii.max())
+    # the spokes' bounding box, one pixel of margin for the interpolation
+    x0, y0 = max(int(cx - r_max) - 1, 0), max(int(cy - r_max) - 1, 0)
+    x1, y1 = min(int(cx + r_max) + 3, w), min(int(cy + r_max) + 3, h)
+    cos, sin = np.cos(angles), np.sin(angles)
+    xs = np.multiply.outer(cos, radii)
+    xs += cx
+    ys = np.multiply.outer(sin, radii)
+    ys += cy
+    # a spoke is a segment: its extreme coordinates are at its two ends
+    ends_x, ends_y = xs[:, [0, -1]], ys[:, [0, -1]]
+    inside = np.all((ends_x >= 0.0) & (ends_x <= w - 1.0) & (ends_y >= 0.0) & (ends_y <= h - 1.0), axis=1)
     if x1 <= x0 or y1 <= y0:
         profiles = np.zeros(xs.shape, np.float32)
         return Spokes((cx, cy), angles, radii, profiles, np.zeros(len(angles), bool))
-    roi = np.ascontiguousarray(image[y0:y1, x0:x1], dtype=np.float32)
-    profiles = cv2.remap(
-        roi,
-        (xs - x0).astype(np.float32),
-        (ys - y0).astype(np.float32),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
+    roi = image[y0:y1, x0:x1].astype(np.float32)
+    xs -= x0
+    ys -= y0
+    profiles = cv2.remap(roi, xs.astype(np.float32), ys.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return Spokes((cx, cy), angles, radii, profiles, inside)
 
 

@@ -36,7 +36,7 @@ from daemon.vision.edges import (
     sample_spokes,
     spoke_angles,
 )
-from daemon.vision.fit import Circle, GeometricFit, fit_circle_kasa, fit_circle_robust
+from daemon.vision.fit import Circle, GeometricFit, fit_circle_kasa
 from daemon.vision.pipeline import CoarseSearch, coarse_search, region_outline, small_to_full_px
 
 _NAN2 = (math.nan, math.nan)
@@ -141,19 +141,23 @@ def run_coarse_search(image: np.ndarray, config: VisionConfig) -> CoarseSearch:
 def _inflation(residuals: np.ndarray, inliers: np.ndarray) -> float:
     """Variance factor for correlated neighbouring residuals: 1 + 2 sum_k rho_k (k = 1..3).
 
-    ``residuals`` (n,) in spoke order around the circle (NaN for missing spokes).
+    ``residuals`` (n,) in spoke order around the circle; only pairs of inliers count.
+    Neighbouring spokes share pixels through the interpolation (and dust or a scratch moves
+    several at once), so the residuals' scatter alone would understate the centre's variance.
     """
-    r = np.where(inliers, residuals, np.nan)
-    r = r - np.nanmean(r)
-    var = np.nanmean(r * r)
+    w = inliers.astype(np.float64)
+    r = np.where(inliers, residuals, 0.0)
+    r = (r - r.sum() / max(w.sum(), 1.0)) * w
+    var = float(r @ r) / max(w.sum(), 1.0)
     if not var > 0:
         return 1.0
     factor = 1.0
     for lag in range(1, _CORRELATION_LAGS + 1):
-        prod = r * np.roll(r, -lag)
-        if np.count_nonzero(np.isfinite(prod)) < 10:
+        pairs = float(w[lag:] @ w[:-lag]) + float(w[:lag] @ w[-lag:])
+        if pairs < 10:
             break
-        factor += 2.0 * float(np.nanmean(prod)) / var
+        cov = float(r[lag:] @ r[:-lag]) + float(r[:lag] @ r[-lag:])
+        factor += 2.0 * cov / pairs / var
     return max(factor, 1.0)
 
 
@@ -210,11 +214,11 @@ def find_fiducial(
         return miss(f"the mark's edge was found on only {int(ok1.sum())} of {n_early} spokes")
     sigma = float(np.clip(_median(e1.sigma_px[ok1]), 0.3, _MAX_SIGMA_PX))
     try:
-        fit, inl = fit_circle_robust(s1.points_px(e1.radius_px)[ok1], cfg.outlier_sd)
+        fit, inl = fit_spoke_circle(s1, e1.radius_px, ok1, cfg.outlier_sd)
     except FitError as exc:
         passes.append(SpokePass(s1, e1, ok1, None))
         return miss(f"the first circle fit failed ({exc})")
-    passes.append(SpokePass(s1, e1, _expand(ok1, inl), fit.circle))
+    passes.append(SpokePass(s1, e1, inl, fit.circle))
 
     # -- model passes, each from the previous circle; the last with the full number of spokes
     relative_step = _relative_step(coarse)
@@ -223,7 +227,7 @@ def find_fiducial(
         last = k == cfg.refinements - 1
         n = n_final if last else n_early
         half = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, 0.5 * circle.radius_px)
-        out = _model_pass(img, circle, n, half, sigma, relative_step, coarse, cfg)
+        out = _model_pass(img, circle, n, half, sigma, relative_step, coarse, cfg, 2 if k == 0 else 1)
         passes.append(out.record)
         if out.coverage < cfg.min_coverage:
             return miss(
@@ -271,6 +275,61 @@ def find_fiducial(
         blur_sigma_px=sigma,
         intermediates=Intermediates(coarse, c0, tuple(passes)) if keeping else None,
     )
+
+
+def fit_spoke_circle(
+    spokes: Spokes, radius_px: np.ndarray, ok: np.ndarray, outlier_sd: float, max_iterations: int = 8
+) -> tuple[GeometricFit, np.ndarray]:
+    """Robust circle through edge points given as radii along spokes: fast because linear.
+
+    Near the spokes' centre c, a circle's edge along the spoke at angle theta lies at radius
+    R + dx cos(theta) + dy sin(theta) (+ |d|^2 / 2R, negligible), linear in (R, dx, dy): the
+    outlier rejection (as in ``fit_circle_robust``) iterates 3x3 solves. One exact
+    Gauss-Newton step of the geometric fit then polishes the inliers' circle and gives its
+    covariance sigma^2 (J^T J)^-1 (3x3, of x, y, r).
+    Returns the fit and the (n,) inlier mask over all spokes.
+    """
+    idx = np.flatnonzero(ok)
+    if len(idx) < 4:
+        raise FitError(f"points: a circle with its scatter needs at least 4 points, got {len(idx)}")
+    rho = radius_px[idx]
+    th = spokes.angles_rad[idx]
+    cos, sin = np.cos(th), np.sin(th)
+    design = np.stack([np.ones_like(th), cos, sin], axis=1)
+    inl = np.ones(len(idx), bool)
+    sol = np.zeros(3)
+    for _ in range(max_iterations):
+        a = design[inl]
+        sol = np.linalg.solve(a.T @ a, a.T @ rho[inl])
+        res = rho - design @ sol
+        med = _median(res[inl])
+        dev = np.abs(res - med)
+        scale = max(1.4826 * _median(dev[inl]), 1e-4)
+        new = dev <= outlier_sd * scale
+        if new.sum() < 4:
+            raise FitError("points: fewer than 4 remain after rejecting outliers")
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    cx, cy = spokes.center_px
+    x, y, r = cx + float(sol[1]), cy + float(sol[2]), float(sol[0])
+    # one exact geometric Gauss-Newton step from the linear solution (already within ~|d|^2/2R)
+    px = cx + rho[inl] * cos[inl] - x
+    py = cy + rho[inl] * sin[inl] - y
+    d = np.hypot(px, py)
+    jac = np.stack([px / d, py / d, np.ones_like(d)], axis=1)  # d(distance - r) = -jac . (dx, dy, dr)
+    jtj = jac.T @ jac
+    step = np.linalg.solve(jtj, jac.T @ (d - r))
+    x, y, r = x + float(step[0]), y + float(step[1]), r + float(step[2])
+    res = d - jac @ step - r  # residuals after the step (linear in it)
+    n = len(res)
+    cost = float(res @ res)
+    cov = cost / max(n - 3, 1) * np.linalg.inv(jtj)
+    mask = np.zeros(len(ok), bool)
+    mask[idx[inl]] = True
+    if not (r > 0 and math.isfinite(x) and math.isfinite(y)):
+        raise FitError("points: the circle fit diverged")
+    return GeometricFit(Circle(x, y, r), cov, res, math.sqrt(cost / n), 1), mask
 
 
 def _expand(mask: np.ndarray, sub: np.ndarray) -> np.ndarray:
@@ -322,6 +381,7 @@ def _model_pass(
     relative_step: float,
     coarse: CoarseSearch,
     cfg: VisionConfig,
+    width_iterations: int,
 ) -> _PassOutcome:
     """Spokes from ``circle``'s centre with windows centred on its radius, one model-fitted edge
     per spoke, rejection of spokes whose profile is not a clean edge, robust geometric fit."""
@@ -329,7 +389,7 @@ def _model_pass(
     radii = circle.radius_px + cfg.spoke_step_px * np.arange(-m_half, m_half + 1)
     spokes = sample_spokes(img, (circle.x_px, circle.y_px), spoke_angles(n_spokes), radii)
     coverage = float(np.count_nonzero(spokes.inside)) / n_spokes
-    model = edges_linearised(spokes, sigma_px, relative_step)
+    model = edges_linearised(spokes, sigma_px, relative_step, width_iterations=width_iterations)
     sign_ok = model.contrast * coarse.contrast < 0  # outer minus inner = -(mark - background)
     ok = spokes.inside & sign_ok & np.isfinite(model.t0_px)
     ok &= np.abs(np.where(ok, model.t0_px, 0.0)) < half_window_px - model.sigma_px
@@ -345,8 +405,7 @@ def _model_pass(
     if ok.sum() < cfg.min_edge_points:
         return give_up(_reason_few(int(ok.sum()), n_spokes, cfg))
     try:
-        fit, inl = fit_circle_robust(points[ok], cfg.outlier_sd, initial=circle)
+        fit, inliers = fit_spoke_circle(spokes, model.radius_px, ok, cfg.outlier_sd)
     except FitError as exc:
         return give_up(f"the circle fit failed ({exc})")
-    inliers = _expand(ok, inl)
     return _PassOutcome(SpokePass(spokes, model, inliers, fit.circle), model, points, fit, coverage, "")

@@ -32,6 +32,14 @@ FLAT_SCALE = 0.5
 _BACKGROUND_SD = 3.0
 
 
+def median(values: np.ndarray) -> float:
+    """Median of a 1-D array by partition (several times faster than np.median on small arrays;
+    for an even count it is the upper of the two middle values, which is fine for robust scales)."""
+    v = np.asarray(values).ravel()
+    k = v.size // 2
+    return float(np.partition(v, k)[k])
+
+
 def decimate(image: np.ndarray, factor: int) -> np.ndarray:
     """Shrink a frame by an integer ``factor``: each output pixel is the bilinear value at its
     block's centre (the mean of the 2 x 2 pixels there), which is 4x cheaper than averaging the
@@ -65,28 +73,26 @@ class Background:
     coefficients: np.ndarray
 
 
-def estimate_background(image: np.ndarray, iterations: int = 3, cell_px: int = 6) -> Background:
+def estimate_background(image: np.ndarray, iterations: int = 2, cell_px: int = 6) -> Background:
     """Fit a quadratic illumination surface to an image, ignoring the mark as outliers.
 
     The fit runs on ``cell_px`` x ``cell_px`` block means (six coefficients need few points);
     each iteration refits to the blocks within 3 robust SDs of the previous surface, so the mark
-    (a minority of the blocks, far from the surface) stops pulling it. The noise SD is measured
-    on the image itself, from differences of horizontal neighbours (robust to the few edges).
-    Image (rows, cols).
+    (a minority of the blocks, far from the surface) stops pulling it. The surface is evaluated
+    on the blocks and interpolated bilinearly (a quadratic is smooth on that scale). The noise
+    SD is measured on the image itself, from differences of horizontal neighbours (robust to
+    the few edges). Image (rows, cols).
     """
     img = np.asarray(image, dtype=np.float32)
     h, w = img.shape
     hc, wc = max(h // cell_px, 1), max(w // cell_px, 1)
-    cells = cv2.resize(img[: hc * cell_px, : wc * cell_px], (wc, hc), interpolation=cv2.INTER_AREA)
-    # block centres in the image's pixel coordinates, scaled like the full grid below
-    xs = (np.arange(wc) + 0.5) * cell_px - 0.5
-    ys = (np.arange(hc) + 0.5) * cell_px - 0.5
-    u_c = (xs - (w - 1) / 2.0) / max(w / 2.0, 1.0)
-    v_c = (ys - (h - 1) / 2.0) / max(h / 2.0, 1.0)
-    u, v = np.meshgrid(u_c, v_c)
-    u, v = u.ravel(), v.ravel()
-    basis = np.column_stack([np.ones_like(u), u, v, u * u, u * v, v * v])
-    values = cells.ravel().astype(np.float64)
+    cells = cv2.resize(img, (wc, hc), interpolation=cv2.INTER_AREA)
+    # block centres scaled to about [-1, 1] (keeps the normal equations well conditioned)
+    u = ((np.arange(wc) + 0.5) / wc - 0.5)[None, :] * 2.0
+    v = ((np.arange(hc) + 0.5) / hc - 0.5)[:, None] * 2.0
+    ones = np.ones((hc, wc))
+    basis = np.stack([ones, u * ones, v * ones, u * u * ones, u * v, v * v * ones], axis=2).reshape(-1, 6)
+    values = cells.reshape(-1).astype(np.float64)
     keep = np.ones(values.shape, bool)
     coef = np.zeros(6)
     for _ in range(iterations):
@@ -94,27 +100,23 @@ def estimate_background(image: np.ndarray, iterations: int = 3, cell_px: int = 6
         coef = np.linalg.solve(b.T @ b + 1e-9 * np.eye(6), b.T @ values[keep])
         res = values - basis @ coef
         med = median(res[keep])
-        sd = 1.4826 * median(np.abs(res[keep] - med))
-        keep = np.abs(res - med) <= _BACKGROUND_SD * max(sd, 0.5)
+        dev = np.abs(res - med)
+        sd = 1.4826 * median(dev[keep])
+        keep = dev <= _BACKGROUND_SD * max(sd, 0.5)
         if keep.sum() < 6:
             break
-    rows_sub = img[::3]
-    diff = np.abs(rows_sub[:, 1:] - rows_sub[:, :-1])
-    noise_sd = 1.4826 * median(diff) / math.sqrt(2.0)
-    # the surface, separably: rows carry the v terms, columns the u terms, plus the u v term
-    u_all = (np.arange(w) - (w - 1) / 2.0) / max(w / 2.0, 1.0)
-    v_all = (np.arange(h) - (h - 1) / 2.0) / max(h / 2.0, 1.0)
-    c = coef
-    rows = (c[0] + c[2] * v_all + c[5] * v_all * v_all).astype(np.float32)
-    cols = (c[1] * u_all + c[3] * u_all * u_all).astype(np.float32)
-    surface = rows[:, None] + cols[None, :] + np.outer((c[4] * v_all).astype(np.float32), u_all.astype(np.float32))
+    cell_surface = (basis @ coef).reshape(hc, wc).astype(np.float32)
+    surface = cv2.resize(cell_surface, (w, h), interpolation=cv2.INTER_LINEAR)
+    rows = img[::3]
+    noise_sd = 1.4826 * median(np.abs(rows[:, 1:] - rows[:, :-1])) / math.sqrt(2.0)
     return Background(surface=surface, noise_sd=noise_sd, coefficients=coef)
 
 
 def flatten(image: np.ndarray, background: Background) -> np.ndarray:
-    """The frame with its illumination removed, encoded in 8 bits: 128 + (image - surface) / 2."""
-    flat = (np.asarray(image, dtype=np.float32) - background.surface) * FLAT_SCALE + FLAT_OFFSET
-    return np.clip(np.rint(flat), 0, 255).astype(np.uint8)
+    """The frame with its illumination removed, encoded in 8 bits: 128 + (image - surface) / 2
+    (rounded, saturated)."""
+    img = np.asarray(image, dtype=np.float32)
+    return cv2.addWeighted(img, FLAT_SCALE, background.surface, -FLAT_SCALE, FLAT_OFFSET, dtype=cv2.CV_8U)
 
 
 def stretch_contrast(image: np.ndarray, low: float, high: float) -> np.ndarray:
@@ -152,14 +154,6 @@ def morphology(binary: np.ndarray, radius_px: int = 1) -> np.ndarray:
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
     opened = cv2.morphologyEx(binary, cv2.MORPH_OPEN, k)
     return cv2.morphologyEx(opened, cv2.MORPH_CLOSE, k)
-
-
-def median(values: np.ndarray) -> float:
-    """Median of a 1-D array by partition (several times faster than np.median on small arrays;
-    for an even count it is the upper of the two middle values, which is fine for robust scales)."""
-    v = np.asarray(values).ravel()
-    k = v.size // 2
-    return float(np.partition(v, k)[k])
 
 
 @dataclass(frozen=True, eq=False)
@@ -274,7 +268,8 @@ def coarse_search(
     if standing.size < min_area_px:
         return miss(f"no mark: no {polarity} region stands out from the background by {level:.1f} grey levels")
     # the mark's level: a high percentile of the deviations, i.e. its interior, not its blurred rim
-    contrast = float(np.percentile(standing, 90.0))
+    k90 = int(0.9 * (standing.size - 1))
+    contrast = float(np.partition(standing, k90)[k90])
     if contrast < min_contrast:
         return miss(f"no mark: contrast {contrast:.1f} below min_contrast {min_contrast:.1f} grey levels")
     bg_code = FLAT_OFFSET
