@@ -1,0 +1,89 @@
+"""What one loop tick hands to the recorder: everything the tick read, sensed, decided and did.
+
+All messages of one tick are recorded together, so a run can be replayed and debugged from the
+recording alone. Frozen dataclasses of plain values (numpy arrays only for images); units in
+the names; ``None`` where a tick had nothing of that kind (no new frame, no command, ...).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class VisionRecord:
+    """The vision result of a new frame (see daemon.vision.FiducialResult)."""
+
+    frame_seq: int
+    found: bool
+    reason: str
+    center_px: tuple[float, float]  # (x = column, y = row), NaN when not found
+    radius_px: float
+    covariance_px2: tuple[tuple[float, float], tuple[float, float]]
+    rms_residual_px: float
+    coverage: float
+    n_edge_points: int
+    elapsed_ms: float  # time vision took in the tick
+
+
+@dataclass(frozen=True)
+class CommandRecord:
+    """The command the tick published to the stage."""
+
+    seq: int
+    op: str
+    vx: float
+    vy: float
+    on_s: float
+    ttl_s: float
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """One tick of the control loop.
+
+    ``t_s`` is the tick's deadline on the daemon's monotonic clock (s since start) and
+    ``stamp_ns`` its wall-clock time; ``lateness_ms`` how late the tick woke; ``busy_ms`` how long
+    the tick's work took. ``mode`` is the state machine's mode after the tick.
+    """
+
+    tick: int
+    t_s: float
+    stamp_ns: int
+    lateness_ms: float
+    busy_ms: float
+    overruns: int
+    mode: str
+    # read
+    counts: tuple[int, int] | None  # newest encoder counts
+    position_um: tuple[float, float] | None  # counts x um_per_count
+    output_v: tuple[float, float] | None  # what the stage reports it applies
+    state_age_ms: float | None  # how old the newest stage state is
+    frame_seq: int | None  # newest frame's seq (whether or not it was new this tick)
+    # sense
+    image: np.ndarray | None = field(default=None, repr=False)  # a new frame (uint8), when logged
+    vision: VisionRecord | None = None
+    target_px: tuple[float, float] | None = None
+    error_um: tuple[float, float] | None = None  # target - mark through stage_from_image
+    estimate_um: tuple[float, float] | None = None  # Kalman estimate of the stage position
+    estimate_sd_um: tuple[float, float] | None = None
+    # decide / act
+    command: CommandRecord | None = None
+    events: tuple[str, ...] = ()  # human-readable events of this tick (mode changes, faults)
+
+
+@dataclass(frozen=True)
+class StaticRecord:
+    """Constants of a run, logged once as static: configuration and calibration."""
+
+    station: str
+    period_s: float
+    image_size_px: tuple[int, int]  # (width, height)
+    um_per_count: float
+    stage_from_image: tuple[tuple[float, float], tuple[float, float]] | None
+    target_px: tuple[float, float] | None
+    tolerance_um: float
+    controller: str
+    config_toml: str  # the daemon's effective configuration, as text
