@@ -388,7 +388,12 @@ def _model_pass(
     m_half = max(3, int(math.ceil(half_window_px / cfg.spoke_step_px)))
     radii = circle.radius_px + cfg.spoke_step_px * np.arange(-m_half, m_half + 1)
     spokes = sample_spokes(img, (circle.x_px, circle.y_px), spoke_angles(n_spokes), radii)
-    coverage = float(np.count_nonzero(spokes.inside)) / n_spokes
+    # the fraction of the circumference inside the frame (a spoke is used only if its whole
+    # window is, so fewer spokes than that give edge points near the frame's border)
+    h, w = img.shape
+    edge = spokes.points_px(np.full(n_spokes, circle.radius_px))
+    seen = (edge[:, 0] >= -0.5) & (edge[:, 0] <= w - 0.5) & (edge[:, 1] >= -0.5) & (edge[:, 1] <= h - 0.5)
+    coverage = float(np.count_nonzero(seen)) / n_spokes
     model = edges_linearised(spokes, sigma_px, relative_step, width_iterations=width_iterations)
     sign_ok = model.contrast * coarse.contrast < 0  # outer minus inner = -(mark - background)
     ok = spokes.inside & sign_ok & np.isfinite(model.t0_px)

@@ -1,0 +1,335 @@
+"""Benchmark of the vision pipeline on simulated frames with exact ground truth.
+
+For each condition (noise, blur, low contrast, dust, partial marks, polarity, uneven
+illumination, crosses) it renders frames with random sub-pixel centres and reports, for
+``daemon.vision.find_fiducial``: RMS and maximum centre error, RMS radius error, failures
+(found=False, or an error above 1 px), the median time per frame on one thread, the ratio of
+the RMS error to the Cramér-Rao lower bound, and the mean normalised error e^T Sigma^-1 e
+(2 when the reported covariance is honest). On the same frames, in the same process, it runs
+cv2.HoughCircles (HOUGH_GRADIENT and HOUGH_GRADIENT_ALT, given the true radius +-30 %),
+Otsu + moments centroid, Otsu + minEnclosingCircle and Otsu + fitEllipse. Times are medians
+over the frames, repeated ``--reps`` times (median of the repetitions), and reported as ratios
+to HOUGH_GRADIENT measured in the same run, because the machine is shared and noisy.
+
+Cramér-Rao bound: the Fisher information of the camera's own noise-free image model
+(``Camera.expected_signal``) with its Gaussian noise (per-pixel variance read^2 + gain * signal
++ 1/12 for the 8-bit rounding), I = sum_pixels (d mu / d theta)(d mu / d theta)^T / var, by
+central differences, for theta = (cx, cy, r) (circle) or (cx, cy) (cross); the bound on the
+centre's RMS error is sqrt(trace of the (cx, cy) block of I^-1), averaged over frames. It takes
+the levels and the illumination as known, so it is optimistic; for "clean" the only noise is the
+rounding, which is not Gaussian, so the ratio there says little.
+
+    /work/venv/bin/python bench/vision.py [--n 100] [--reps 3] [--write-docs]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import re
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from daemon.sim.camera import Camera, CameraConfig  # noqa: E402
+from daemon.vision import VisionConfig, find_fiducial  # noqa: E402
+
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
+FAIL_PX = 1.0  # an answer further than this from the truth counts as a failure
+
+# name -> (camera overrides, placement); placement "full" keeps the whole mark in the frame
+CONDITIONS: dict[str, tuple[dict, str]] = {
+    "clean": (dict(read_noise=0.0, shot_noise_gain=0.0, illumination_falloff=0.0), "full"),
+    "read noise 2": (dict(read_noise=2.0), "full"),
+    "read noise 5": (dict(read_noise=5.0), "full"),
+    "read noise 10": (dict(read_noise=10.0), "full"),
+    "blur 1": (dict(blur_sigma_px=1.0), "full"),
+    "blur 2": (dict(blur_sigma_px=2.0), "full"),
+    "blur 3": (dict(blur_sigma_px=3.0), "full"),
+    "contrast 20": (dict(dark_level=100.0, bright_level=120.0), "full"),
+    "dust": (dict(dust_count=8), "full"),
+    "partial 20-40 %": ({}, "partial"),
+    "bright (back-lit)": (dict(polarity="bright"), "full"),
+    "uneven light": (dict(illumination_falloff=0.5, illumination_tilt=(0.4, -0.3)), "full"),
+    "cross": (dict(mark="cross"), "full"),
+    "cross, noise 5, blur 2": (dict(mark="cross", read_noise=5.0, blur_sigma_px=2.0), "full"),
+}
+
+
+def place(rng: np.random.Generator, cfg: CameraConfig, how: str, radius_px: float) -> tuple[float, float]:
+    """A random sub-pixel centre: whole mark inside (with margin), or 20-40 % of the edge outside."""
+    w, h = cfg.width_px, cfg.height_px
+    if how == "full":
+        m = radius_px + 20.0
+        return float(rng.uniform(m, w - 1 - m)), float(rng.uniform(m, h - 1 - m))
+    # a fraction f of the circumference beyond one border: centre at R cos(pi f) inside it
+    f = rng.uniform(0.2, 0.4)
+    d = radius_px * math.cos(math.pi * f) - 0.5
+    side = int(rng.integers(4))
+    along_x = float(rng.uniform(radius_px + 20, w - 1 - radius_px - 20))
+    along_y = float(rng.uniform(radius_px + 20, h - 1 - radius_px - 20))
+    return [(d, along_y), (w - 1 - d, along_y), (along_x, d), (along_x, h - 1 - d)][side]
+
+
+def crlb_px(cam: Camera, centers: list[tuple[float, float]], step_px: float = 1e-3) -> float:
+    """Cramér-Rao bound on the RMS centre error (px), averaged over ``centers``."""
+    c = cam.config
+    bigger = smaller = None
+    if c.mark == "circle":
+        # the radius as a nuisance parameter: same seed, so the dust is the same
+        dd = 2.0 * step_px * c.optics_um_per_px
+        bigger = Camera(dataclasses.replace(c, mark_diameter_um=c.mark_diameter_um + dd), 0)
+        smaller = Camera(dataclasses.replace(c, mark_diameter_um=c.mark_diameter_um - dd), 0)
+    traces = []
+    for x, y in centers:
+        mu = cam.expected_signal((x, y)).astype(np.float64)
+        var = c.read_noise**2 + c.shot_noise_gain * np.maximum(mu, 0.0) + 1.0 / 12.0
+        grads = [
+            (cam.expected_signal((x + step_px, y)).astype(np.float64) - cam.expected_signal((x - step_px, y))) / (2 * step_px),
+            (cam.expected_signal((x, y + step_px)).astype(np.float64) - cam.expected_signal((x, y - step_px))) / (2 * step_px),
+        ]
+        if bigger is not None:
+            grads.append(
+                (bigger.expected_signal((x, y)).astype(np.float64) - smaller.expected_signal((x, y))) / (2 * step_px)
+            )
+        jac = np.stack([g.ravel() for g in grads], axis=1)
+        info = jac.T @ (jac / var.ravel()[:, None])
+        traces.append(float(np.trace(np.linalg.inv(info)[:2, :2])))
+    return math.sqrt(statistics.mean(traces))
+
+
+# --- the baselines: each returns (x, y, r) or None -------------------------------------------
+
+
+def hough(img: np.ndarray, r_true: float, method: int) -> tuple[float, float, float] | None:
+    # the usual recipe: smooth first (else noise edges swamp the accumulator and the time)
+    lo, hi = int(0.7 * r_true), int(1.3 * r_true) + 1
+    smooth = cv2.GaussianBlur(img, (5, 5), 1.5)
+    if method == cv2.HOUGH_GRADIENT:
+        c = cv2.HoughCircles(smooth, method, 1, 200, param1=40, param2=20, minRadius=lo, maxRadius=hi)
+    else:
+        c = cv2.HoughCircles(smooth, method, 1.5, 200, param1=40, param2=0.8, minRadius=lo, maxRadius=hi)
+    if c is None or len(c) == 0:
+        return None
+    x, y, r = c.reshape(-1, c.shape[-1])[0][:3]
+    return float(x), float(y), float(r)
+
+
+def otsu_mask(img: np.ndarray) -> np.ndarray:
+    _, b = cv2.threshold(img, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    # the mark is the minority class
+    return b if cv2.countNonZero(b) < b.size // 2 else cv2.bitwise_not(b)
+
+
+def otsu_moments(img: np.ndarray) -> tuple[float, float, float] | None:
+    m = cv2.moments(otsu_mask(img), binaryImage=True)
+    if m["m00"] <= 0:
+        return None
+    return m["m10"] / m["m00"], m["m01"] / m["m00"], math.sqrt(m["m00"] / math.pi)
+
+
+def _largest_contour(img: np.ndarray) -> np.ndarray | None:
+    contours, _ = cv2.findContours(otsu_mask(img), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return max(contours, key=cv2.contourArea) if contours else None
+
+
+def otsu_enclosing(img: np.ndarray) -> tuple[float, float, float] | None:
+    c = _largest_contour(img)
+    if c is None:
+        return None
+    (x, y), r = cv2.minEnclosingCircle(c)
+    return float(x), float(y), float(r)
+
+
+def otsu_ellipse(img: np.ndarray) -> tuple[float, float, float] | None:
+    c = _largest_contour(img)
+    if c is None or len(c) < 5:
+        return None
+    (x, y), (a, b), _ = cv2.fitEllipse(c)
+    return float(x), float(y), 0.25 * (a + b)
+
+
+def ours(img: np.ndarray, vcfg: VisionConfig):  # noqa: ANN201
+    return find_fiducial(img, vcfg)
+
+
+METHODS = ("nanoalign", "Hough", "Hough-ALT", "Otsu+moments", "Otsu+MEC", "Otsu+ellipse")
+
+
+def run_condition(name: str, n: int, reps: int, seed: int) -> dict:
+    overrides, how = CONDITIONS[name]
+    cfg = dataclasses.replace(CameraConfig(), **overrides)
+    cam = Camera(cfg, seed)
+    rng = np.random.default_rng(seed + 1)
+    r_nominal = cam.radius_px if cfg.mark == "circle" else cfg.cross_arm_um / 2.0 / cfg.optics_um_per_px
+    frames = [cam.render(place(rng, cfg, how, r_nominal)) for _ in range(n)]
+    vcfg = VisionConfig(mark=cfg.mark)
+    calls = {
+        "nanoalign": lambda im: ours(im, vcfg),
+        "Hough": lambda im: hough(im, r_nominal, cv2.HOUGH_GRADIENT),
+        "Hough-ALT": lambda im: hough(im, r_nominal, cv2.HOUGH_GRADIENT_ALT),
+        "Otsu+moments": otsu_moments,
+        "Otsu+MEC": otsu_enclosing,
+        "Otsu+ellipse": otsu_ellipse,
+    }
+    out: dict = {"name": name, "n": n}
+    for method, fn in calls.items():
+        times = []
+        answers = []
+        for rep in range(reps):
+            per = []
+            # the answers come from the first repetition; later ones only time (on 30 frames)
+            for img, _ in frames if rep == 0 else frames[:30]:
+                t0 = time.perf_counter()
+                a = fn(img)
+                per.append(time.perf_counter() - t0)
+                if rep == 0:
+                    answers.append(a)
+            times.append(statistics.median(per))
+        errs, rerrs, nees, fails = [], [], [], 0
+        for (img, truth), a in zip(frames, answers):
+            if method == "nanoalign":
+                if not a.found:
+                    fails += 1
+                    continue
+                x, y, r = a.center_px[0], a.center_px[1], a.radius_px
+            else:
+                if a is None:
+                    fails += 1
+                    continue
+                x, y, r = a
+            e = np.array([x - truth.center_px[0], y - truth.center_px[1]])
+            if float(np.hypot(*e)) > FAIL_PX:
+                fails += 1
+                continue
+            errs.append(e)
+            rerrs.append(r - truth.radius_px)
+            if method == "nanoalign":
+                nees.append(float(e @ np.linalg.solve(a.covariance, e)))
+        e2 = np.array([float(v @ v) for v in errs]) if errs else np.array([math.nan])
+        out[method] = {
+            "rms": math.sqrt(float(np.mean(e2))),
+            "max": math.sqrt(float(np.max(e2))),
+            "radius_rms": math.sqrt(float(np.mean(np.square(rerrs)))) if rerrs else math.nan,
+            "fails": fails,
+            "time_s": statistics.median(times),
+            "nees": statistics.mean(nees) if nees else math.nan,
+            "sq_errors": e2,
+        }
+    out["crlb"] = crlb_px(Camera(cfg, seed), [t.center_px for _, t in frames[: min(8, n)]])
+    return out
+
+
+def fmt(x: float, digits: int = 4) -> str:
+    return "—" if not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def tables(results: list[dict], n: int, reps: int) -> str:
+    lines = [
+        "| condition | RMS err px | max err px | radius err px | fails | CRLB px | RMS / CRLB | e·Σ⁻¹·e | ms / frame | time / Hough |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in results:
+        o = r["nanoalign"]
+        hough_t = r["Hough"]["time_s"]
+        lines.append(
+            f"| {r['name']} | {fmt(o['rms'])} | {fmt(o['max'])} | {fmt(o['radius_rms'], 3)} | {o['fails']}/{r['n']} | "
+            f"{fmt(r['crlb'])} | {o['rms'] / r['crlb']:.2f} | {o['nees']:.2f} | {o['time_s'] * 1e3:.2f} | "
+            f"{o['time_s'] / hough_t:.2f} |"
+        )
+    all_sq = np.concatenate([r["nanoalign"]["sq_errors"] for r in results])
+    circ_sq = np.concatenate([r["nanoalign"]["sq_errors"] for r in results if "cross" not in r["name"]])
+    times = [r["nanoalign"]["time_s"] for r in results]
+    lines.append("")
+    lines.append(
+        f"Over all conditions: RMS {math.sqrt(float(np.nanmean(all_sq))):.4f} px "
+        f"(circles only {math.sqrt(float(np.nanmean(circ_sq))):.4f} px), "
+        f"median time {statistics.median(times) * 1e3:.2f} ms; "
+        f"{n} frames per condition, times = median of {reps} repetitions."
+    )
+    lines.append("")
+    lines.append("Baselines on the same frames (RMS centre error px, failures, time as a ratio to HOUGH_GRADIENT):")
+    lines.append("")
+    head = "| condition | " + " | ".join(METHODS[1:]) + " |"
+    lines += [head, "| --- |" + " --- |" * (len(METHODS) - 1)]
+    for r in results:
+        cells = []
+        for m in METHODS[1:]:
+            o = r[m]
+            cells.append(f"{fmt(o['rms'], 3)} ({o['fails']}) ×{o['time_s'] / r['Hough']['time_s']:.2f}")
+        lines.append(f"| {r['name']} | " + " | ".join(cells) + " |")
+    hough_ms = statistics.median([r["Hough"]["time_s"] for r in results]) * 1e3
+    lines.append("")
+    lines.append(f"HOUGH_GRADIENT's median time in this run: {hough_ms:.2f} ms per frame.")
+    return "\n".join(lines)
+
+
+def write_docs(section: str) -> None:
+    text = DOCS.read_text() if DOCS.exists() else "# Benchmarks\n"
+    pattern = re.compile(r"^## Vision\n.*?(?=^## |\Z)", re.S | re.M)
+    if pattern.search(text):
+        text = pattern.sub(lambda _: section.rstrip() + "\n\n", text)
+    else:
+        text = text.rstrip() + "\n\n" + section.rstrip() + "\n"
+    DOCS.write_text(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=100, help="frames per condition")
+    ap.add_argument("--reps", type=int, default=3, help="timing repetitions")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--only", nargs="*", help="run only these conditions")
+    ap.add_argument("--write-docs", action="store_true", help="replace the Vision section of docs/benchmarks.md")
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(1)
+    names = args.only or list(CONDITIONS)
+    results = []
+    for i, name in enumerate(names):
+        t0 = time.perf_counter()
+        results.append(run_condition(name, args.n, args.reps, args.seed + 100 * i))
+        o = results[-1]["nanoalign"]
+        print(
+            f"{name:24s} rms {o['rms']:.4f} max {o['max']:.4f} fails {o['fails']} crlb {results[-1]['crlb']:.4f} "
+            f"nees {o['nees']:.2f} {o['time_s'] * 1e3:.2f} ms  ({time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
+    table = tables(results, args.n, args.reps)
+    print()
+    print(table)
+    if args.write_docs:
+        write_docs(SECTION_HEAD + table + "\n" + SECTION_TAIL)
+    return 0
+
+
+SECTION_HEAD = """## Vision
+
+### Finding the fiducial's centre (Section 5) — `bench/vision.py`
+
+```
+/work/venv/bin/python bench/vision.py --write-docs      # 100 frames per condition, ~3 min
+```
+
+Frames from the simulated camera (768 × 494, 8 bit, mark radius 53.3 px, blur 1 px, read noise 2,
+shot-noise gain 0.02, ring-light fall-off 15 % unless the condition says otherwise), random
+sub-pixel centres; `find_fiducial` with the default `VisionConfig` (only `mark` set for crosses).
+A failure is `found=False` or an answer more than 1 px off. "e·Σ⁻¹·e" is the mean normalised
+error with the reported covariance (2 when it is honest). The Cramér–Rao bound assumes the
+levels and illumination known (optimistic); for "clean" the only noise is the 8-bit rounding.
+Times on one thread (`cv2.setNumThreads(1)`), shared 2-core VM.
+
+"""
+
+SECTION_TAIL = """
+What the figures say: see the notes under the table in the commit that last wrote it.
+"""
+
+if __name__ == "__main__":
+    raise SystemExit(main())
