@@ -135,14 +135,16 @@ def _fit_hyper(p: np.ndarray) -> Circle:
     q, mean = _centred(p)
     z = q[:, 0] ** 2 + q[:, 1] ** 2
     design = np.column_stack([z, q[:, 0], q[:, 1], np.ones(len(q))])
-    _, s, vt = np.linalg.svd(design, full_matrices=False)
-    if s[3] < 1e-12 * s[0]:
+    # full_matrices: with 3 points the null vector (the circle itself) is the 4th row of vt
+    _, s, vt = np.linalg.svd(design, full_matrices=len(q) < 4)
+    if len(s) < 4 or s[3] < 1e-12 * s[0]:
         # exact fit: the design matrix has a null vector, which is the circle itself
         return _circle_from_algebraic(vt[3], mean)
     z_mean = float(z.mean())
     n = np.array(
         [[8.0 * z_mean, 0.0, 0.0, 2.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [2.0, 0.0, 0.0, 0.0]]
     )
+    vt = vt[:4]
     w = vt.T @ np.diag(s) @ vt
     eigval, eigvec = np.linalg.eigh(w @ np.linalg.inv(n) @ w)
     # N has exactly one negative eigenvalue, so the smallest *positive* one is the second.
