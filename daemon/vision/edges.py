@@ -123,9 +123,10 @@ def edges_by_area(spokes: Spokes, end_samples: int = 3) -> EdgeEstimates:
     outer = p[:, -end_samples:].mean(axis=1)
     contrast = outer - inner
     with np.errstate(divide="ignore", invalid="ignore"):
+        # a flat profile (outside the frame: replicated border) has no contrast and no edge
         q = (p - inner[:, None]) / contrast[:, None]
-    radius = r[-1] + 0.5 * dt - q.sum(axis=1) * dt
-    sigma = 0.5 * dt * np.count_nonzero((q > 0.16) & (q < 0.84), axis=1)
+        radius = r[-1] + 0.5 * dt - q.sum(axis=1) * dt
+        sigma = 0.5 * dt * np.count_nonzero((q > 0.16) & (q < 0.84), axis=1)
     ok = spokes.inside & np.isfinite(radius) & (radius > r[0]) & (radius < r[-1])
     return EdgeEstimates(radius, contrast, sigma, np.zeros(len(p)), ok)
 

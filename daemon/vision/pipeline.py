@@ -28,8 +28,11 @@ import numpy as np
 FLAT_OFFSET = 128.0
 FLAT_SCALE = 0.5
 
-# Background pixels: residual within this many robust SDs of the illumination surface.
+# Background pixels: residual within this many robust SDs of the illumination surface...
 _BACKGROUND_SD = 3.0
+# ...and the SD never counts as less than this (grey levels): a noise-free frame has an SD of
+# zero, which would make every block that a first, mark-pulled fit misses an "outlier".
+_MIN_SD = 1.0
 
 
 def median(values: np.ndarray) -> float:
@@ -73,11 +76,11 @@ class Background:
     coefficients: np.ndarray
 
 
-def estimate_background(image: np.ndarray, iterations: int = 2, cell_px: int = 6) -> Background:
+def estimate_background(image: np.ndarray, iterations: int = 3, cell_px: int = 6) -> Background:
     """Fit a quadratic illumination surface to an image, ignoring the mark as outliers.
 
-    The fit runs on ``cell_px`` x ``cell_px`` block means (six coefficients need few points);
-    each iteration refits to the blocks within 3 robust SDs of the previous surface, so the mark
+    The fit runs on ``cell_px`` x ``cell_px`` block means (six coefficients need few points),
+    first on all but the brightest and darkest tenth of them; each iteration refits to the blocks within 3 robust SDs of the previous surface, so the mark
     (a minority of the blocks, far from the surface) stops pulling it. The surface is evaluated
     on the blocks and interpolated bilinearly (a quadratic is smooth on that scale). The noise
     SD is measured on the image itself, from differences of horizontal neighbours (robust to
@@ -93,7 +96,11 @@ def estimate_background(image: np.ndarray, iterations: int = 2, cell_px: int = 6
     ones = np.ones((hc, wc))
     basis = np.stack([ones, u * ones, v * ones, u * u * ones, u * v, v * v * ones], axis=2).reshape(-1, 6)
     values = cells.reshape(-1).astype(np.float64)
-    keep = np.ones(values.shape, bool)
+    # start without the most extreme tenth of the blocks on either side: the mark's, mostly
+    lo, hi = np.partition(values, [values.size // 10, values.size - 1 - values.size // 10])[
+        [values.size // 10, values.size - 1 - values.size // 10]
+    ]
+    keep = (values >= lo) & (values <= hi)
     coef = np.zeros(6)
     for _ in range(iterations):
         b = basis[keep]
@@ -102,7 +109,7 @@ def estimate_background(image: np.ndarray, iterations: int = 2, cell_px: int = 6
         med = median(res[keep])
         dev = np.abs(res - med)
         sd = 1.4826 * median(dev[keep])
-        keep = dev <= _BACKGROUND_SD * max(sd, 0.5)
+        keep = dev <= _BACKGROUND_SD * max(sd, _MIN_SD)
         if keep.sum() < 6:
             break
     cell_surface = (basis @ coef).reshape(hc, wc).astype(np.float32)
@@ -244,17 +251,19 @@ def coarse_search(
     """Steps 1-5 on the shrunk frame: find the one region that is the mark.
 
     ``min_area_px`` is in shrunk pixels. ``polarity`` is "dark", "bright" or "auto" (the sign of
-    the larger set of pixels that stand out from the background).
+    the deviations from the background with the larger energy beyond the noise).
     """
     small = decimate(image, factor)
     bg = estimate_background(small)
     dev = small - bg.surface
     # what counts as "standing out": above the noise and above the configured floor
     level = max(min_contrast * 0.5, min_contrast_sd * bg.noise_sd)
-    n_dark = int(np.count_nonzero(dev < -level))
-    n_bright = int(np.count_nonzero(dev > level))
     if polarity == "auto":
-        polarity = "dark" if n_dark >= n_bright else "bright"
+        # the side whose deviations beyond the level carry more energy: the mark's deep ones
+        # outweigh the many shallow ones where the quadratic misses the illumination
+        dark_excess = np.maximum(-dev - level, 0.0)
+        bright_excess = np.maximum(dev - level, 0.0)
+        polarity = "dark" if float(np.vdot(dark_excess, dark_excess)) >= float(np.vdot(bright_excess, bright_excess)) else "bright"
     sign = -1.0 if polarity == "dark" else 1.0
     flat = flatten(small, bg)
 
