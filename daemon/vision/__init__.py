@@ -12,10 +12,14 @@ convention). Nothing here opens sockets, reads clocks, starts threads or keeps s
 
 from daemon.vision.config import VisionConfig
 from daemon.vision.fiducial import FiducialResult, Intermediates, find_fiducial
+from daemon.vision.target import TargetPoint, TeachResult, teach_target
 from daemon.vision.fit import METHODS, Circle, GeometricFit, fit_circle, fit_circle_geometric, fit_circle_kasa, fit_circle_robust
 
 __all__ = [
     "METHODS",
+    "TargetPoint",
+    "TeachResult",
+    "teach_target",
     "Circle",
     "FiducialResult",
     "GeometricFit",
