@@ -1,0 +1,160 @@
+"""find_fiducial on simulated frames (loose bounds; the tight figures are bench/vision.py's)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from daemon.errors import ConfigError
+from daemon.sim.camera import Camera, CameraConfig
+from daemon.vision import TargetPoint, VisionConfig, find_fiducial, teach_target
+
+BOUND_PX = 0.05
+
+
+def frames(n: int, seed: int = 0, **overrides: object) -> list:
+    cfg = dataclasses.replace(CameraConfig(), **overrides)
+    cam = Camera(cfg, seed)
+    rng = np.random.default_rng(seed + 7)
+    m = 80.0
+    return [cam.render((rng.uniform(m, cfg.width_px - 1 - m), rng.uniform(m, cfg.height_px - 1 - m))) for _ in range(n)]
+
+
+CONDITIONS = {
+    "default (dark)": {},
+    "bright": dict(polarity="bright"),
+    "noise 10": dict(read_noise=10.0),
+    "blur 3": dict(blur_sigma_px=3.0),
+    "dust": dict(dust_count=8),
+    "uneven light": dict(illumination_falloff=0.5, illumination_tilt=(0.4, -0.3)),
+}
+
+
+@pytest.mark.parametrize("name", list(CONDITIONS))
+def test_centre_within_loose_bound(name: str) -> None:
+    for img, truth in frames(4, seed=len(name), **CONDITIONS[name]):
+        r = find_fiducial(img)
+        assert r.found, r.reason
+        assert np.hypot(*np.subtract(r.center_px, truth.center_px)) < BOUND_PX
+        assert r.radius_px == pytest.approx(truth.radius_px, abs=0.2)
+        assert r.polarity == CONDITIONS[name].get("polarity", "dark")
+        cov = r.covariance
+        assert cov.shape == (2, 2) and np.all(np.linalg.eigvalsh(cov) > 0)
+        assert r.n_edge_points > 100 and 0 < r.rms_residual_px < 0.5
+        assert r.coverage == pytest.approx(1.0)
+
+
+def test_polarity_can_be_forced() -> None:
+    img, truth = frames(1, seed=3)[0]
+    r = find_fiducial(img, VisionConfig(polarity="dark"))
+    assert r.found and np.hypot(*np.subtract(r.center_px, truth.center_px)) < BOUND_PX
+    assert not find_fiducial(img, VisionConfig(polarity="bright")).found
+
+
+@pytest.mark.parametrize("side", ["left", "right", "top", "bottom"])
+def test_partial_mark(side: str) -> None:
+    cam = Camera(CameraConfig(), 11)
+    r0 = cam.radius_px
+    d = r0 * np.cos(np.pi * 0.35) - 0.5  # 35 % of the edge outside the frame
+    w, h = 767.0, 493.0
+    centre = {"left": (d, 240.3), "right": (w - d, 240.3), "top": (383.2, d), "bottom": (383.2, h - d)}[side]
+    img, truth = cam.render(centre)
+    r = find_fiducial(img)
+    assert r.found, r.reason
+    assert np.hypot(*np.subtract(r.center_px, truth.center_px)) < BOUND_PX
+    assert r.coverage == pytest.approx(0.65, abs=0.03)
+
+
+def test_cross() -> None:
+    for img, truth in frames(3, seed=5, mark="cross"):
+        r = find_fiducial(img, VisionConfig(mark="cross"))
+        assert r.found, r.reason
+        assert r.mark == "cross"
+        assert np.hypot(*np.subtract(r.center_px, truth.center_px)) < BOUND_PX
+        assert np.all(np.linalg.eigvalsh(r.covariance) > 0)
+
+
+def test_intermediates_are_kept_on_request() -> None:
+    img, _ = frames(1, seed=2)[0]
+    plain = find_fiducial(img)
+    r = find_fiducial(img, keep_intermediates=True)
+    assert plain.intermediates is None
+    it = r.intermediates
+    assert it is not None and r.center_px == plain.center_px
+    small = it.coarse.decimated.shape
+    for im in (it.coarse.stretched, it.coarse.binary, it.coarse.cleaned, it.coarse.flattened):
+        assert im.shape == small
+    assert len(it.passes) == 1 + VisionConfig().refinements
+    assert it.passes[-1].inliers.sum() == r.n_edge_points
+
+
+def _blank() -> np.ndarray:
+    cam = Camera(dataclasses.replace(CameraConfig(), mark_diameter_um=1e-3), 1)
+    return cam.render((-500.0, -500.0))[0]
+
+
+def test_blank_frame_not_found() -> None:
+    r = find_fiducial(_blank())
+    assert not r.found and "no mark" in r.reason
+    assert np.isnan(r.center_px[0])
+
+
+def test_two_marks_not_found() -> None:
+    cam = Camera(CameraConfig(), 2)
+    a, _ = cam.render((200.0, 240.0))
+    b, _ = cam.render((560.0, 240.0))
+    r = find_fiducial(np.minimum(a, b))
+    assert not r.found and "2 mark-like regions" in r.reason
+
+
+def test_mark_mostly_outside_not_found() -> None:
+    cam = Camera(CameraConfig(), 3)
+    d = cam.radius_px * np.cos(np.pi * 0.7)  # 70 % of the edge outside
+    img, _ = cam.render((d, 240.0))
+    r = find_fiducial(img)
+    assert not r.found and r.reason
+
+
+def test_wrong_shape_not_found_as_a_circle() -> None:
+    img, _ = frames(1, seed=4, mark="cross")[0]
+    r = find_fiducial(img)  # configured for circles
+    assert not r.found and r.reason
+
+
+def test_bad_images_raise() -> None:
+    with pytest.raises(ValueError, match="image"):
+        find_fiducial(np.zeros((10, 10, 3), np.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        find_fiducial(np.zeros((100, 100), np.float32))
+
+
+def test_config_errors_name_the_field() -> None:
+    with pytest.raises(ConfigError, match="vision.polarity"):
+        VisionConfig(polarity="grey")
+    with pytest.raises(ConfigError, match="vision.decimation"):
+        VisionConfig(decimation=0)
+    with pytest.raises(ConfigError, match="max_radius_px"):
+        VisionConfig(min_radius_px=50.0, max_radius_px=40.0)
+
+
+def test_teach_target_from_reference_images() -> None:
+    cam = Camera(CameraConfig(), 9)
+    shots = [cam.render((400.25, 250.75)) for _ in range(3)]
+    taught = teach_target([img for img, _ in shots])
+    assert taught.target is not None, taught.reason
+    assert taught.target.center_px == pytest.approx((400.25, 250.75), abs=0.02)
+    assert taught.target.n_images == 3
+    assert 0 < taught.target.covariance_px2[0][0] < 1e-3
+    single = teach_target(shots[0][0])
+    assert single.target is not None and single.target.n_images == 1
+    failed = teach_target([shots[0][0], _blank()])
+    assert failed.target is None and "reference image 1" in failed.reason
+
+
+def test_configured_target() -> None:
+    t = TargetPoint((383.5, 246.5))
+    assert t.n_images == 0 and t.covariance_px2 == ((0.0, 0.0), (0.0, 0.0))
+    with pytest.raises(ValueError, match="center_px"):
+        TargetPoint((float("nan"), 1.0))
