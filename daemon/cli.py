@@ -1,6 +1,8 @@
 """The ``nanoalign`` command line.
 
-    nanoalign demo                      run the simulated stage process and exercise it over Zenoh
+    nanoalign demo                      stage process + daemon: home, identify, align, over Zenoh
+    nanoalign daemon --config FILE      run the control daemon until SIGTERM/SIGINT
+    nanoalign ctl OP [--target X Y]     send a request to a daemon (status, home, identify, align, ...)
     nanoalign stage --config FILE       serve the simulated stage on Zenoh until SIGTERM/SIGINT
     nanoalign characterize --out F     characterise the motors (Section 3.1), save a Table 1-like file
     nanoalign version
@@ -64,10 +66,79 @@ def cmd_stage(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_daemon(args: argparse.Namespace) -> int:
+    from daemon.io.daemon_config import load_daemon_config
+    from daemon.io.zenoh_session import open_session
+    from daemon.loop import Daemon
+
+    over: dict = {}
+    if args.station:
+        over["station"] = args.station
+    zen = {k: v for k, v in (("connect", args.connect), ("listen", args.listen)) if v}
+    if zen:
+        over["zenoh"] = zen
+    if args.record:
+        over["recording"] = {"path": str(args.record)}
+    config, text = load_daemon_config(args.config, over)
+    recorder = _make_recorder(config)
+    session = open_session(config.zenoh)
+    d = Daemon(config, session, recorder=recorder, config_text=text)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        d.request_stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    print(f"nanoalign daemon: station {config.station!r}, period {config.period_s * 1e3:.0f} ms, "
+          f"controller {config.align.controller}", flush=True)
+    try:
+        d.run()
+    finally:
+        d.shutdown()
+        session.close()
+    print("nanoalign daemon: stopped, stage commanded to 0 V, recording closed", flush=True)
+    return 0
+
+
+def _make_recorder(config):
+    rec = config.recording or {}
+    if not rec or not rec.get("path") and not rec.get("serve_grpc"):
+        return None
+    from daemon.io.config import load_section
+    from daemon.io.recording import Recorder, RerunConfig
+
+    rc = load_section(RerunConfig, {"enabled": True, **rec}, "recording")
+    return Recorder(rc, recording_id=None) if rc.enabled else None
+
+
+def cmd_ctl(args: argparse.Namespace) -> int:
+    import json
+
+    from daemon.io.config import ZenohConfig
+    from daemon.io.ctl import DaemonClient
+    from daemon.io.zenoh_session import open_session
+
+    session = open_session(ZenohConfig(mode="client" if args.client else "peer", listen=(),
+                                       connect=tuple(args.connect or ["tcp/127.0.0.1:7448"])))
+    client = DaemonClient(session, args.station)
+    try:
+        body = {"target_px": list(args.target)} if args.target else None
+        reply = client.request(args.op, body, timeout_s=args.timeout)
+        print(json.dumps(reply, indent=2))
+        if args.wait and args.op in ("home", "identify", "align"):
+            st = client.wait_mode(("idle", "fault"), timeout_s=args.wait, after_tick=0)
+            print(json.dumps({"mode": st["mode"], "fault": st["fault"], "last_result": st["last_result"]}, indent=2))
+            return 0 if st["mode"] == "idle" else 1
+    finally:
+        client.close()
+        session.close()
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from daemon.demo import run_demo
 
-    return run_demo(config_path=args.config, pulses=args.pulses)
+    return run_demo(config_path=args.config, workdir=args.workdir, record=not args.no_record)
 
 
 def cmd_characterize(args: argparse.Namespace) -> int:
@@ -102,10 +173,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to")
     p.set_defaults(func=cmd_stage)
 
-    p = sub.add_parser("demo", help="run the simulated stage process and measure it over Zenoh")
+    p = sub.add_parser("demo", help="stage process + daemon: home, identify the matrix, align, over Zenoh")
     p.add_argument("--config", type=Path, help="simulation TOML (default: built-in defaults)")
-    p.add_argument("--pulses", type=int, default=40, help="pulses per voltage and direction")
+    p.add_argument("--no-record", action="store_true", help="do not write a Rerun recording")
+    p.add_argument("--workdir", type=Path, help="where the recording and calibration go (default: a new temp dir)")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("daemon", help="run the control daemon")
+    p.add_argument("--config", type=Path, help="daemon TOML (default: built-in defaults, as in configs/daemon.toml)")
+    p.add_argument("--station", help="station name (overrides the config)")
+    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on")
+    p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (the stage's)")
+    p.add_argument("--record", type=Path, help="write the Rerun recording to this .rrd file")
+    p.set_defaults(func=cmd_daemon)
+
+    p = sub.add_parser("ctl", help="send a request to a running daemon")
+    p.add_argument("op", choices=("status", "align", "identify", "home", "stop", "reset", "target"))
+    p.add_argument("--target", type=float, nargs=2, metavar=("X_PX", "Y_PX"), help="target point in image px")
+    p.add_argument("--station", default="sim1")
+    p.add_argument("--connect", action="append", help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7448)")
+    p.add_argument("--client", action="store_true", help="connect as a Zenoh client (through a router)")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the reply")
+    p.add_argument("--wait", type=float, default=0.0, help="for home/identify/align: wait up to this many s for the end")
+    p.set_defaults(func=cmd_ctl)
 
     p = sub.add_parser("characterize", help="characterise the piezo motors and save the result")
     p.add_argument("--config", type=Path, help="simulation TOML (default: built-in defaults)")

@@ -1,25 +1,30 @@
-"""``nanoalign demo``: start the simulated stage as its own OS process and exercise it over Zenoh.
+"""``nanoalign demo``: the whole system on the simulated stage, as separate OS processes.
 
-It shows the foundation working end to end on loopback: the stage comes up (liveliness), answers
-its info query, executes pulse commands, reports encoder counts and streams camera frames. It
-measures the displacement per pulse at each of the paper's Table 1 voltages over the protocol,
-the frame rate and the frame latency, and prints them next to the paper's figures. The stage
-process is ended by its PID (SIGTERM) and must stop at 0 V.
+1. start the simulated stage process (``nanoalign stage``) and the daemon (``nanoalign daemon``)
+   on free loopback ports, the daemon recording to a Rerun file;
+2. as an operator over Zenoh: home, identify the characteristic matrix, then align the mark to
+   a few target points;
+3. print what the daemon measured next to the simulator's ground truth (the TRUE final error,
+   which only a simulator can know), like the paper's Table 5;
+4. end both processes by their PID (SIGTERM): the stage stops at 0 V, the recording is closed.
 """
 
 from __future__ import annotations
 
 import os
 import signal
-import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from daemon import paper
-from daemon.errors import StageError
+from daemon.errors import NanoalignError
 from daemon.io.config import ZenohConfig
+from daemon.io.ctl import DaemonClient
 from daemon.io.stage_client import StageClient
 from daemon.io.zenoh_session import free_port, open_session
 
@@ -34,6 +39,18 @@ def spawn_stage(config_path: Path | None, port: int, station: str = "sim1", seed
     return subprocess.Popen(cmd + (extra or []), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
+def spawn_daemon(config_path: Path | None, stage_port: int, port: int, station: str = "sim1",
+                 record: Path | None = None, cwd: Path | None = None) -> subprocess.Popen:
+    """Start ``nanoalign daemon`` connecting to the stage and listening on 127.0.0.1:port."""
+    cmd = [sys.executable, "-m", "daemon.cli", "daemon", "--station", station,
+           "--connect", f"tcp/127.0.0.1:{stage_port}", "--listen", f"tcp/127.0.0.1:{port}"]
+    if config_path is not None:
+        cmd += ["--config", str(config_path)]
+    if record is not None:
+        cmd += ["--record", str(record)]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=cwd)
+
+
 def end_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
     """SIGTERM the process by its PID and wait; SIGKILL if it does not end in time."""
     if proc.poll() is None:
@@ -46,70 +63,97 @@ def end_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
     return proc.returncode
 
 
-def measure_steps(client: StageClient, axis: int, volts: list[float], pulses: int) -> dict[float, list[float]]:
-    """Pulse each voltage ``pulses`` times (alternating with its opposite so travel is kept)
-    and return the encoder-measured displacement per pulse (µm)."""
-    steps: dict[float, list[float]] = {v: [] for v in volts}
-    q = client.state.um_per_count if client.state else paper.ENCODER_UM_PER_COUNT
-    for v in volts:
-        for _ in range(pulses):
-            before = client.state.counts[axis]
-            vx, vy = (v, 0.0) if axis == 0 else (0.0, v)
-            seq = client.pulse(vx, vy)
-            st = client.wait_done(seq, timeout_s=2.0)
-            steps[v].append((st.counts[axis] - before) * q)
-    return steps
+def _true_error_nm(truth_client: StageClient, target_px: tuple[float, float], a: np.ndarray) -> np.ndarray:
+    """TRUE remaining stage error (nm): the true mark centre's offset from the target, through A."""
+    t = truth_client.wait_for(lambda c: c.truth.get("frame"), 5.0, "ground truth")
+    b = np.asarray(target_px) - np.asarray(t.mark_center_px)
+    return np.linalg.solve(a, b) * 1e3
 
 
-def run_demo(config_path: Path | None = None, pulses: int = 40) -> int:
-    port = free_port()
+def _wait_up(ctl: DaemonClient, daemon: subprocess.Popen, stage: subprocess.Popen, timeout_s: float) -> dict:
+    """Wait for the daemon's first idle status, failing early when a process has died."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for name, proc in (("daemon", daemon), ("stage", stage)):
+            if proc.poll() is not None:
+                raise NanoalignError(f"the {name} process exited early (code {proc.returncode})")
+        try:
+            return ctl.wait_mode(("idle",), timeout_s=min(1.0, max(0.01, deadline - time.monotonic())))
+        except NanoalignError:
+            if time.monotonic() > deadline:
+                raise
+
+
+def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, float]] | None = None,
+             workdir: Path | None = None, record: bool = True) -> int:
+    work = Path(workdir or tempfile.mkdtemp(prefix="nanoalign-demo-"))
+    work.mkdir(parents=True, exist_ok=True)
+    rrd = work / "demo.rrd" if record else None
+    stage_port, daemon_port = free_port(), free_port()
     t_start = time.monotonic()
-    proc = spawn_stage(config_path, port)
-    print(f"demo: stage process PID {proc.pid} on tcp/127.0.0.1:{port}")
-    session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
-    client = StageClient(session, "sim1")
+    stage = spawn_stage(config_path, stage_port)
+    daemon = spawn_daemon(None, stage_port, daemon_port, record=rrd, cwd=work)
+    print(f"demo: stage PID {stage.pid} (tcp/127.0.0.1:{stage_port}), daemon PID {daemon.pid} "
+          f"(tcp/127.0.0.1:{daemon_port}), working in {work}")
+    session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{daemon_port}", f"tcp/127.0.0.1:{stage_port}")))
+    ctl = DaemonClient(session, "sim1")
+    truth = StageClient(session, "sim1", src="demo-observer", subscribe_frames=False, subscribe_truth=True)
+    a_true = np.asarray(paper.TABLE4_CASE_I)
+    rc = 1
     try:
-        client.wait_alive(timeout_s=20.0)
-        info = client.query_info()
-        print(f"demo: stage up in {time.monotonic() - t_start:.2f} s — {info['kind']} stage, "
-              f"{info['um_per_count'] * 1000:.0f} nm/count, camera {info['camera']['width']}x"
-              f"{info['camera']['height']} @ {info['camera']['frame_rate_hz']} Hz")
-        home_seq = client.send("home")
-        client.wait_for(lambda c: c.state.cmd_seq >= home_seq and c.state.homed, 2.0, "homing")
-        print(f"demo: homed, counts {client.state.counts}")
-
-        print(f"demo: {pulses} pulses per voltage over Zenoh, displacement from the 20 nm scales (µm):")
-        print(f"  {'axis':4} {'V':>6} {'mean':>8} {'SD':>7} {'0-count':>7}   {'paper mean':>10} {'paper SD':>8}")
-        for axis, name in ((0, "x"), (1, "y")):
-            volts = [v for v in sorted(paper.TABLE1[name], key=lambda v: (abs(v), v))]
-            steps = measure_steps(client, axis, volts, pulses)
-            for v in sorted(steps):
-                d = steps[v]
-                pm, ps = paper.TABLE1[name][v]
-                stalls = sum(1 for s in d if s == 0.0)
-                print(f"  {name:4} {v:+6.2f} {statistics.fmean(d):+8.3f} {statistics.stdev(d):7.3f} "
-                      f"{stalls:7d}   {pm:+10.3f} {ps:8.3f}")
-
-        n0, t0 = client.frames_received, time.monotonic()
-        client.wait_for(lambda c: c.frames_received >= n0 + 30, 5.0, "30 frames")
-        rate = (client.frames_received - n0) / (time.monotonic() - t0)
-        lat = sorted(client.frame_latency_s)
-        p50, p99 = lat[len(lat) // 2], lat[min(len(lat) - 1, int(0.99 * len(lat)))]
-        f = client.frame
-        print(f"demo: frames {f.image.shape[1]}x{f.image.shape[0]} {f.pixel_format} at {rate:.1f} Hz, "
-              f"latency p50 {p50 * 1e3:.2f} ms p99 {p99 * 1e3:.2f} ms over {len(lat)} frames")
-
-        seq = client.send("jog", 0.4, 0.0, ttl_s=0.1)
-        ev = client.wait_event("deadman", timeout_s=2.0)
-        print(f"demo: jog without refresh stopped by the dead-man after {ev.held_s * 1e3:.0f} ms (ttl 100 ms)")
-        if client.state.output_v != (0.0, 0.0):
-            raise StageError("output not at 0 V after the dead-man stop")
+        st = _wait_up(ctl, daemon, stage, 60.0)
+        print(f"demo: daemon up in {time.monotonic() - t_start:.1f} s, mode {st['mode']}")
+        ctl.request("home")
+        st = ctl.wait_mode(("idle", "fault"), 30.0, after_tick=st["tick"])
+        print(f"demo: homed, counts {st['counts']}")
+        ctl.request("identify")
+        st = ctl.wait_mode(("idle", "fault"), 120.0, after_tick=st["tick"])
+        if st["mode"] == "fault":
+            raise NanoalignError(f"identification: {st['fault']}")
+        m = np.asarray(st["matrix"])
+        err = np.abs(m - a_true) / np.abs(a_true).max() * 100
+        print(f"demo: characteristic matrix in {st['last_result']['pulses']} pulses: {m.round(5).tolist()} "
+              f"(true {a_true.tolist()}; worst element error {err.max():.3f} % of |A|max)")
+        centre = np.array([383.5, 246.5])
+        targets = targets_px or [tuple(float(v) for v in centre + d)
+                                 for d in ((20.25, -10.5), (-35.0, 14.75), (0.4, 0.7))]
+        print("demo: alignments (the daemon's vision-measured residual, and the simulator's TRUE error):")
+        print(f"  {'target px':>18} {'pulses':>6} {'iters':>5} {'measured nm':>15} {'TRUE nm':>15}  within ±20 nm")
+        ok = True
+        for tgt in targets:
+            ctl.request("align", {"target_px": [float(tgt[0]), float(tgt[1])]})
+            st = ctl.wait_mode(("idle", "fault"), 120.0, after_tick=st["tick"] + 1)
+            r = st["last_result"]
+            if st["mode"] == "fault":
+                print(f"  {f"({tgt[0]:.2f}, {tgt[1]:.2f})":>18}  fault: {st['fault']}")
+                ok = False
+                ctl.request("reset")
+                continue
+            # a frame exposed after the alignment ended
+            truth.truth.pop("frame", None)
+            e = _true_error_nm(truth, tgt, a_true)
+            inside = bool(np.all(np.abs(e) <= 20.0))
+            ok &= inside
+            meas = np.asarray(r["residual_um"]) * 1e3
+            print(f"  {f"({tgt[0]:.2f}, {tgt[1]:.2f})":>18} {r['pulses']:6d} {r['iterations']:5d} "
+                  f"{meas[0]:+7.1f} {meas[1]:+7.1f} {e[0]:+7.1f} {e[1]:+7.1f}  {'yes' if inside else 'NO'}")
+        lat = st.get("lateness_ms") or {}
+        print(f"demo: loop lateness p50 {lat.get('p50', float('nan')):.2f} ms, p99 {lat.get('p99', float('nan')):.2f} ms,"
+              f" overruns {st['overruns']}")
+        rc = 0 if ok else 1
     finally:
-        client.close()
+        ctl.close()
+        truth.close()
         session.close()
-        rc = end_process(proc)
-        out = proc.stdout.read() if proc.stdout else ""
-        last = out.strip().splitlines()[-1] if out.strip() else ""
-        print(f"demo: stage process ended (exit {rc}): {last}")
+        for name, proc in (("daemon", daemon), ("stage", stage)):
+            code = end_process(proc)
+            out = proc.stdout.read() if proc.stdout else ""
+            last = out.strip().splitlines()[-1] if out.strip() else ""
+            print(f"demo: {name} ended (exit {code}): {last}")
+            if code != 0:
+                rc = 1
+                print(out[-3000:])
+    if rrd is not None and rrd.exists():
+        print(f"demo: Rerun recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB): rerun {rrd}")
     print(f"demo: done in {time.monotonic() - t_start:.1f} s")
-    return 0 if rc == 0 else 1
+    return rc

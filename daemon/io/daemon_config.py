@@ -1,0 +1,99 @@
+"""The daemon's configuration (configs/daemon.toml), typed and range-checked at start."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from daemon import paper
+from daemon.errors import ConfigError
+from daemon.io.config import ZenohConfig, load_section, merge, read_toml, rule
+from daemon.io.keys import check_station
+from daemon.vision.config import VisionConfig
+
+
+@dataclass(frozen=True)
+class AlignConfig:
+    """How the daemon aligns (see daemon.control.alignment.AlignmentConfig)."""
+
+    controller: str = rule("greedy", choices=("paper", "greedy", "dp"))
+    #: "estimate": stop on the Kalman fusion of encoder and camera; "encoder": as published
+    stop_on: str = rule("estimate", choices=("estimate", "encoder"))
+    tolerance_um: float = rule(paper.TOLERANCE_UM, gt=0.0, max=10.0)
+    margin_um: float = rule(0.002, min=0.0, max=10.0)
+    confidence: float = rule(0.995, gt=0.5, max=0.999999)
+    max_iterations: int = rule(10, min=1, max=1000)
+    max_pulses: int = rule(300, min=1, max=100000)
+    positioning_max_pulses: int = rule(60, min=1, max=100000)
+    frames_per_measurement: int = rule(2, min=1, max=100)
+    max_missed_frames: int = rule(5, min=0, max=1000)
+    #: the camera's typical position SD through the matrix (µm): the band better controllers aim at
+    vision_sd_um: float = rule(0.002, gt=0.0, max=1.0)
+    adapt_gain: bool = True
+    #: where the mark must end up (x, y) in image px; NaN = the frame's centre
+    target_px: tuple[float, float] = (float("nan"), float("nan"))
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """When the daemon declares a fault, drives 0 V and says so."""
+
+    #: no stage state for this long (or its liveliness token gone): "stage gone"
+    stage_timeout_s: float = rule(0.5, gt=0.0, max=60.0)
+    #: no new frame for this long while a procedure needs the camera: "camera frames lost"
+    frame_timeout_s: float = rule(0.5, gt=0.0, max=60.0)
+    #: a command not confirmed executed within this long: "stage did not execute"
+    command_timeout_s: float = rule(0.5, gt=0.0, max=60.0)
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    #: characteristic matrix file (written by identification, read at start if it exists)
+    matrix_file: str = "nanoalign-matrix.json"
+    #: characterisation file to take the step models from ("" = the paper's Table 1)
+    characterization_file: str = ""
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    station: str = rule("sim1")
+    #: the control period: one pulse per tick at most (the paper's 30 ms driving time)
+    period_s: float = rule(paper.PULSE_PERIOD_S, gt=0.005, max=10.0)
+    #: status publications every n ticks
+    status_every: int = rule(1, min=1, max=1000)
+    #: connects to the stage (7447) and listens for operators (7448), loopback only by default
+    zenoh: ZenohConfig = ZenohConfig(connect=("tcp/127.0.0.1:7447",), listen=("tcp/127.0.0.1:7448",))
+    align: AlignConfig = AlignConfig()
+    faults: FaultConfig = FaultConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
+    vision: VisionConfig = VisionConfig()
+    # the recorder's section is kept raw here and typed by daemon.io.recording
+    recording: dict = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        check_station(self.station)
+
+
+def load_daemon_config(source: Mapping[str, Any] | str | Path | None = None,
+                       overrides: Mapping[str, Any] | None = None) -> tuple[DaemonConfig, str]:
+    """Load the daemon config from a TOML path or a mapping, with ``overrides`` merged over it
+    (command-line options); returns (config, the file's TOML text)."""
+    text = ""
+    if source is None:
+        raw: Mapping[str, Any] = {}
+    elif isinstance(source, (str, Path)):
+        raw = read_toml(source)
+        text = Path(source).read_text(encoding="utf-8")
+    elif isinstance(source, Mapping):
+        raw = source
+    else:
+        raise ConfigError(f"config = {source!r}: expected a path, a mapping or None")
+    raw = merge(raw, overrides or {})
+    recording = raw.pop("recording", {})
+    if not isinstance(recording, Mapping):
+        raise ConfigError(f"recording = {recording!r}: expected a table")
+    cfg = load_section(DaemonConfig, raw)
+    object.__setattr__(cfg, "recording", dict(recording))
+    return cfg, text
