@@ -203,6 +203,7 @@ class Recorder:
         # which takes this lock again in the same thread.
         self._lock = threading.RLock()
         self._queue: collections.deque[Any] = collections.deque()
+        self._ticks_queued = 0  # ticks in the queue (the static record does not count)
         self._wake = threading.Event()
         self._abort = False
         self._frames_seen = 0
@@ -268,13 +269,16 @@ class Recorder:
         with self._lock:
             if self._closed:
                 return False
-            if not force and len(self._queue) >= self.config.queue_max:
-                # drop the oldest *tick* (the static record and the stop sentinel stay)
-                for i, old in enumerate(self._queue):
-                    if isinstance(old, tuple) and isinstance(old[0], TickRecord):
-                        del self._queue[i]
-                        self.dropped += 1
-                        break
+            if not force:
+                if self._ticks_queued >= self.config.queue_max:
+                    # drop the oldest *tick* (the static record stays)
+                    for i, old in enumerate(self._queue):
+                        if isinstance(old, tuple) and isinstance(old[0], TickRecord):
+                            del self._queue[i]
+                            self._ticks_queued -= 1
+                            self.dropped += 1
+                            break
+                self._ticks_queued += 1
             self._queue.append(item)
         self._wake.set()
         if self._closed:
@@ -284,6 +288,7 @@ class Recorder:
                 for i, queued in enumerate(self._queue):
                     if queued is item:
                         del self._queue[i]
+                        self._ticks_queued -= 0 if force else 1
                         return False
         return True
 
@@ -340,6 +345,8 @@ class Recorder:
                     if not self._queue:
                         break
                     item = self._queue.popleft()
+                    if isinstance(item, tuple) and isinstance(item[0], TickRecord):
+                        self._ticks_queued -= 1
                 if isinstance(item, _Stop) or self._abort:
                     self._write_dropped(final=True)
                     return
@@ -443,10 +450,10 @@ class Recorder:
         d = self.dropped
         if d != self._last_dropped:
             self._rec.log("recorder/dropped", self._rr.Scalars(float(d)))
-            if final:
-                self._rec.log("events", self._rr.TextLog(
-                    f"recorder: {d} ticks dropped (queue full at {self.config.queue_max})", level="WARN"))
             self._last_dropped = d
+        if final and d:
+            self._rec.log("events", self._rr.TextLog(
+                f"recorder: {d} ticks dropped (queue full at {self.config.queue_max})", level="WARN"))
 
     def _write_image(self, image: np.ndarray) -> None:
         rr = self._rr

@@ -1,0 +1,299 @@
+"""The Rerun recorder, against real .rrd files read back with rerun.chunk and `rerun rrd verify`."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from daemon.errors import ConfigError
+from daemon.io.recording import Recorder, RerunConfig, load_rerun_config, resolve_path
+from daemon.records import CommandRecord, StaticRecord, TickRecord, VisionRecord
+
+RERUN = str(Path(sys.executable).with_name("rerun"))
+W, H = 96, 64  # a small frame keeps the files and the test fast
+
+
+@pytest.fixture(scope="module")
+def cli_env(tmp_path_factory) -> dict[str, str]:
+    """Environment for the rerun CLI: its own config dir with analytics switched off.
+
+    The CLI (not the SDK) starts Rerun's usage analytics, which read ``analytics.json`` from
+    the XDG config dir; with it disabled nothing is sent.
+    """
+    root = tmp_path_factory.mktemp("rerun-home")
+    env = dict(os.environ, XDG_CONFIG_HOME=str(root / "config"), XDG_DATA_HOME=str(root / "data"))
+    subprocess.run([RERUN, "analytics", "disable"], env=env, check=True, capture_output=True, timeout=60)
+    cfg = json.loads((root / "config" / "rerun" / "analytics.json").read_text())
+    assert cfg["analytics_enabled"] is False
+    return env
+
+
+def verify(path: str | Path, env: dict[str, str]) -> None:
+    out = subprocess.run([RERUN, "rrd", "verify", str(path)], env=env, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def read_rows(path: str | Path) -> dict[str, list[dict]]:
+    """Every row of the file's recording, by entity path (no leading '/'), in tick order."""
+    rows: dict[str, list[dict]] = defaultdict(list)
+    for chunk in RrdReader(path).stream():
+        for row in chunk.to_record_batch().to_pylist():
+            row["static"] = chunk.is_static
+            rows[chunk.entity_path.lstrip("/")].append(row)
+    for r in rows.values():
+        r.sort(key=lambda x: -1 if x.get("tick") is None else x["tick"])
+    return rows
+
+
+def scalars(rows: dict[str, list[dict]], path: str) -> list[float]:
+    return [r["Scalars:scalars"][0] for r in rows[path] if "Scalars:scalars" in r]
+
+
+def static_record(**kw) -> StaticRecord:
+    base = dict(station="t1", period_s=0.03, image_size_px=(W, H), um_per_count=0.02,
+                stage_from_image=((0.28, 0.001), (-0.002, 0.27)), target_px=(47.5, 31.5), tolerance_um=0.02,
+                controller="greedy", config_toml='station = "t1"\nperiod_s = 0.03\n')
+    base.update(kw)
+    return StaticRecord(**base)
+
+
+def frame(i: int) -> np.ndarray:
+    img = np.full((H, W), 180, np.uint8)
+    cv2.circle(img, (40 + i % 8, 30), 12, 40, -1)
+    return img
+
+
+def tick_record(i: int, *, image: bool = True, found: bool = True, events: tuple[str, ...] = (),
+                mode: str = "aligning") -> TickRecord:
+    v = VisionRecord(frame_seq=i, found=found, reason="" if found else "no edge points",
+                     center_px=(40.0 + 0.25 * i, 30.0) if found else (math.nan, math.nan), radius_px=12.0,
+                     covariance_px2=((4e-4, 1e-5), (1e-5, 9e-4)), rms_residual_px=0.05, coverage=0.95,
+                     n_edge_points=240, elapsed_ms=3.0)
+    return TickRecord(
+        tick=i, t_s=0.03 * i, stamp_ns=1_700_000_000_000_000_000 + 30_000_000 * i + 7, lateness_ms=0.01 * i,
+        busy_ms=1.5, overruns=i // 10, mode=mode, counts=(i, -2 * i), position_um=(0.02 * i, -0.04 * i),
+        output_v=(0.3, -0.3), state_age_ms=2.0, frame_seq=i, image=frame(i) if image else None,
+        vision=v, target_px=(47.5, 31.5), error_um=(0.5 - 0.01 * i, 0.25), estimate_um=(0.02 * i, -0.04 * i),
+        estimate_sd_um=(0.003, 0.004), command=CommandRecord(seq=i, op="pulse", vx=0.3, vy=-0.35, on_s=0.03,
+                                                             ttl_s=0.1),
+        events=events)
+
+
+def config(tmp_path: Path, **kw) -> RerunConfig:
+    return RerunConfig(**{"path": str(tmp_path / "run.rrd"), **kw})
+
+
+# ------------------------------------------------------------------ config
+
+
+@pytest.mark.parametrize("mapping, key", [
+    ({"image_format": "png"}, "recording.image_format"),
+    ({"queue_max": 0}, "recording.queue_max"),
+    ({"jpeg_quality": 101}, "recording.jpeg_quality"),
+    ({"flush_tick_s": 0}, "recording.flush_tick_s"),
+    ({"grpc_port": 70000}, "recording.grpc_port"),
+    ({"path": "runs/{date}.rrd"}, "recording.path"),
+    ({"grpc_bind": " "}, "recording.grpc_bind"),
+    ({"imgae_every_n": 3}, "recording.imgae_every_n"),
+])
+def test_bad_config_names_the_key(mapping, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load_rerun_config(mapping)
+
+
+def test_config_defaults_bind_loopback():
+    cfg = load_rerun_config({})
+    assert cfg.grpc_bind == "127.0.0.1"
+    assert cfg.path == ""
+
+
+def test_resolve_path_fills_station_and_utc_time():
+    assert resolve_path("runs/{station}-{time}.rrd", "s1", now_s=0.0) == "runs/s1-19700101T000000Z.rrd"
+
+
+# ------------------------------------------------------------------ recordings
+
+
+def test_ticks_round_trip(tmp_path, cli_env):
+    n, every = 25, 4
+    events = {3: ("warn: request align ignored: mode idle",), 7: ("error: fault: stage gone; stage commanded to 0 V",),
+              8: ("something without a level",)}
+    rec = Recorder(config(tmp_path, image_every_n=every, jpeg_quality=90), station="t1")
+    assert rec.active and rec.path == str(tmp_path / "run.rrd")
+    rec.log_static(static_record())
+    for i in range(n):
+        assert rec.log_tick(tick_record(i, found=i % 6 != 5, events=events.get(i, ()),
+                                        mode="idle" if i < 10 else "aligning"))
+    assert rec.close(timeout_s=10.0)
+    assert (rec.logged, rec.dropped, rec.errors) == (n, 0, 0)
+    verify(rec.path, cli_env)
+
+    rows = read_rows(rec.path)
+    # one row per tick, on both timelines, values as given
+    lat = rows["loop/lateness_ms"]
+    assert [r["tick"] for r in lat] == list(range(n))
+    assert [r["time"].value for r in lat] == [1_700_000_000_000_000_000 + 30_000_000 * i + 7 for i in range(n)]
+    assert scalars(rows, "loop/lateness_ms") == pytest.approx([0.01 * i for i in range(n)])
+    assert scalars(rows, "stage/counts/y") == [-2.0 * i for i in range(n)]
+    assert scalars(rows, "stage/position_um/x") == pytest.approx([0.02 * i for i in range(n)])
+    assert scalars(rows, "control/command/vy") == [-0.35] * n
+    assert scalars(rows, "control/estimate_sd_um/y") == [0.004] * n
+    assert scalars(rows, "loop/overruns") == [float(i // 10) for i in range(n)]
+
+    # vision: found flag every frame, centre and SD only when found, reason when not
+    found = [i % 6 != 5 for i in range(n)]
+    assert scalars(rows, "vision/found") == [1.0 if f else 0.0 for f in found]
+    assert scalars(rows, "vision/center_px/x") == pytest.approx([40.0 + 0.25 * i for i in range(n) if found[i]])
+    assert scalars(rows, "vision/sd_px/y") == pytest.approx([0.03] * sum(found))
+    assert [r["tick"] for r in rows["vision/reason"]] == [i for i in range(n) if not found[i]]
+    assert {r["TextLog:level"][0] for r in rows["vision/reason"]} == {"WARN"}
+
+    # overlays on the image, shifted to Rerun's pixel-corner convention
+    centres = [r for r in rows["camera/image/center"] if "Points2D:positions" in r]
+    assert centres[0]["Points2D:positions"][0] == pytest.approx([40.5, 30.5])
+    cleared = [r["tick"] for r in rows["camera/image/center"] if "Clear:is_recursive" in r]
+    assert cleared == [i for i in range(n) if not found[i]]
+    circle = [r for r in rows["camera/image/circle"] if "Ellipses2D:half_sizes" in r][0]
+    assert circle["Ellipses2D:half_sizes"][0] == pytest.approx([12.0, 12.0])
+    target = rows["camera/image/target"]
+    assert len(target) == 1 and target[0]["Points2D:positions"][0] == pytest.approx([48.0, 32.0])
+
+    # images at the configured rate, decodable JPEG of the frame's size
+    images = rows["camera/image"]
+    assert [r["tick"] for r in images] == list(range(0, n, every))
+    assert rec.images == len(images)
+    jpeg = np.frombuffer(bytes(images[0]["EncodedImage:blob"][0]), np.uint8)
+    decoded = cv2.imdecode(jpeg, cv2.IMREAD_GRAYSCALE)
+    assert decoded.shape == (H, W)
+    assert np.abs(decoded.astype(int) - frame(0).astype(int)).mean() < 3.0
+
+    # mode changes and events with their levels
+    assert [(r["tick"], r["TextLog:text"][0]) for r in rows["loop/mode"]] == [(0, "mode idle"), (10, "mode aligning")]
+    ev = [(r["tick"], r["TextLog:level"][0], r["TextLog:text"][0]) for r in rows["events"]]
+    assert ev == [(3, "WARN", "request align ignored: mode idle"),
+                  (7, "ERROR", "fault: stage gone; stage commanded to 0 V"),
+                  (8, "INFO", "something without a level")]
+
+    # constants, once, static
+    toml = rows["config/toml"]
+    assert len(toml) == 1 and toml[0]["static"]
+    assert toml[0]["TextDocument:text"][0] == 'station = "t1"\nperiod_s = 0.03\n'
+    assert "greedy" in rows["config/summary"][0]["TextDocument:text"][0]
+    tensor = rows["calibration/stage_from_image"][0]["Tensor:data"][0]
+    assert tensor["shape"] == [2, 2]
+    bounds = rows["camera/image/bounds"][0]
+    assert bounds["static"] and bounds["Boxes2D:half_sizes"][0] == pytest.approx([W / 2, H / 2])
+
+
+def test_raw_images_and_no_images(tmp_path, cli_env):
+    rec = Recorder(config(tmp_path, image_every_n=1, image_format="raw"))
+    for i in range(3):
+        rec.log_tick(tick_record(i))
+    rec.close()
+    verify(rec.path, cli_env)
+    images = read_rows(rec.path)["camera/image"]
+    assert len(images) == 3
+    assert "Image:buffer" in images[0] and len(images[0]["Image:buffer"][0]) == W * H
+
+    off = Recorder(RerunConfig(path=str(tmp_path / "off.rrd"), image_every_n=0))
+    for i in range(3):
+        off.log_tick(tick_record(i))
+    off.close()
+    rows = read_rows(off.path)
+    assert "camera/image" not in rows and len(rows["loop/lateness_ms"]) == 3
+
+
+def test_recorder_without_ticks_still_writes_a_valid_file(tmp_path, cli_env):
+    rec = Recorder(config(tmp_path))
+    rec.log_static(static_record(stage_from_image=None, target_px=None))
+    assert rec.close()
+    verify(rec.path, cli_env)
+    rows = read_rows(rec.path)
+    assert "loop/lateness_ms" not in rows and "calibration/stage_from_image" not in rows
+    assert rows["config/toml"][0]["static"]
+
+    bare = Recorder(RerunConfig(path=str(tmp_path / "sub" / "bare.rrd")))
+    bare.close()
+    verify(bare.path, cli_env)
+
+
+def test_full_queue_drops_the_oldest_and_counts_without_blocking(tmp_path, cli_env):
+    rec = Recorder(config(tmp_path, queue_max=5, image_every_n=0))
+    # Holding the queue's lock stalls the background thread (it pops under that lock) while this
+    # thread, re-entering the RLock, keeps queueing: the recorder must drop instead of waiting.
+    with rec._lock:
+        assert rec.log_static(static_record())
+        for i in range(20):
+            assert rec.log_tick(tick_record(i, image=False))
+        assert rec.dropped == 15
+    assert rec.close()
+    verify(rec.path, cli_env)
+    rows = read_rows(rec.path)
+    assert [r["tick"] for r in rows["loop/lateness_ms"]] == list(range(15, 20))  # the newest survive
+    assert rows["config/toml"][0]["static"]  # the static record is never dropped
+    assert scalars(rows, "recorder/dropped")[-1] == 15.0
+    assert any("15 ticks dropped" in r["TextLog:text"][0] for r in rows["events"])
+
+
+def test_close_is_idempotent_and_later_ticks_are_refused(tmp_path, cli_env):
+    rec = Recorder(config(tmp_path))
+    rec.log_tick(tick_record(0, image=False))
+    assert rec.close() and rec.close()
+    assert rec.log_tick(tick_record(1, image=False)) is False
+    verify(rec.path, cli_env)
+    assert len(read_rows(rec.path)["loop/lateness_ms"]) == 1
+
+
+def test_disabled_or_sinkless_recorder_is_inactive(tmp_path):
+    for cfg in (RerunConfig(enabled=False, path=str(tmp_path / "x.rrd")), RerunConfig()):
+        rec = Recorder(cfg)
+        assert not rec.active
+        assert rec.log_tick(tick_record(0)) is False
+        assert rec.close() and rec.close()
+    assert not (tmp_path / "x.rrd").exists()
+
+
+def _listening_addresses(port: int) -> set[str]:
+    out = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        ip_hex, port_hex = local.split(":")
+        if state == "0A" and int(port_hex, 16) == port:  # 0A = LISTEN
+            out.add(socket.inet_ntoa(bytes.fromhex(ip_hex)[::-1]))
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="needs Linux /proc/net/tcp")
+def test_grpc_server_binds_loopback_and_a_busy_port_is_a_config_error(tmp_path):
+    port = _free_port()
+    rec = Recorder(RerunConfig(serve_grpc=True, grpc_port=port, path=str(tmp_path / "g.rrd")))
+    try:
+        assert rec.grpc_uri == f"rerun+http://127.0.0.1:{port}/proxy"
+        deadline = time.monotonic() + 10.0
+        while not _listening_addresses(port) and time.monotonic() < deadline:
+            # the server starts in its own thread: poll for the listening socket, with a deadline
+            socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
+        assert _listening_addresses(port) == {"127.0.0.1"}
+        with pytest.raises(ConfigError, match=r"recording\.grpc_port"):
+            Recorder(RerunConfig(serve_grpc=True, grpc_port=port))
+    finally:
+        rec.close()
