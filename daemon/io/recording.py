@@ -1,7 +1,8 @@
 """The Rerun recorder: every loop tick to an .rrd file and/or a live viewer, off the control thread.
 
 The loop hands one ``TickRecord`` per tick to ``Recorder.log_tick``, which only appends it to a
-bounded queue (a few microseconds, never blocks); a background thread makes every Rerun call:
+bounded queue (about a microsecond, never blocks, does not even wake the background thread); a
+background thread, polling the queue every ``flush_tick_s``, makes every Rerun call:
 it sets the tick's time (``tick`` sequence, ``time`` wall-clock timestamp from ``stamp_ns``,
 ``loop_s`` the tick's deadline on the daemon's clock) and logs the tick's values. When the
 queue is full the *oldest* queued tick is dropped and counted (``Recorder.dropped``, also
@@ -47,7 +48,8 @@ Shutdown: ``close()`` drains the queue, flushes and disconnects, so the file get
 footer and ``rerun rrd verify`` passes. It is idempotent and re-entrant (safe to call again
 from a SIGTERM-triggered shutdown path, or from a signal handler that interrupted
 ``log_tick``). A process killed without ``close`` keeps what was flushed, up to about
-``flush_tick_s`` before the kill, but the file lacks its footer.
+2 x ``flush_tick_s`` before the kill (the thread's poll plus Rerun's batcher), but the file lacks
+its footer.
 """
 
 from __future__ import annotations
@@ -102,7 +104,8 @@ class RerunConfig:
     image_every_n: int = rule(10, min=0, max=1_000_000)
     image_format: str = rule("jpeg", choices=("jpeg", "raw"))
     jpeg_quality: int = rule(85, min=1, max=100)
-    #: Rerun's chunk batcher flush period (s): at most this much is lost on a crash
+    #: Rerun's chunk batcher flush period and the recorder thread's poll period (s): a crash
+    #: loses about twice this much
     flush_tick_s: float = rule(0.05, gt=0.0, max=10.0)
     #: ticks queued for the background thread before the oldest are dropped
     queue_max: int = rule(512, min=1, max=1_000_000)
@@ -167,6 +170,13 @@ def _check_port_free(bind: str, port: int) -> None:
             s.bind((bind, port))
     except OSError as exc:
         raise ConfigError(f"recording.grpc_port = {port}: cannot listen on {bind}:{port} ({exc})") from exc
+
+
+def _yield_gil() -> None:
+    # A tick is ~1 ms of Python holding the GIL; the control thread waking meanwhile would wait
+    # for it (up to the 5 ms switch interval). Releasing the GIL a few times per tick bounds
+    # that wait to a fraction of a millisecond, for a few µs of syscalls.
+    time.sleep(0)
 
 
 class _Stop:
@@ -280,7 +290,11 @@ class Recorder:
                             break
                 self._ticks_queued += 1
             self._queue.append(item)
-        self._wake.set()
+            urgent = force or self._ticks_queued * 2 >= self.config.queue_max
+        if urgent:
+            # Waking the thread costs a futex syscall (~30 µs on a VM); otherwise it polls
+            # every flush_tick_s, so a tick waits at most that long before it is logged.
+            self._wake.set()
         if self._closed:
             # a signal handler ran close() while this call was in progress: the item may sit
             # behind the stop sentinel, where it would never be written
@@ -338,7 +352,7 @@ class Recorder:
     # ------------------------------------------------------------------ background thread
     def _run(self) -> None:
         while True:
-            self._wake.wait()
+            self._wake.wait(self.config.flush_tick_s)
             self._wake.clear()
             while True:
                 with self._lock:
@@ -418,12 +432,14 @@ class Recorder:
         if r.frame_seq is not None and r.frame_seq != self._last_frame_seq:
             self._scalar("camera/frame_seq", r.frame_seq)
             self._last_frame_seq = r.frame_seq
+        _yield_gil()
 
         # sense
         if log_image and r.image is not None:
             self._write_image(r.image)
         if r.vision is not None:
             self._write_vision(r.vision)
+        _yield_gil()
         if r.target_px is not None and r.target_px != self._last_target:
             log("camera/image/target", rr.Points2D([[r.target_px[0] + 0.5, r.target_px[1] + 0.5]],
                                                    radii=4.0, colors=[_TARGET_COLOR], labels=["target"]))
@@ -445,6 +461,7 @@ class Recorder:
             lvl = _LEVELS.get(level.strip().lower())
             log("events", rr.TextLog(ev if lvl is None else text, level=lvl or "INFO"))
         self._write_dropped(final=False)
+        _yield_gil()
 
     def _write_dropped(self, final: bool) -> None:
         d = self.dropped
