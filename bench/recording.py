@@ -10,7 +10,9 @@ machine's noise), and a ratio to a baseline measured in the same process:
   ``close()`` has flushed) with JPEG images every 10th frame and with none, against the 33 Hz
   the loop produces;
 - a 33 Hz absolute-deadline loop's wake-up lateness with a recorder fed by it, against the same
-  loop with no recorder (the recorder's thread shares the GIL with the loop).
+  loop with no recorder (the recorder's thread shares the GIL with the loop), and ``log_tick``
+  in that loop against ``queue.put_nowait`` in the same loop (after a 30 ms sleep both run on
+  cold caches, so they cost more than in a tight loop).
 
 Frames are the simulated camera's 768 x 494 mono8 frames, ticks carry every field.
 
@@ -125,6 +127,7 @@ def _paced_loop(seconds: float, recorder: Recorder | None, frames: list[np.ndarr
     """A 33 Hz loop on absolute deadlines; returns (lateness ms per tick, log_tick µs per tick)."""
     lateness, cost = [], []
     n = int(seconds / PERIOD_S)
+    q: queue.Queue = queue.Queue()
     start = time.perf_counter()
     for i in range(n):
         deadline = start + (i + 1) * PERIOD_S
@@ -132,20 +135,23 @@ def _paced_loop(seconds: float, recorder: Recorder | None, frames: list[np.ndarr
         if deadline > now:
             time.sleep(deadline - now)
         lateness.append((time.perf_counter() - deadline) * 1e3)
+        r = _tick(i, frames[i % len(frames)])
+        a = time.perf_counter()
         if recorder is not None:
-            r = _tick(i, frames[i % len(frames)])
-            a = time.perf_counter()
             recorder.log_tick(r)
-            cost.append((time.perf_counter() - a) * 1e6)
+        else:
+            q.put_nowait(r)  # the baseline: a plain queue, nobody reading it
+        cost.append((time.perf_counter() - a) * 1e6)
     return lateness, cost
 
 
 def bench_paced(reps: int, tmp: str, seconds: float) -> dict[str, tuple[float, float, float]]:
     frames = _frames(10)
     out: dict[str, list[float]] = {"late_p50_rec": [], "late_p99_rec": [], "late_p50_none": [],
-                                   "late_p99_none": [], "log_tick_us": [], "log_tick_p99_us": []}
+                                   "late_p99_none": [], "log_tick_us": [], "log_tick_p99_us": [], "put_us": []}
     for r in range(reps):
-        lat, _ = _paced_loop(seconds, None, frames)
+        lat, cost = _paced_loop(seconds, None, frames)
+        out["put_us"].append(float(np.percentile(cost, 50)))
         out["late_p50_none"].append(float(np.percentile(lat, 50)))
         out["late_p99_none"].append(float(np.percentile(lat, 99)))
         rec = Recorder(_config(tmp, f"paced{r}.rrd", image_every_n=10))
@@ -186,6 +192,7 @@ def main() -> None:
         print(f"  wake-up lateness without recorder  p50 {_fmt(p['late_p50_none'], 3)} ms, p99 {_fmt(p['late_p99_none'], 3)} ms")
         print(f"  wake-up lateness with recorder     p50 {_fmt(p['late_p50_rec'], 3)} ms, p99 {_fmt(p['late_p99_rec'], 3)} ms")
         print(f"  log_tick at 33 Hz                  p50 {_fmt(p['log_tick_us'])} µs, p99 {_fmt(p['log_tick_p99_us'])} µs")
+        print(f"  queue.put_nowait at 33 Hz          p50 {_fmt(p['put_us'])} µs   ratio {p['log_tick_us'][0] / p['put_us'][0]:.1f}x")
 
 
 if __name__ == "__main__":

@@ -207,6 +207,7 @@ class Recorder:
         self.logged = 0
         self.images = 0
         self._closed = False
+        self._closing = False
         self._drained = True
         self._close_lock = threading.RLock()
         # RLock: a signal handler that interrupts log_tick in the main thread may call close(),
@@ -310,11 +311,15 @@ class Recorder:
         """Write what is queued, flush, disconnect (the file gets its footer). Idempotent.
 
         Waits at most ``timeout_s`` for the queue to drain; ticks still queued after that are
-        counted as dropped. Returns True when everything queued was written.
+        counted as dropped and the file is closed without them. Returns True when everything
+        queued was written (a re-entrant call from a signal handler returns at once).
         """
         with self._close_lock:
-            if self._closed:
+            # _closing, not _closed: a signal handler re-entering close() while this very call
+            # is under way (same thread, RLock) must return, not close a second time
+            if self._closing:
                 return self._drained
+            self._closing = True
             if not self.active:
                 self._closed = True
                 return True
@@ -361,7 +366,9 @@ class Recorder:
                     item = self._queue.popleft()
                     if isinstance(item, tuple) and isinstance(item[0], TickRecord):
                         self._ticks_queued -= 1
-                if isinstance(item, _Stop) or self._abort:
+                if self._abort:  # close() gave up waiting and has disconnected the stream
+                    return
+                if isinstance(item, _Stop):
                     self._write_dropped(final=True)
                     return
                 try:

@@ -297,3 +297,14 @@ def test_grpc_server_binds_loopback_and_a_busy_port_is_a_config_error(tmp_path):
             Recorder(RerunConfig(serve_grpc=True, grpc_port=port))
     finally:
         rec.close()
+
+
+def test_close_gives_up_on_a_stuck_writer_and_still_leaves_a_valid_file(tmp_path, cli_env):
+    rec = Recorder(config(tmp_path, image_every_n=0))
+    with rec._lock:  # the background thread cannot take a record: it is "stuck"
+        for i in range(4):
+            rec.log_tick(tick_record(i, image=False))
+        assert rec.close(timeout_s=0.2) is False
+        assert rec.dropped == 4
+    verify(rec.path, cli_env)
+    assert "loop/lateness_ms" not in read_rows(rec.path)
