@@ -121,11 +121,12 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
         print(f"  {'target px':>18} {'pulses':>6} {'iters':>5} {'measured nm':>15} {'TRUE nm':>15}  within ±20 nm")
         ok = True
         for tgt in targets:
+            label = f"({tgt[0]:.2f}, {tgt[1]:.2f})"
             ctl.request("align", {"target_px": [float(tgt[0]), float(tgt[1])]})
             st = ctl.wait_mode(("idle", "fault"), 120.0, after_tick=st["tick"] + 1)
             r = st["last_result"]
             if st["mode"] == "fault":
-                print(f"  {f"({tgt[0]:.2f}, {tgt[1]:.2f})":>18}  fault: {st['fault']}")
+                print(f"  {label:>18}  fault: {st['fault']}")
                 ok = False
                 ctl.request("reset")
                 continue
@@ -135,7 +136,7 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
             inside = bool(np.all(np.abs(e) <= 20.0))
             ok &= inside
             meas = np.asarray(r["residual_um"]) * 1e3
-            print(f"  {f"({tgt[0]:.2f}, {tgt[1]:.2f})":>18} {r['pulses']:6d} {r['iterations']:5d} "
+            print(f"  {label:>18} {r['pulses']:6d} {r['iterations']:5d} "
                   f"{meas[0]:+7.1f} {meas[1]:+7.1f} {e[0]:+7.1f} {e[1]:+7.1f}  {'yes' if inside else 'NO'}")
         lat = st.get("lateness_ms") or {}
         print(f"demo: loop lateness p50 {lat.get('p50', float('nan')):.2f} ms, p99 {lat.get('p99', float('nan')):.2f} ms,"

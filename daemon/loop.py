@@ -191,6 +191,8 @@ class Daemon:
             raise NanoalignError(f"busy {self.mode}: send stop first")
         if req.op == "align" and self.matrix is None:
             raise NanoalignError("no characteristic matrix: run identify first")
+        if req.op == "align" and req.target_px is None and self.target_px is None:
+            raise NanoalignError("no target point yet (no camera frame seen): give target_px")
         if req.target_px is not None:
             w, h = self._image_size()
             x, y = req.target_px
@@ -328,8 +330,8 @@ class Daemon:
 
     def _default_target(self, shape: tuple[int, ...]) -> tuple[float, float]:
         t = self.config.align.target_px
-        if all(math.isfinite(v) for v in t):
-            return t
+        if t:
+            return (t[0], t[1])
         return ((shape[1] - 1) / 2.0, (shape[0] - 1) / 2.0)
 
     def _take_requests(self) -> None:

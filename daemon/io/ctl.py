@@ -59,17 +59,22 @@ class DaemonClient:
             raise NanoalignError(f"{op} refused: {text}")
         raise NanoalignError(f"no daemon answered on {key} (not running, or access denied)")
 
-    def wait_mode(self, modes: tuple[str, ...], timeout_s: float, after_tick: int = 0) -> dict[str, Any]:
-        """Wait on the published status until the mode is one of ``modes`` after tick ``after_tick``."""
+    def wait_status(self, predicate, timeout_s: float, what: str) -> dict[str, Any]:
+        """Wait on the published status until ``predicate(status)`` holds; NanoalignError on timeout."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while True:
                 st = self.status
-                if st is not None and st["mode"] in modes and st["tick"] > after_tick:
+                if st is not None and predicate(st):
                     return st
                 left = deadline - time.monotonic()
                 if left <= 0:
                     mode = st["mode"] if st else "unknown (no status received)"
                     fault = f" ({st['fault']})" if st and st.get("fault") else ""
-                    raise NanoalignError(f"timed out after {timeout_s} s waiting for mode {modes}: mode {mode}{fault}")
+                    raise NanoalignError(f"timed out after {timeout_s} s waiting for {what}: mode {mode}{fault}")
                 self._cond.wait(left)
+
+    def wait_mode(self, modes: tuple[str, ...], timeout_s: float, after_tick: int = 0) -> dict[str, Any]:
+        """Wait until the published mode is one of ``modes`` at a tick after ``after_tick``."""
+        return self.wait_status(lambda st: st["mode"] in modes and st["tick"] > after_tick, timeout_s,
+                                f"mode {modes}")

@@ -32,8 +32,14 @@ class AlignConfig:
     #: the camera's typical position SD through the matrix (µm): the band better controllers aim at
     vision_sd_um: float = rule(0.002, gt=0.0, max=1.0)
     adapt_gain: bool = True
-    #: where the mark must end up (x, y) in image px; NaN = the frame's centre
-    target_px: tuple[float, float] = (float("nan"), float("nan"))
+    #: where the mark must end up (x, y) in image px; empty = the frame's centre
+    target_px: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if len(self.target_px) not in (0, 2):
+            raise ConfigError(f"align.target_px = {list(self.target_px)!r}: expected [] or [x, y] (px)")
+        if self.margin_um >= self.tolerance_um:
+            raise ConfigError(f"align.margin_um = {self.margin_um!r}: expected below tolerance_um = {self.tolerance_um!r}")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,178 @@
+"""The daemon, the stage process and an operator in three OS processes over Zenoh on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import textwrap
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daemon import paper
+from daemon.control import identify_characteristic_matrix
+from daemon.demo import end_process, spawn_daemon, spawn_stage
+from daemon.errors import NanoalignError
+from daemon.io.calibration import save_characteristic_matrix
+from daemon.io.config import ZenohConfig
+from daemon.io.ctl import DaemonClient
+from daemon.io.stage_client import StageClient
+from daemon.io.zenoh_session import free_port, open_session
+
+pytestmark = pytest.mark.system
+A = np.asarray(paper.TABLE4_CASE_I)
+CENTRE = (383.5, 246.5)
+
+
+@dataclass
+class Station:
+    ctl: DaemonClient
+    observer: StageClient
+    daemon: object
+    stage: object
+    workdir: Path
+
+
+def _write_matrix(path: Path) -> None:
+    # an identification from exact moves of the simulator's own matrix: a good calibration file
+    moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0], [5.0, 5.0]])
+    save_characteristic_matrix(path, identify_characteristic_matrix(moves, moves @ A.T))
+
+
+@pytest.fixture()
+def station(tmp_path: Path, request) -> Iterator[Station]:
+    opts = getattr(request, "param", {})
+    stage_cfg = tmp_path / "sim.toml"
+    stage_cfg.write_text(textwrap.dedent(opts.get("stage_toml", "")))
+    daemon_cfg = tmp_path / "daemon.toml"
+    daemon_cfg.write_text(textwrap.dedent(opts.get("daemon_toml", "")))
+    if opts.get("matrix", True):
+        _write_matrix(tmp_path / "nanoalign-matrix.json")
+    sp, dp = free_port(), free_port()
+    stage = spawn_stage(stage_cfg, sp, seed=opts.get("seed", 1))
+    daemon = spawn_daemon(daemon_cfg, sp, dp, cwd=tmp_path)
+    session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}", f"tcp/127.0.0.1:{sp}")))
+    ctl = DaemonClient(session, "sim1")
+    observer = StageClient(session, "sim1", src="test-observer", subscribe_frames=False, subscribe_truth=True)
+    try:
+        ctl.wait_mode(("idle",), timeout_s=60.0)
+        observer.wait_alive(30.0)
+        if opts.get("wait_frame", True):
+            ctl.wait_status(lambda s: s["target_px"] is not None, 10.0, "a first frame")
+        yield Station(ctl, observer, daemon, stage, tmp_path)
+    finally:
+        ctl.close()
+        observer.close()
+        session.close()
+        for p in (daemon, stage):
+            end_process(p)
+            if p.stdout:
+                p.stdout.close()
+
+
+def _true_error_nm(observer: StageClient, target_px) -> np.ndarray:
+    observer.truth.pop("frame", None)
+    t = observer.wait_for(lambda c: c.truth.get("frame"), 5.0, "ground truth")
+    return np.linalg.solve(A, np.asarray(target_px) - np.asarray(t.mark_center_px)) * 1e3
+
+
+def test_align_to_targets_truly_within_20_nm(station: Station) -> None:
+    ctl = station.ctl
+    st = ctl.request("status")
+    assert st["mode"] == "idle" and st["matrix"] is not None and st["target_px"] == list(CENTRE)
+    for target in ((400.25, 240.5), (371.0, 255.75)):
+        assert ctl.request("align", {"target_px": list(target)})["ok"]
+        st = ctl.wait_mode(("idle", "fault"), 60.0, after_tick=st["tick"] + 1)
+        assert st["mode"] == "idle", st["fault"]
+        r = st["last_result"]
+        assert r["op"] == "align" and r["success"] and r["pulses"] > 0
+        assert np.all(np.abs(r["residual_um"]) <= 0.020)
+        assert np.all(np.abs(_true_error_nm(station.observer, target)) <= 20.0)
+
+
+@pytest.mark.parametrize("station", [{"matrix": False}], indirect=True)
+def test_identify_then_align(station: Station) -> None:
+    ctl = station.ctl
+    with pytest.raises(NanoalignError, match="no characteristic matrix"):
+        ctl.request("align")
+    st = ctl.request("status")
+    ctl.request("identify")
+    st = ctl.wait_mode(("idle", "fault"), 120.0, after_tick=st["tick"] + 1)
+    assert st["mode"] == "idle", st["fault"]
+    m = np.asarray(st["matrix"])
+    assert np.max(np.abs(m - A)) / np.abs(A).max() < 1e-3  # within 0.1 % of the true matrix
+    saved = json.loads((station.workdir / "nanoalign-matrix.json").read_text())
+    assert saved["kind"] == "characteristic_matrix"
+    ctl.request("align", {"target_px": [390.0, 250.0]})
+    st = ctl.wait_mode(("idle", "fault"), 60.0, after_tick=st["tick"] + 1)
+    assert st["mode"] == "idle" and st["last_result"]["success"], st
+
+
+@pytest.mark.parametrize(
+    ("op", "body", "message"),
+    [
+        ("align", b"{not json", "not JSON"),
+        ("align", b'{"target_px": [1.0]}', "target_px"),
+        ("align", b'{"target_px": [NaN, 3.0]}', "target_px"),
+        ("align", b'{"target_px": [5000.0, 10.0]}', "outside the 768x494 image"),
+        ("align", b'{"speed": 3}', "unknown field"),
+        ("target", b"", "expected a body"),
+        ("fly", b"", "unknown request"),
+    ],
+)
+def test_bad_requests_get_a_clear_error_and_change_nothing(station: Station, op, body, message) -> None:
+    ctl = station.ctl
+    before = ctl.request("status")
+    replies = list(ctl.session.get(f"nanoalign/sim1/api/{op}", payload=body, timeout=5.0))
+    assert len(replies) == 1 and replies[0].err is not None
+    assert message in json.loads(replies[0].err.payload.to_bytes())["error"]
+    after = ctl.request("status")
+    assert after["mode"] == "idle" and after["target_px"] == before["target_px"]
+    assert after["counts"] == before["counts"]
+
+
+def test_stage_killed_mid_alignment_faults_and_says_so(station: Station) -> None:
+    ctl = station.ctl
+    st = ctl.request("status")
+    ctl.request("align", {"target_px": [700.0, 400.0]})  # a long move: still aligning when killed
+    ctl.wait_mode(("aligning",), 10.0, after_tick=st["tick"])
+    os.kill(station.stage.pid, signal.SIGKILL)
+    st = ctl.wait_mode(("fault",), 10.0)
+    assert "stage gone" in st["fault"]
+    with pytest.raises(NanoalignError, match="in fault"):
+        ctl.request("align")
+    ctl.request("reset")
+    assert ctl.wait_mode(("idle",), 10.0)["mode"] == "idle"
+
+
+@pytest.mark.parametrize("station", [{"stage_toml": "[stage]\nstart_um = [300.0, 0.0]\n"}], indirect=True)
+def test_mark_out_of_view_faults(station: Station) -> None:
+    ctl = station.ctl
+    st = ctl.request("status")
+    ctl.request("align")
+    st = ctl.wait_mode(("fault",), 20.0, after_tick=st["tick"])
+    assert "mark not found" in st["fault"]
+    station.observer.wait_event("stopped", 5.0)  # the daemon commanded 0 V
+
+
+@pytest.mark.parametrize("station", [{"stage_toml": "[camera]\nframe_rate_hz = 0.5\n", "wait_frame": False}],
+                         indirect=True)
+def test_camera_frames_lost_faults(station: Station) -> None:
+    ctl = station.ctl
+    st = ctl.wait_status(lambda s: s["target_px"] is not None, 10.0, "a first frame")
+    ctl.request("align")
+    st = ctl.wait_mode(("fault",), 20.0, after_tick=st["tick"])
+    assert "camera frames lost" in st["fault"]
+
+
+def test_sigterm_stops_the_daemon_cleanly(station: Station) -> None:
+    d = station.daemon
+    os.kill(d.pid, signal.SIGTERM)
+    assert d.wait(timeout=20) == 0
+    assert "stage commanded to 0 V" in d.stdout.read()
+    ev = station.observer.wait_event("stopped", 5.0)
+    assert ev.kind == "stopped"
