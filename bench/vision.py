@@ -328,7 +328,28 @@ Times on one thread (`cv2.setNumThreads(1)`), shared 2-core VM.
 """
 
 SECTION_TAIL = """
-What the figures say: see the notes under the table in the commit that last wrote it.
+What the figures say (100 frames per condition, the run above):
+- No failures, no wrong answers: every frame's centre is within 0.07 px of the truth.
+- Circles: RMS error 1.1-1.5x the Cramér-Rao bound wherever noise dominates (read noise 2-10,
+  blur, contrast 20, bright, uneven light); dust 1.8x and partial marks 1.5x (fewer clean edge
+  points than the bound's model assumes). "clean" is 0.0008 px: the pipeline's own systematic
+  floor (interpolation, the logistic edge model), far below any other condition.
+- Short of the targets: over all circle conditions the RMS is 0.012 px, not 0.010, and
+  "contrast 20" is 0.031 px, above 0.02 px — but its bound is 0.027 px: with the camera's
+  default noise (read 2 + shot) no unbiased estimator reaches 0.02 px on a 20-grey-level edge.
+  Read noise 10 (0.018 px, bound 0.015 px) is the other one above 0.01 px.
+- The covariance is slightly optimistic: e·Σ⁻¹·e averages 2.2-2.6 instead of 2 (3.1 with
+  dust), i.e. the reported SDs are ~5-15 % (dust ~25 %) too small.
+- Time: 1.5-1.7 ms per frame on one thread (≤ 2 ms), but 1.4-1.6x *slower* than
+  HOUGH_GRADIENT (given the true radius ±30 % and a 5x5 Gaussian pre-blur), which is ~100x
+  less accurate and fails on low contrast and heavy noise; faster than Hough only at read noise
+  10, where Hough itself slows down. Most of our time is numpy call overhead (a few hundred
+  small calls), not arithmetic.
+- Crosses: 0.012 px (noise 2) and 0.023 px (noise 5, blur 2), 2.3-3.5x their bound: the
+  centroid of each cross-bar profile uses the data less efficiently than the circle's edge model;
+  the cross's reported "radius" (half arm length, from the coarse outline) is only good to ~1.5 px.
+- The Otsu baselines are 4-20x less accurate and fail outright under uneven light, low
+  contrast and partial marks; HOUGH_GRADIENT_ALT is both slower and less accurate than HOUGH_GRADIENT.
 """
 
 if __name__ == "__main__":

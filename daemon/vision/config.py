@@ -47,7 +47,7 @@ class VisionConfig:
     edge_window_sigmas: float = rule(5.0, min=1.0, max=10.0)
     #: spoke passes with model fits, each from the previous pass's circle; all but the last
     #: use a quarter of the spokes (they only have to predict the edges for the last).
-    refinements: int = rule(2, min=1, max=5)
+    refinements: int = rule(1, min=1, max=5)
     #: an edge point further than this many robust SDs from the circle is an outlier.
     outlier_sd: float = rule(3.5, gt=1.0)
     #: give up when more than this fraction of the seen edge points are outliers.
