@@ -35,6 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import rerun as rr  # noqa: E402
+from rerun.chunk import RrdReader  # noqa: E402
 
 from daemon.io.recording import Recorder, RerunConfig  # noqa: E402
 from daemon.records import CommandRecord, TickRecord, VisionRecord  # noqa: E402
@@ -148,7 +149,8 @@ def _paced_loop(seconds: float, recorder: Recorder | None, frames: list[np.ndarr
 def bench_paced(reps: int, tmp: str, seconds: float) -> dict[str, tuple[float, float, float]]:
     frames = _frames(10)
     out: dict[str, list[float]] = {"late_p50_rec": [], "late_p99_rec": [], "late_p50_none": [],
-                                   "late_p99_none": [], "log_tick_us": [], "log_tick_p99_us": [], "put_us": []}
+                                   "late_p99_none": [], "log_tick_us": [], "log_tick_p99_us": [], "put_us": [],
+                                   "mb_per_min": [], "chunks_per_s": []}
     for r in range(reps):
         lat, cost = _paced_loop(seconds, None, frames)
         out["put_us"].append(float(np.percentile(cost, 50)))
@@ -162,6 +164,8 @@ def bench_paced(reps: int, tmp: str, seconds: float) -> dict[str, tuple[float, f
         out["late_p99_rec"].append(float(np.percentile(lat, 99)))
         out["log_tick_us"].append(float(np.percentile(cost, 50)))
         out["log_tick_p99_us"].append(float(np.percentile(cost, 99)))
+        out["mb_per_min"].append(os.path.getsize(rec.path) / 1e6 / (seconds / 60.0))
+        out["chunks_per_s"].append(sum(1 for _ in RrdReader(rec.path).stream()) / seconds)
     return {k: _median_spread(v) for k, v in out.items()}
 
 
@@ -186,12 +190,15 @@ def main() -> None:
                          ("raw10", "raw every 10th frame")):
             print(f"  {label:26s} {_fmt(t[k], 0)} ticks/s = {t[k][0] * PERIOD_S:.1f}x the 33 Hz loop, "
                   f"{1e3 / t[k][0]:.2f} ms per tick")
-        print(f"  recording size, JPEG every 10th frame: {_fmt(t['mb_per_min_jpeg10'], 1)} MB per minute at 33 Hz")
+        print(f"  size, JPEG every 10th frame, written as fast as possible: {_fmt(t['mb_per_min_jpeg10'], 1)} MB "
+              "per minute of 33 Hz ticks (fewer, larger chunks than in real time)")
         p = bench_paced(args.reps, tmp, args.paced_s)
         print(f"33 Hz absolute-deadline loop, {args.paced_s:g} s per repetition:")
         print(f"  wake-up lateness without recorder  p50 {_fmt(p['late_p50_none'], 3)} ms, p99 {_fmt(p['late_p99_none'], 3)} ms")
         print(f"  wake-up lateness with recorder     p50 {_fmt(p['late_p50_rec'], 3)} ms, p99 {_fmt(p['late_p99_rec'], 3)} ms")
         print(f"  log_tick at 33 Hz                  p50 {_fmt(p['log_tick_us'])} µs, p99 {_fmt(p['log_tick_p99_us'])} µs")
+        print(f"  recording size in real time, JPEG every 10th frame: {_fmt(p['mb_per_min'], 1)} MB per minute, "
+              f"{_fmt(p['chunks_per_s'], 0)} chunks per second")
         print(f"  queue.put_nowait at 33 Hz          p50 {_fmt(p['put_us'])} µs   ratio {p['log_tick_us'][0] / p['put_us'][0]:.1f}x")
 
 

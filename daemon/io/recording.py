@@ -173,9 +173,9 @@ def _check_port_free(bind: str, port: int) -> None:
 
 
 def _yield_gil() -> None:
-    # A tick is ~1 ms of Python holding the GIL; the control thread waking meanwhile would wait
-    # for it (up to the 5 ms switch interval). Releasing the GIL a few times per tick bounds
-    # that wait to a fraction of a millisecond, for a few µs of syscalls.
+    # A tick is ~1-2 ms of Python holding the GIL; the control thread waking meanwhile would
+    # wait for it (up to the 5 ms switch interval). Releasing the GIL twice per tick bounds that
+    # wait to about a millisecond; it costs some throughput (see docs/benchmarks.md).
     time.sleep(0)
 
 
@@ -446,7 +446,6 @@ class Recorder:
             self._write_image(r.image)
         if r.vision is not None:
             self._write_vision(r.vision)
-        _yield_gil()
         if r.target_px is not None and r.target_px != self._last_target:
             log("camera/image/target", rr.Points2D([[r.target_px[0] + 0.5, r.target_px[1] + 0.5]],
                                                    radii=4.0, colors=[_TARGET_COLOR], labels=["target"]))
