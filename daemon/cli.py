@@ -101,14 +101,10 @@ def cmd_daemon(args: argparse.Namespace) -> int:
 
 
 def _make_recorder(config):
-    rec = config.recording or {}
-    if not rec or not rec.get("path") and not rec.get("serve_grpc"):
-        return None
-    from daemon.io.config import load_section
-    from daemon.io.recording import Recorder, RerunConfig
+    from daemon.io.recording import Recorder
 
-    rc = load_section(RerunConfig, {"enabled": True, **rec}, "recording")
-    return Recorder(rc, recording_id=None) if rc.enabled else None
+    rec = Recorder(config.recording, station=config.station)
+    return rec if rec.active else None
 
 
 def cmd_ctl(args: argparse.Namespace) -> int:

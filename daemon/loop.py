@@ -317,9 +317,10 @@ class Daemon:
         crec = None
         if command is not None:
             vx, vy = command.voltages_v
-            seq = self.client.pulse(vx, vy, ttl_s=self.config.period_s)
+            ttl_s = self.config.faults.pulse_ttl_s
+            seq = self.client.pulse(vx, vy, ttl_s=ttl_s)
             self._pending = (seq, t0)
-            crec = CommandRecord(seq=seq, op="pulse", vx=vx, vy=vy, on_s=0.010, ttl_s=self.config.period_s)
+            crec = CommandRecord(seq=seq, op="pulse", vx=vx, vy=vy, on_s=0.010, ttl_s=ttl_s)
         # record
         rec = self._record(t0, lateness_s, state, frame, image, vrec, crec)
         if self.recorder is not None:
@@ -408,9 +409,16 @@ class Daemon:
         # wait for the stage to confirm the last command
         if self._pending is not None:
             seq, sent = self._pending
+            dropped = self.client.dropped(seq)
             if state.cmd_seq >= seq and state.output_v == (0.0, 0.0):
                 self._pending = None
                 self._confirmed_stamp_ns = state.stamp_ns
+            elif dropped is not None:
+                # the stage dropped it (expired, stale, queue full): to the stepper it is a pulse
+                # that did not move, like a stall; its compensator and filter handle that
+                self._pending = None
+                self._confirmed_stamp_ns = state.stamp_ns
+                self._event("warn", f"pulse {seq} not executed by the stage ({dropped.kind}: {dropped.message})")
             elif now - sent > f.command_timeout_s:
                 raise NanoalignError(f"stage did not execute command {seq} within {f.command_timeout_s} s")
             else:

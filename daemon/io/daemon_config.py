@@ -11,6 +11,7 @@ from daemon import paper
 from daemon.errors import ConfigError
 from daemon.io.config import ZenohConfig, load_section, merge, read_toml, rule
 from daemon.io.keys import check_station
+from daemon.io.recording import RerunConfig
 from daemon.vision.config import VisionConfig
 
 
@@ -52,6 +53,8 @@ class FaultConfig:
     frame_timeout_s: float = rule(0.5, gt=0.0, max=60.0)
     #: a command not confirmed executed within this long: "stage did not execute"
     command_timeout_s: float = rule(0.5, gt=0.0, max=60.0)
+    #: a pulse not started by the stage within this long after it arrives is dropped there
+    pulse_ttl_s: float = rule(0.1, gt=0.0, max=10.0)
 
 
 @dataclass(frozen=True)
@@ -75,8 +78,7 @@ class DaemonConfig:
     faults: FaultConfig = FaultConfig()
     calibration: CalibrationConfig = CalibrationConfig()
     vision: VisionConfig = VisionConfig()
-    # the recorder's section is kept raw here and typed by daemon.io.recording
-    recording: dict = None  # type: ignore[assignment]
+    recording: RerunConfig = RerunConfig()
 
     def __post_init__(self) -> None:
         check_station(self.station)
@@ -96,10 +98,4 @@ def load_daemon_config(source: Mapping[str, Any] | str | Path | None = None,
         raw = source
     else:
         raise ConfigError(f"config = {source!r}: expected a path, a mapping or None")
-    raw = merge(raw, overrides or {})
-    recording = raw.pop("recording", {})
-    if not isinstance(recording, Mapping):
-        raise ConfigError(f"recording = {recording!r}: expected a table")
-    cfg = load_section(DaemonConfig, raw)
-    object.__setattr__(cfg, "recording", dict(recording))
-    return cfg, text
+    return load_section(DaemonConfig, merge(raw, overrides or {})), text

@@ -118,6 +118,14 @@ class StageClient:
     def stop(self) -> int:
         return self.send("stop")
 
+    def dropped(self, cmd_seq: int) -> msg.StageEvent | None:
+        """The stage's event saying it did not execute command ``cmd_seq``, if any."""
+        with self._cond:
+            for e in reversed(self.events):
+                if e.cmd_seq == cmd_seq and e.kind in ("expired", "rejected", "stale"):
+                    return e
+        return None
+
     # ------------------------------------------------------------------ waiting
     def wait_for(self, predicate: Callable[["StageClient"], Any], timeout_s: float, what: str = "condition") -> Any:
         """Wait until ``predicate(self)`` is truthy; raise StageError naming ``what`` on timeout."""
