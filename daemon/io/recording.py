@@ -186,7 +186,8 @@ class _Stop:
 class Recorder:
     """Records static constants once and every tick to Rerun, from a background thread.
 
-    ``config``: the ``[recording]`` section; ``app_id``: Rerun application id;
+    ``config``: the ``[recording]`` section (typed, or the raw table, typed here with errors
+    naming ``recording.<key>``); ``app_id``: Rerun application id;
     ``recording_id``: defaults to a fresh UUID (``self.recording_id``); ``station`` fills the
     path's ``{station}``. An explicit ``rr.RecordingStream`` is used, never the global one.
 
@@ -196,8 +197,10 @@ class Recorder:
     error is logged), ``logged`` (ticks written), ``images`` (frames written).
     """
 
-    def __init__(self, config: RerunConfig, app_id: str = "nanoalign", recording_id: str | None = None,
-                 *, station: str = "") -> None:
+    def __init__(self, config: RerunConfig | Mapping[str, Any] | None, app_id: str = "nanoalign",
+                 recording_id: str | None = None, *, station: str = "") -> None:
+        if not isinstance(config, RerunConfig):  # the daemon config's raw [recording] table
+            config = load_rerun_config(config)
         self.config = config
         self.recording_id = recording_id or str(uuid.uuid4())
         self.path: str | None = None

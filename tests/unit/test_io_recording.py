@@ -308,3 +308,12 @@ def test_close_gives_up_on_a_stuck_writer_and_still_leaves_a_valid_file(tmp_path
         assert rec.dropped == 4
     verify(rec.path, cli_env)
     assert "loop/lateness_ms" not in read_rows(rec.path)
+
+
+def test_recorder_takes_the_raw_recording_table(tmp_path, cli_env):
+    rec = Recorder({"path": str(tmp_path / "{station}.rrd"), "image_every_n": 0}, station="s9")
+    assert rec.path == str(tmp_path / "s9.rrd")
+    rec.close()
+    verify(rec.path, cli_env)
+    with pytest.raises(ConfigError, match=r"recording\.queue_max"):
+        Recorder({"queue_max": -1})
