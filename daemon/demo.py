@@ -40,7 +40,8 @@ def spawn_stage(config_path: Path | None, port: int, station: str = "sim1", seed
 
 
 def spawn_daemon(config_path: Path | None, stage_port: int, port: int, station: str = "sim1",
-                 record: Path | None = None, cwd: Path | None = None) -> subprocess.Popen:
+                 record: Path | None = None, cwd: Path | None = None,
+                 env: dict[str, str] | None = None) -> subprocess.Popen:
     """Start ``nanoalign daemon`` connecting to the stage and listening on 127.0.0.1:port."""
     cmd = [sys.executable, "-m", "daemon.cli", "daemon", "--station", station,
            "--connect", f"tcp/127.0.0.1:{stage_port}", "--listen", f"tcp/127.0.0.1:{port}"]
@@ -48,7 +49,8 @@ def spawn_daemon(config_path: Path | None, stage_port: int, port: int, station: 
         cmd += ["--config", str(config_path)]
     if record is not None:
         cmd += ["--record", str(record)]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=cwd)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=cwd,
+                            env=None if env is None else {**os.environ, **env})
 
 
 def end_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:

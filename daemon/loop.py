@@ -53,6 +53,7 @@ from daemon.io.clock import Deadlines
 from daemon.io.daemon_config import DaemonConfig
 from daemon.io.keys import StationKeys
 from daemon.io.stage_client import StageClient
+from daemon.io.systemd import Notifier
 from daemon.records import CommandRecord, StaticRecord, TickRecord, VisionRecord
 from daemon.vision import FiducialResult, find_fiducial
 
@@ -134,6 +135,7 @@ class Daemon:
         self._last_vision: FiducialResult | None = None
         self._tick = 0
         self._timer = Deadlines(config.period_s, clock=clock)
+        self.notifier = Notifier()
         self.lateness_ms: collections.deque[float] = collections.deque(maxlen=100_000)
         self._load_calibration()
         self._models = self._step_models()
@@ -257,12 +259,15 @@ class Daemon:
         if self.recorder is not None:
             self.recorder.log_static(self._static_record())
         self._timer.start()
+        self.notifier.ready(f"station {self.config.station}: idle")
         while not self._stop.is_set() and (max_ticks is None or self._tick < max_ticks):
             lateness_s = self._timer.wait()
             self.tick(lateness_s)
+            self.notifier.watchdog()
 
     def shutdown(self) -> None:
         """Stop the stage (0 V), withdraw the token, close the recorder: nothing recorded is lost."""
+        self.notifier.stopping()
         try:
             self.client.stop()
         except Exception:
@@ -276,6 +281,7 @@ class Daemon:
         self.client.close()
         if self.recorder is not None:
             self.recorder.close()
+        self.notifier.close()
 
     def _static_record(self) -> StaticRecord:
         return StaticRecord(

@@ -176,3 +176,30 @@ def test_sigterm_stops_the_daemon_cleanly(station: Station) -> None:
     assert "stage commanded to 0 V" in d.stdout.read()
     ev = station.observer.wait_event("stopped", 5.0)
     assert ev.kind == "stopped"
+
+
+def test_daemon_tells_systemd_it_is_ready_and_alive(tmp_path: Path) -> None:
+    import socket
+
+    sock_path = str(tmp_path / "notify.sock")
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as srv:
+        srv.bind(sock_path)
+        srv.settimeout(30.0)
+        sp, dp = free_port(), free_port()
+        stage = spawn_stage(None, sp)
+        (tmp_path / "daemon.toml").write_text("")
+        daemon = spawn_daemon(tmp_path / "daemon.toml", sp, dp, cwd=tmp_path,
+                              env={"NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "200000"})
+        try:
+            got = [srv.recv(1024) for _ in range(3)]
+            assert got[0].startswith(b"READY=1") and got[1:] == [b"WATCHDOG=1", b"WATCHDOG=1"]
+            os.kill(daemon.pid, signal.SIGTERM)
+            while (msg := srv.recv(1024)) == b"WATCHDOG=1":
+                pass
+            assert msg == b"STOPPING=1"
+            assert daemon.wait(timeout=20) == 0
+        finally:
+            for p in (daemon, stage):
+                end_process(p)
+                if p.stdout:
+                    p.stdout.close()
