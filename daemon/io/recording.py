@@ -105,8 +105,9 @@ class RerunConfig:
     image_format: str = rule("jpeg", choices=("jpeg", "raw"))
     jpeg_quality: int = rule(85, min=1, max=100)
     #: Rerun's chunk batcher flush period and the recorder thread's poll period (s): a crash
-    #: loses about twice this much
-    flush_tick_s: float = rule(0.05, gt=0.0, max=10.0)
+    #: loses about twice this much; every flush writes one chunk per entity, so a short period
+    #: makes large files (at 33 Hz: 0.05 s ~62 MB/min, 0.2 s ~24, 1 s ~8; docs/benchmarks.md)
+    flush_tick_s: float = rule(0.2, gt=0.0, max=10.0)
     #: ticks queued for the background thread before the oldest are dropped
     queue_max: int = rule(512, min=1, max=1_000_000)
     #: write the RRD footer (a chunk manifest) at close; it costs memory that grows with the
