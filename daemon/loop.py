@@ -136,7 +136,8 @@ class Daemon:
         self._tick = 0
         self._timer = Deadlines(config.period_s, clock=clock)
         self.notifier = Notifier()
-        self.lateness_ms: collections.deque[float] = collections.deque(maxlen=100_000)
+        # the last minute of ticks: enough for percentiles, cheap to sort for a status
+        self.lateness_ms: collections.deque[float] = collections.deque(maxlen=2000)
         self._load_calibration()
         self._models = self._step_models()
         a = config.align

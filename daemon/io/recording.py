@@ -446,10 +446,13 @@ class Recorder:
         _yield_gil()
 
         # sense
-        if log_image and r.image is not None:
+        imaged = log_image and r.image is not None
+        if imaged:
             self._write_image(r.image)
         if r.vision is not None:
-            self._write_vision(r.vision)
+            # overlays only on frames whose image is in the recording: an overlay of a newer
+            # frame on an older image would show the mark where it is not
+            self._write_vision(r.vision, overlay=imaged or self.config.image_every_n == 0)
         if r.target_px is not None and r.target_px != self._last_target:
             log("camera/image/target", rr.Points2D([[r.target_px[0] + 0.5, r.target_px[1] + 0.5]],
                                                    radii=4.0, colors=[_TARGET_COLOR], labels=["target"]))
@@ -495,16 +498,17 @@ class Recorder:
             self._rec.log("camera/image", rr.Image(image))
         self.images += 1
 
-    def _write_vision(self, v: VisionRecord) -> None:
+    def _write_vision(self, v: VisionRecord, overlay: bool = True) -> None:
         rr = self._rr
         log = self._rec.log
         log("vision/found", rr.Scalars(1.0 if v.found else 0.0))
         log("vision/elapsed_ms", rr.Scalars(v.elapsed_ms))
         if not v.found:
             log("vision/reason", rr.TextLog(v.reason or "not found", level="WARN"))
-            # a stale overlay would show a mark that is not there
-            log("camera/image/center", rr.Clear(recursive=False))
-            log("camera/image/circle", rr.Clear(recursive=False))
+            if overlay:
+                # a stale overlay would show a mark that is not there
+                log("camera/image/center", rr.Clear(recursive=False))
+                log("camera/image/circle", rr.Clear(recursive=False))
             return
         cx, cy = v.center_px
         self._pair("vision/center_px", (cx, cy))
@@ -515,6 +519,8 @@ class Recorder:
         log("vision/rms_residual_px", rr.Scalars(v.rms_residual_px))
         log("vision/coverage", rr.Scalars(v.coverage))
         log("vision/n_edge_points", rr.Scalars(float(v.n_edge_points)))
+        if not overlay:
+            return
         centre = [[cx + 0.5, cy + 0.5]]
         log("camera/image/center", rr.Points2D(centre, radii=2.0, colors=[_CENTER_COLOR]))
         if math.isfinite(v.radius_px) and v.radius_px > 0:

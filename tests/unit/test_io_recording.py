@@ -161,11 +161,14 @@ def test_ticks_round_trip(tmp_path, cli_env):
     assert [r["tick"] for r in rows["vision/reason"]] == [i for i in range(n) if not found[i]]
     assert {r["TextLog:level"][0] for r in rows["vision/reason"]} == {"WARN"}
 
-    # overlays on the image, shifted to Rerun's pixel-corner convention
+    # overlays on the image, shifted to Rerun's pixel-corner convention, only on ticks whose
+    # image is recorded (an overlay of a newer frame on an older image would mislead)
+    imaged = {r["tick"] for r in rows["camera/image"]}
     centres = [r for r in rows["camera/image/center"] if "Points2D:positions" in r]
-    assert centres[0]["Points2D:positions"][0] == pytest.approx([40.5, 30.5])
+    assert [r["tick"] for r in centres] == [i for i in range(n) if found[i] and i in imaged]
+    assert centres[0]["Points2D:positions"][0] == pytest.approx([40.5 + 0.25 * centres[0]["tick"], 30.5])
     cleared = [r["tick"] for r in rows["camera/image/center"] if "Clear:is_recursive" in r]
-    assert cleared == [i for i in range(n) if not found[i]]
+    assert cleared == [i for i in range(n) if not found[i] and i in imaged]
     circle = [r for r in rows["camera/image/circle"] if "Ellipses2D:half_sizes" in r][0]
     assert circle["Ellipses2D:half_sizes"][0] == pytest.approx([12.0, 12.0])
     target = rows["camera/image/target"]
