@@ -127,6 +127,7 @@ class Daemon:
         self._stepper: AlignmentStepper | IdentificationStepper | None = None
         self._pending: tuple[int, float] | None = None  # (cmd seq, sent at)
         self._confirmed_stamp_ns = 0  # stage state that confirmed the last pulse
+        self._confirmed_at = -math.inf  # when the loop saw that confirmation (its clock)
         self._used_frame_seq = -1
         self._last_frame_seq = -1
         self._last_frame_t = clock()
@@ -420,11 +421,13 @@ class Daemon:
             if state.cmd_seq >= seq and state.output_v == (0.0, 0.0):
                 self._pending = None
                 self._confirmed_stamp_ns = state.stamp_ns
+                self._confirmed_at = now
             elif dropped is not None:
                 # the stage dropped it (expired, stale, queue full): to the stepper it is a pulse
                 # that did not move, like a stall; its compensator and filter handle that
                 self._pending = None
                 self._confirmed_stamp_ns = state.stamp_ns
+                self._confirmed_at = now
                 self._event("warn", f"pulse {seq} not executed by the stage ({dropped.kind}: {dropped.message})")
             elif now - sent > f.command_timeout_s:
                 raise NanoalignError(f"stage did not execute command {seq} within {f.command_timeout_s} s")
@@ -442,6 +445,11 @@ class Daemon:
                 and frame.stamp_ns > self._confirmed_stamp_ns):
             mark = vision
             self._used_frame_seq = frame.seq
+        if (mark is None and self._stepper.wants_frame
+                and now - self._confirmed_at < self.config.align.wait_for_frame_s):
+            # visual servoing: decide on the camera's view of the completed pulse, not on the
+            # encoder alone; a frame exposed after the confirmation is at most a frame period away
+            return None
         try:
             out = self._stepper.next(state.counts, mark)
         except CalibrationError as exc:

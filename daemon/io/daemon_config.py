@@ -33,6 +33,9 @@ class AlignConfig:
     #: the camera's typical position SD through the matrix (µm): the band better controllers aim at
     vision_sd_um: float = rule(0.002, gt=0.0, max=1.0)
     adapt_gain: bool = True
+    #: after a pulse, wait this long for a frame exposed after it before deciding on the encoder
+    #: alone (one frame period is enough at 30 Hz; 0 = never wait)
+    wait_for_frame_s: float = rule(0.1, min=0.0, max=10.0)
     #: where the mark must end up (x, y) in image px; empty = the frame's centre
     target_px: tuple[float, ...] = ()
 

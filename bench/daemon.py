@@ -1,0 +1,152 @@
+"""Benchmark of the daemon in real time: alignments over Zenoh between OS processes.
+
+The stage process and the daemon run as separate processes on loopback; an operator asks for
+alignments to random targets (starts within +-R um of alignment) and the simulator's ground
+truth gives the TRUE final error. Baseline, in the same run: the same alignments in lock-step
+in this process (same stepper, controller and vision, no clock, no network), so the cost of
+real time (frames arriving at 30 Hz against a 30 ms tick, a pulse confirmed only by a later
+stage state) is a ratio, not an absolute.
+
+    python bench/daemon.py [--alignments 20] [--range-um 0.5] [--record]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from daemon import paper  # noqa: E402
+from daemon.control import AlignmentConfig, AlignmentStepper, StepModel, run_alignment  # noqa: E402
+from daemon.control import identify_characteristic_matrix  # noqa: E402
+from daemon.control.factory import make_positioner_factory  # noqa: E402
+from daemon.demo import end_process, spawn_daemon, spawn_stage  # noqa: E402
+from daemon.io.calibration import save_characteristic_matrix  # noqa: E402
+from daemon.io.config import ZenohConfig  # noqa: E402
+from daemon.io.ctl import DaemonClient  # noqa: E402
+from daemon.io.daemon_config import load_daemon_config  # noqa: E402
+from daemon.io.stage_client import StageClient  # noqa: E402
+from daemon.io.zenoh_session import free_port, open_session  # noqa: E402
+from daemon.sim import SimulatedStage  # noqa: E402
+from daemon.vision import find_fiducial  # noqa: E402
+
+A = np.asarray(paper.TABLE4_CASE_I)
+CENTRE = np.array([383.5, 246.5])
+
+
+def _matrix():
+    moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0], [5.0, 5.0], [-5.0, 5.0]])
+    return identify_characteristic_matrix(moves, moves @ A.T)
+
+
+def _targets(n: int, range_um: float, seed: int) -> list[tuple[float, float]]:
+    rng = np.random.default_rng(seed)
+    # the stage starts each alignment where the last one ended: offsets chain
+    return [tuple(float(v) for v in CENTRE + A @ rng.uniform(-range_um, range_um, 2)) for _ in range(n)]
+
+
+def lockstep(targets, config) -> dict[str, list[float]]:
+    a = config.align
+    factory = make_positioner_factory(a.controller, [StepModel.paper("x"), StepModel.paper("y")],
+                                      a.tolerance_um - a.margin_um, stop_on=a.stop_on, confidence=a.confidence,
+                                      vision_sd_um=a.vision_sd_um, adapt_gain=a.adapt_gain)
+    stage = SimulatedStage.from_config(None, seed=1)
+    m = _matrix()
+    out: dict[str, list[float]] = {"pulses": [], "ok": [], "err_nm": [], "s": []}
+    for t in targets:
+        st = AlignmentStepper(m, t, factory, AlignmentConfig(
+            tolerance_um=a.tolerance_um, margin_um=a.margin_um, frames_per_measurement=a.frames_per_measurement,
+            max_missed_frames=a.max_missed_frames), um_per_count=stage.um_per_count)
+        t0 = time.perf_counter()
+        r = run_alignment(stage, st, find_fiducial)
+        out["s"].append(time.perf_counter() - t0)
+        e = np.linalg.solve(A, np.asarray(t) - np.asarray(stage.truth().mark_center_px)) * 1e3
+        out["pulses"].append(r.pulses)
+        out["ok"].append(float(np.all(np.abs(e) <= 20.0)))
+        out["err_nm"].append(float(np.max(np.abs(e))))
+    return out
+
+
+def realtime(targets, record: bool) -> dict[str, list[float]]:
+    work = Path(tempfile.mkdtemp(prefix="nanoalign-bench-"))
+    save_characteristic_matrix(work / "nanoalign-matrix.json", _matrix())
+    sp, dp = free_port(), free_port()
+    stage = spawn_stage(None, sp, seed=1)
+    daemon = spawn_daemon(None, sp, dp, cwd=work, record=work / "bench.rrd" if record else None)
+    session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}", f"tcp/127.0.0.1:{sp}")))
+    ctl = DaemonClient(session, "sim1")
+    obs = StageClient(session, "sim1", src="bench-observer", subscribe_frames=False, subscribe_truth=True)
+    out: dict[str, list[float]] = {"pulses": [], "ok": [], "err_nm": [], "s": [], "ticks": []}
+    try:
+        st = ctl.wait_mode(("idle",), 60.0)
+        st = ctl.wait_status(lambda s: s["target_px"] is not None, 10.0, "a first frame")
+        for t in targets:
+            ctl.request("align", {"target_px": list(t)})
+            t0, tick0 = time.perf_counter(), st["tick"]
+            st = ctl.wait_mode(("idle", "fault"), 120.0, after_tick=st["tick"] + 1)
+            out["s"].append(time.perf_counter() - t0)
+            out["ticks"].append(st["tick"] - tick0)
+            if st["mode"] == "fault":
+                out["pulses"].append(float("nan"))
+                out["ok"].append(0.0)
+                out["err_nm"].append(float("nan"))
+                ctl.request("reset")
+                st = ctl.wait_mode(("idle",), 10.0, after_tick=st["tick"])
+                continue
+            obs.truth.pop("frame", None)
+            tr = obs.wait_for(lambda c: c.truth.get("frame"), 5.0, "truth")
+            e = np.linalg.solve(A, np.asarray(t) - np.asarray(tr.mark_center_px)) * 1e3
+            out["pulses"].append(st["last_result"]["pulses"])
+            out["ok"].append(float(np.all(np.abs(e) <= 20.0)))
+            out["err_nm"].append(float(np.max(np.abs(e))))
+        out["lateness_p50_ms"] = [st["lateness_ms"]["p50"]]
+        out["lateness_p99_ms"] = [st["lateness_ms"]["p99"]]
+        out["overruns"] = [st["overruns"]]
+    finally:
+        ctl.close()
+        obs.close()
+        session.close()
+        end_process(daemon)
+        end_process(stage)
+    return out
+
+
+def _summary(name: str, d: dict[str, list[float]]) -> None:
+    p = [x for x in d["pulses"] if x == x]
+    print(f"  {name:10} success {100 * statistics.fmean(d['ok']):5.1f} %   pulses median {statistics.median(p):5.1f} "
+          f"p90 {np.percentile(p, 90):5.1f}   max |true error| median {np.nanmedian(d['err_nm']):5.1f} nm, "
+          f"worst {np.nanmax(d['err_nm']):5.1f} nm   time/alignment median {statistics.median(d['s']):.2f} s")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--alignments", type=int, default=20)
+    ap.add_argument("--range-um", type=float, default=0.5)
+    ap.add_argument("--record", action="store_true", help="the daemon records to Rerun meanwhile")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    config, _ = load_daemon_config(None)
+    targets = _targets(args.alignments, args.range_um, args.seed)
+    t0 = time.perf_counter()
+    base = lockstep(targets, config)
+    rt = realtime(targets, args.record)
+    print(f"{args.alignments} alignments, starts within ±{args.range_um} µm, controller {config.align.controller}, "
+          f"tolerance {config.align.tolerance_um * 1e3:.0f} nm, recording {'on' if args.record else 'off'}")
+    _summary("lock-step", base)
+    _summary("real time", rt)
+    pr = statistics.median([x for x in rt["pulses"] if x == x]) / statistics.median(base["pulses"])
+    print(f"  ratio real-time / lock-step pulses (medians): {pr:.2f}; ticks per alignment median "
+          f"{statistics.median(rt['ticks']):.0f}; loop lateness p50 {rt['lateness_p50_ms'][0]:.2f} ms, "
+          f"p99 {rt['lateness_p99_ms'][0]:.2f} ms, overruns {rt['overruns'][0]}")
+    print(f"total {time.perf_counter() - t0:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
