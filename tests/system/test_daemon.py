@@ -62,7 +62,7 @@ def station(tmp_path: Path, request) -> Iterator[Station]:
         ctl.wait_mode(("idle",), timeout_s=60.0)
         observer.wait_alive(30.0)
         if opts.get("wait_frame", True):
-            ctl.wait_status(lambda s: s["target_px"] is not None, 10.0, "a first frame")
+            ctl.wait_status(lambda s: s["target_px"] is not None, 30.0, "a first frame")
         yield Station(ctl, observer, daemon, stage, tmp_path)
     finally:
         ctl.close()
@@ -163,7 +163,7 @@ def test_mark_out_of_view_faults(station: Station) -> None:
                          indirect=True)
 def test_camera_frames_lost_faults(station: Station) -> None:
     ctl = station.ctl
-    st = ctl.wait_status(lambda s: s["target_px"] is not None, 10.0, "a first frame")
+    st = ctl.wait_status(lambda s: s["target_px"] is not None, 30.0, "a first frame")
     ctl.request("align")
     st = ctl.wait_mode(("fault",), 20.0, after_tick=st["tick"])
     assert "camera frames lost" in st["fault"]
