@@ -78,6 +78,22 @@ def _check_number(key: str, value: Any, meta: Mapping[str, Any], kind: type) -> 
     return value
 
 
+def check_rules(instance: Any, section: str) -> None:
+    """Check every field of a dataclass ``instance`` against its ``rule`` metadata.
+
+    For ``__post_init__``: a config built in code then fails as loudly as one loaded from TOML.
+    Errors name ``section.field``.
+    """
+    for f in dataclasses.fields(instance):
+        value = getattr(instance, f.name)
+        meta = f.metadata
+        key = f"{section}.{f.name}" if section else f.name
+        if "choices" in meta and value not in meta["choices"]:
+            raise ConfigError(f"{key} = {value!r}: expected one of {', '.join(map(repr, meta['choices']))}")
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and meta:
+            _check_number(key, value, meta, int if isinstance(value, int) else float)
+
+
 def _convert(key: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Any:
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)

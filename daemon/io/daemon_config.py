@@ -9,7 +9,7 @@ from typing import Any
 
 from daemon import paper
 from daemon.errors import ConfigError
-from daemon.io.config import ZenohConfig, load_section, merge, read_toml, rule
+from daemon.io.config import ZenohConfig, check_rules, load_section, merge, read_toml, rule
 from daemon.io.keys import check_station
 from daemon.io.recording import RerunConfig
 from daemon.vision.config import VisionConfig
@@ -40,6 +40,7 @@ class AlignConfig:
     target_px: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        check_rules(self, "align")
         if len(self.target_px) not in (0, 2):
             raise ConfigError(f"align.target_px = {list(self.target_px)!r}: expected [] or [x, y] (px)")
         if self.margin_um >= self.tolerance_um:
@@ -58,6 +59,9 @@ class FaultConfig:
     command_timeout_s: float = rule(0.5, gt=0.0, max=60.0)
     #: a pulse not started by the stage within this long after it arrives is dropped there
     pulse_ttl_s: float = rule(0.1, gt=0.0, max=10.0)
+
+    def __post_init__(self) -> None:
+        check_rules(self, "faults")
 
 
 @dataclass(frozen=True)
@@ -84,6 +88,7 @@ class DaemonConfig:
     recording: RerunConfig = RerunConfig()
 
     def __post_init__(self) -> None:
+        check_rules(self, "")
         check_station(self.station)
 
 

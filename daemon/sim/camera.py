@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from daemon import paper
-from daemon.io.config import rule
+from daemon.io.config import check_rules, rule
 
 _SQRT2 = math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
@@ -74,6 +74,7 @@ class CameraConfig:
     vibration_sd_px: float = rule(0.0, min=0.0, max=50.0)
 
     def __post_init__(self) -> None:
+        check_rules(self, "camera")
         a = np.asarray(self.image_from_stage, dtype=float)
         if a.shape != (2, 2) or not np.all(np.isfinite(a)):
             raise ValueError(f"image_from_stage = {self.image_from_stage!r}: expected a finite 2x2 matrix")

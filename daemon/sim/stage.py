@@ -33,7 +33,7 @@ import numpy as np
 
 from daemon import paper
 from daemon.errors import ConfigError, StageError
-from daemon.io.config import ZenohConfig, load_section, merge, read_toml, rule
+from daemon.io.config import ZenohConfig, check_rules, load_section, merge, read_toml, rule
 from daemon.sim.camera import Camera, CameraConfig, FrameTruth
 
 AXES = ("x", "y")
@@ -60,6 +60,7 @@ class AxisConfig:
     travel_um: tuple[float, float] = (-75_000.0, 75_000.0)
 
     def __post_init__(self) -> None:
+        check_rules(self, "stage.<axis>")
         rows = self.profile
         if not rows:
             raise ValueError("profile: expected at least one row per direction")
@@ -93,6 +94,9 @@ class StageConfig:
     pulse_period_s: float = rule(paper.PULSE_PERIOD_S, gt=0.0, max=1.0)
     pulse_on_s: float = rule(paper.PULSE_ON_S, gt=0.0, max=1.0)
 
+    def __post_init__(self) -> None:
+        check_rules(self, "stage")
+
 
 @dataclass(frozen=True)
 class ProcessConfig:
@@ -105,6 +109,9 @@ class ProcessConfig:
     max_on_s: float = rule(1.0, gt=0.0, max=10.0)
     publish_truth: bool = True
 
+    def __post_init__(self) -> None:
+        check_rules(self, "process")
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -116,6 +123,7 @@ class SimConfig:
     zenoh: ZenohConfig = ZenohConfig()
 
     def __post_init__(self) -> None:
+        check_rules(self, "")
         if not self.station or any(ch in self.station for ch in "/*$?#@ "):
             raise ValueError(f"station = {self.station!r}: expected a non-empty name without / * $ ? # @ or spaces")
 
