@@ -23,9 +23,12 @@ Two edge estimators:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
+
+from daemon.vision._linalg import inv_spd
 
 # S(u) = (1 + tanh(K u)) / 2 matches the Gaussian CDF Phi(u) to within 0.01 for K = 0.851
 # (the logistic approximation Phi(u) ~ 1 / (1 + exp(-1.702 u))); tanh is much cheaper than erf.
@@ -46,12 +49,27 @@ class Spokes:
     radii_px: np.ndarray
     profiles: np.ndarray
     inside: np.ndarray
+    #: cos and sin of ``angles_rad`` (n,), computed once (None: computed on demand)
+    cos: np.ndarray | None = None
+    sin: np.ndarray | None = None
+
+    def cos_sin(self) -> tuple[np.ndarray, np.ndarray]:
+        """cos and sin of the spokes' angles (n,) each."""
+        if self.cos is None or self.sin is None:
+            return np.cos(self.angles_rad), np.sin(self.angles_rad)
+        return self.cos, self.sin
 
     def points_px(self, radius_px: np.ndarray, index: np.ndarray | None = None) -> np.ndarray:
         """(k, 2) points (x, y) at ``radius_px`` (k,) along the spokes ``index`` (default all)."""
         cx, cy = self.center_px
-        th = self.angles_rad if index is None else self.angles_rad[index]
-        return np.column_stack([cx + radius_px * np.cos(th), cy + radius_px * np.sin(th)])
+        cos, sin = self.cos_sin()
+        if index is not None:
+            cos, sin = cos[index], sin[index]
+        out = np.empty((len(cos), 2))
+        np.multiply(radius_px, cos, out=out[:, 0])
+        np.multiply(radius_px, sin, out=out[:, 1])
+        out += (cx, cy)
+        return out
 
 
 def spoke_angles(n: int) -> np.ndarray:
@@ -59,38 +77,54 @@ def spoke_angles(n: int) -> np.ndarray:
     return np.arange(n, dtype=np.float64) * (2.0 * np.pi / n)
 
 
+@lru_cache(maxsize=32)
+def _spoke_trig(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Angles, cos and sin of ``spoke_angles(n)`` (read-only; they depend only on n)."""
+    th = spoke_angles(n)
+    out = (th, np.cos(th), np.sin(th))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
 def sample_spokes(
-    image: np.ndarray, center_px: tuple[float, float], angles_rad: np.ndarray, radii_px: np.ndarray
+    image: np.ndarray, center_px: tuple[float, float], angles_rad: np.ndarray | int, radii_px: np.ndarray
 ) -> Spokes:
     """Sample ``image`` (rows, cols; uint8 or float32) along rays from ``center_px`` (x, y).
 
-    Only the bounding box of the spokes is converted to float32, which keeps the cost
-    independent of the frame size.
+    ``angles_rad`` (n,) in rad, or an int n for ``spoke_angles(n)`` (whose cos and sin are
+    then computed once per n). Only the bounding box of the spokes is converted to float32,
+    which keeps the cost independent of the frame size.
     """
-    angles = np.asarray(angles_rad, dtype=np.float64)
+    if isinstance(angles_rad, (int, np.integer)):
+        angles, cos, sin = _spoke_trig(int(angles_rad))
+    else:
+        angles = np.asarray(angles_rad, dtype=np.float64)
+        cos, sin = np.cos(angles), np.sin(angles)
     radii = np.asarray(radii_px, dtype=np.float64)
     cx, cy = float(center_px[0]), float(center_px[1])
     h, w = image.shape[:2]
-    r_max = float(radii.max())
+    r_max = float(np.max(np.abs(radii)))
     # the spokes' bounding box, one pixel of margin for the interpolation
     x0, y0 = max(int(cx - r_max) - 1, 0), max(int(cy - r_max) - 1, 0)
     x1, y1 = min(int(cx + r_max) + 3, w), min(int(cy + r_max) + 3, h)
-    cos, sin = np.cos(angles), np.sin(angles)
-    xs = np.multiply.outer(cos, radii)
-    xs += cx
-    ys = np.multiply.outer(sin, radii)
-    ys += cy
-    # a spoke is a segment: its extreme coordinates are at its two ends
-    ends_x, ends_y = xs[:, [0, -1]], ys[:, [0, -1]]
-    inside = np.all((ends_x >= 0.0) & (ends_x <= w - 1.0) & (ends_y >= 0.0) & (ends_y <= h - 1.0), axis=1)
     if x1 <= x0 or y1 <= y0:
-        profiles = np.zeros(xs.shape, np.float32)
-        return Spokes((cx, cy), angles, radii, profiles, np.zeros(len(angles), bool))
+        profiles = np.zeros((len(angles), len(radii)), np.float32)
+        return Spokes((cx, cy), angles, radii, profiles, np.zeros(len(angles), bool), cos, sin)
+    # sample positions in the box's coordinates, float32 as cv2.remap wants them
+    r32 = radii.astype(np.float32)
+    xs = np.multiply.outer(cos.astype(np.float32), r32)
+    xs += np.float32(cx - x0)
+    ys = np.multiply.outer(sin.astype(np.float32), r32)
+    ys += np.float32(cy - y0)
+    # a spoke is a segment: its extreme coordinates are at its two ends
+    ends = np.stack([xs[:, 0], xs[:, -1], ys[:, 0], ys[:, -1]])
+    lo = np.array([-x0, -x0, -y0, -y0], np.float32)[:, None]
+    hi = np.array([w - 1 - x0, w - 1 - x0, h - 1 - y0, h - 1 - y0], np.float32)[:, None]
+    inside = np.all((ends >= lo) & (ends <= hi), axis=0)
     roi = image[y0:y1, x0:x1].astype(np.float32)
-    xs -= x0
-    ys -= y0
-    profiles = cv2.remap(roi, xs.astype(np.float32), ys.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return Spokes((cx, cy), angles, radii, profiles, inside)
+    profiles = cv2.remap(roi, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return Spokes((cx, cy), angles, radii, profiles, inside, cos, sin)
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,17 +150,18 @@ def edges_by_area(spokes: Spokes, end_samples: int = 3) -> EdgeEstimates:
     (the Gaussian's +-1 sigma): coarse, but enough to size the next pass's windows.
     Samples must be equally spaced.
     """
-    p = spokes.profiles.astype(np.float64)
+    p = spokes.profiles
     r = spokes.radii_px
     dt = float(r[1] - r[0])
-    inner = p[:, :end_samples].mean(axis=1)
-    outer = p[:, -end_samples:].mean(axis=1)
+    inner = np.add.reduce(p[:, :end_samples], axis=1, dtype=np.float64) / end_samples
+    outer = np.add.reduce(p[:, -end_samples:], axis=1, dtype=np.float64) / end_samples
     contrast = outer - inner
     with np.errstate(divide="ignore", invalid="ignore"):
         # a flat profile (outside the frame: replicated border) has no contrast and no edge
-        q = (p - inner[:, None]) / contrast[:, None]
-        radius = r[-1] + 0.5 * dt - q.sum(axis=1) * dt
-        sigma = 0.5 * dt * np.count_nonzero((q > 0.16) & (q < 0.84), axis=1)
+        scale = 1.0 / contrast
+        q = (p - inner[:, None].astype(np.float32)) * scale[:, None].astype(np.float32)
+        radius = (r[-1] + 0.5 * dt) - np.add.reduce(q, axis=1, dtype=np.float64) * dt
+        sigma = (0.5 * dt) * np.count_nonzero(np.abs(q - np.float32(0.5)) < np.float32(0.34), axis=1)
     ok = spokes.inside & np.isfinite(radius) & (radius > r[0]) & (radius < r[-1])
     return EdgeEstimates(radius, contrast, sigma, np.zeros(len(p)), ok)
 
@@ -180,29 +215,43 @@ def edges_linearised(
     scales every t0). ``sigma_px`` is the starting width, ``relative_step`` is k.
     Wide windows are cheap here and pin the levels down, which is what makes t0 precise.
     """
-    p = spokes.profiles.astype(np.float64).T  # (m, n)
+    p = spokes.profiles.astype(np.float64)  # (n, m)
     r = spokes.radii_px
     r_ref = 0.5 * float(r[0] + r[-1])
     t = r - r_ref
+    m = len(t)
     s = float(sigma_px)
-    for it in range(width_iterations + 1):
-        u = t / s
-        step, dstep = _step(u)
-        design = np.column_stack([np.ones_like(t), t * (1.0 + relative_step * step), step, dstep, dstep * u])
-        coef = np.linalg.solve(design.T @ design, design.T @ p)  # (5, n)
-        alpha, beta, gamma, eps, zeta = coef
-        with np.errstate(divide="ignore", invalid="ignore"):
+    design = np.empty((m, 5))
+    design[:, 0] = 1.0
+    inside = spokes.inside
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for it in range(width_iterations + 1):
+            u = t / s
+            th = np.tanh(_K * u)
+            step = 0.5 + 0.5 * th
+            dstep = (0.5 * _K) * (1.0 - th * th)
+            design[:, 1] = t * (1.0 + relative_step * step)
+            design[:, 2] = step
+            design[:, 3] = dstep
+            design[:, 4] = dstep * u
+            # all spokes at once: coef = (P D) (D^T D)^-1, (n, 5)
+            pd = p @ design
+            coef = pd @ inv_spd(design.T @ design)
             # the model's d/dt0 is -gamma S' / s and its d/ds is -gamma S' u / s
-            t0 = -eps * s / gamma
-            ds = -zeta * s / gamma
-        if it == width_iterations:
-            break
-        good = np.isfinite(t0) & spokes.inside & (np.abs(t0) < s) & np.isfinite(ds)
-        if not good.any():
-            break
-        s = float(np.clip(s + _median(ds[good]), 0.7 * s, 1.5 * s))
-    misfit = np.sqrt(np.mean((p - design @ coef) ** 2, axis=0))
-    return EdgeModel(r_ref, alpha, beta, gamma, np.where(np.isfinite(t0), t0, np.nan), s, misfit)
+            neg_s_over_gamma = -s / coef[:, 2]
+            t0 = coef[:, 3] * neg_s_over_gamma
+            if it == width_iterations:
+                break
+            ds = coef[:, 4] * neg_s_over_gamma
+            good = inside & (np.abs(t0) < s) & np.isfinite(ds)
+            if not good.any():
+                break
+            s = float(np.clip(s + _median(ds[good]), 0.7 * s, 1.5 * s))
+    # residual sum of squares of a least-squares fit: |p|^2 - coef . (P D)
+    rss = np.einsum("ij,ij->i", p, p) - np.einsum("ij,ij->i", coef, pd)
+    misfit = np.sqrt(np.maximum(rss, 0.0) / m)
+    coef_t = coef.T
+    return EdgeModel(r_ref, coef_t[0], coef_t[1], coef_t[2], np.where(np.isfinite(t0), t0, np.nan), s, misfit)
 
 
 def _median(values: np.ndarray) -> float:

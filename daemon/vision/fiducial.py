@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from daemon.errors import FitError
+from daemon.vision._linalg import inv_spd, solve_spd
 from daemon.vision.config import VisionConfig
 from daemon.vision.edges import (
     EdgeEstimates,
@@ -206,7 +207,7 @@ def find_fiducial(
     # -- first pass: wide windows from the coarse centre, area-balance edges
     half1 = min(max(_PASS1_HALF_WINDOW_PX, 1.5 * d), 0.8 * c0.radius_px)
     radii1 = c0.radius_px + np.arange(-half1, half1 + 0.5, 1.0)
-    s1 = sample_spokes(img, (c0.x_px, c0.y_px), spoke_angles(n_early), radii1)
+    s1 = sample_spokes(img, (c0.x_px, c0.y_px), n_early, radii1)
     e1 = edges_by_area(s1)
     ok1 = e1.ok & (e1.contrast * coarse.contrast < 0)  # outer minus inner = -(mark - background)
     if ok1.sum() < max(6, 0.5 * cfg.min_coverage * n_early):
@@ -293,43 +294,55 @@ def fit_spoke_circle(
     if len(idx) < 4:
         raise FitError(f"points: a circle with its scatter needs at least 4 points, got {len(idx)}")
     rho = radius_px[idx]
-    th = spokes.angles_rad[idx]
-    cos, sin = np.cos(th), np.sin(th)
-    design = np.stack([np.ones_like(th), cos, sin], axis=1)
+    cos_all, sin_all = spokes.cos_sin()
+    design = np.empty((len(idx), 3))
+    design[:, 0] = 1.0
+    cos = np.take(cos_all, idx, out=design[:, 1])
+    sin = np.take(sin_all, idx, out=design[:, 2])
     inl = np.ones(len(idx), bool)
+    n_inl = len(idx)
+    a, b = design, rho
     sol = np.zeros(3)
     for _ in range(max_iterations):
-        a = design[inl]
-        sol = np.linalg.solve(a.T @ a, a.T @ rho[inl])
+        sol = solve_spd(a.T @ a, a.T @ b)
         res = rho - design @ sol
-        med = _median(res[inl])
-        dev = np.abs(res - med)
+        dev = np.abs(res - _median(res[inl]))
         scale = max(1.4826 * _median(dev[inl]), 1e-4)
         new = dev <= outlier_sd * scale
-        if new.sum() < 4:
+        n_new = int(np.count_nonzero(new))
+        if n_new < 4:
             raise FitError("points: fewer than 4 remain after rejecting outliers")
-        if np.array_equal(new, inl):
+        if n_new == n_inl and np.array_equal(new, inl):
             break
-        inl = new
+        inl, n_inl = new, n_new
+        a, b = design[inl], rho[inl]
+    if n_inl < len(idx):
+        rho_i, cos_i, sin_i = rho[inl], cos[inl], sin[inl]
+    else:
+        rho_i, cos_i, sin_i = rho, cos, sin
     cx, cy = spokes.center_px
-    x, y, r = cx + float(sol[1]), cy + float(sol[2]), float(sol[0])
+    dx, dy, r = float(sol[1]), float(sol[2]), float(sol[0])
     # one exact geometric Gauss-Newton step from the linear solution (already within ~|d|^2/2R)
-    px = cx + rho[inl] * cos[inl] - x
-    py = cy + rho[inl] * sin[inl] - y
+    jac = np.empty((n_inl, 3))  # d(distance - r) = -jac . (dx, dy, dr)
+    px = np.multiply(rho_i, cos_i, out=jac[:, 0])
+    px -= dx
+    py = np.multiply(rho_i, sin_i, out=jac[:, 1])
+    py -= dy
     d = np.hypot(px, py)
-    jac = np.stack([px / d, py / d, np.ones_like(d)], axis=1)  # d(distance - r) = -jac . (dx, dy, dr)
+    jac[:, :2] /= d[:, None]
+    jac[:, 2] = 1.0
     jtj = jac.T @ jac
-    step = np.linalg.solve(jtj, jac.T @ (d - r))
-    x, y, r = x + float(step[0]), y + float(step[1]), r + float(step[2])
-    res = d - jac @ step - r  # residuals after the step (linear in it)
-    n = len(res)
+    d -= r
+    step = solve_spd(jtj, jac.T @ d)
+    x, y, r = cx + dx + float(step[0]), cy + dy + float(step[1]), r + float(step[2])
+    res = d - jac @ step  # residuals after the step (linear in it)
     cost = float(res @ res)
-    cov = cost / max(n - 3, 1) * np.linalg.inv(jtj)
+    cov = cost / max(n_inl - 3, 1) * inv_spd(jtj)
     mask = np.zeros(len(ok), bool)
     mask[idx[inl]] = True
     if not (r > 0 and math.isfinite(x) and math.isfinite(y)):
         raise FitError("points: the circle fit diverged")
-    return GeometricFit(Circle(x, y, r), cov, res, math.sqrt(cost / n), 1), mask
+    return GeometricFit(Circle(x, y, r), cov, res, math.sqrt(cost / n_inl), 1), mask
 
 
 def _expand(mask: np.ndarray, sub: np.ndarray) -> np.ndarray:
@@ -387,7 +400,7 @@ def _model_pass(
     per spoke, rejection of spokes whose profile is not a clean edge, robust geometric fit."""
     m_half = max(3, int(math.ceil(half_window_px / cfg.spoke_step_px)))
     radii = circle.radius_px + cfg.spoke_step_px * np.arange(-m_half, m_half + 1)
-    spokes = sample_spokes(img, (circle.x_px, circle.y_px), spoke_angles(n_spokes), radii)
+    spokes = sample_spokes(img, (circle.x_px, circle.y_px), n_spokes, radii)
     # the fraction of the circumference inside the frame (a spoke is used only if its whole
     # window is, so fewer spokes than that give edge points near the frame's border)
     h, w = img.shape

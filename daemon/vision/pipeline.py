@@ -19,9 +19,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
+
+from daemon.vision._linalg import solve_spd
 
 # Offset and scale of the flattened frame's 8-bit encoding: 128 + (frame - background) / 2,
 # so that both polarities and the full 8-bit contrast fit.
@@ -33,6 +36,9 @@ _BACKGROUND_SD = 3.0
 # ...and the SD never counts as less than this (grey levels): a noise-free frame has an SD of
 # zero, which would make every block that a first, mark-pulled fit misses an "outlier".
 _MIN_SD = 1.0
+
+_LEVELS = np.arange(256, dtype=np.float64)
+_LEVELS.setflags(write=False)
 
 
 def median(values: np.ndarray) -> float:
@@ -76,44 +82,67 @@ class Background:
     coefficients: np.ndarray
 
 
+@lru_cache(maxsize=16)
+def _quadratic_basis(hc: int, wc: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For a (h, w) image cropped to hc x wc whole blocks: the quadratic surface's basis
+    (1, u, v, u^2, u v, v^2) at the blocks' centres, as (hc * wc, 6) and transposed (6, hc * wc),
+    and the image's own rows [1, v, v^2] (h, 3) and columns [1, u, u^2] (3, w) (float32), with
+    u, v on the same scale (about [-1, 1]). Read-only; depends only on the sizes."""
+    ch, cw = h // hc, w // wc
+    # block centres, in the coordinates of the whole image
+    u = ((np.arange(wc) * cw + 0.5 * cw) / w - 0.5)[None, :] * 2.0
+    v = ((np.arange(hc) * ch + 0.5 * ch) / h - 0.5)[:, None] * 2.0
+    ones = np.ones((hc, wc))
+    basis = np.stack([ones, u * ones, v * ones, u * u * ones, u * v, v * v * ones], axis=2).reshape(-1, 6)
+    basis_t = np.ascontiguousarray(basis.T)
+    u_px = ((np.arange(w) + 0.5) / w - 0.5) * 2.0
+    v_px = ((np.arange(h) + 0.5) / h - 0.5) * 2.0
+    rows = np.stack([np.ones(h), v_px, v_px * v_px], axis=1).astype(np.float32)
+    cols = np.stack([np.ones(w), u_px, u_px * u_px], axis=0).astype(np.float32)
+    out = (basis, basis_t, rows, cols)
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
 def estimate_background(image: np.ndarray, iterations: int = 3, cell_px: int = 6) -> Background:
     """Fit a quadratic illumination surface to an image, ignoring the mark as outliers.
 
-    The fit runs on ``cell_px`` x ``cell_px`` block means (six coefficients need few points),
-    first on all but the brightest and darkest tenth of them; each iteration refits to the blocks within 3 robust SDs of the previous surface, so the mark
-    (a minority of the blocks, far from the surface) stops pulling it. The surface is evaluated
-    on the blocks and interpolated bilinearly (a quadratic is smooth on that scale). The noise
-    SD is measured on the image itself, from differences of horizontal neighbours (robust to
-    the few edges). Image (rows, cols).
+    The fit runs on ``cell_px`` x ``cell_px`` block means (six coefficients need few points;
+    the rows and columns beyond the last whole block are left out of the fit), first on all
+    but the brightest and darkest tenth of them; each iteration refits to the blocks within 3
+    robust SDs of the previous surface, so the mark (a minority of the blocks, far from the
+    surface) stops pulling it. The surface is evaluated at every pixel. The noise SD is
+    measured on the image itself, from differences of horizontal neighbours (robust to the
+    few edges). Image (rows, cols).
     """
     img = np.asarray(image, dtype=np.float32)
     h, w = img.shape
     hc, wc = max(h // cell_px, 1), max(w // cell_px, 1)
-    cells = cv2.resize(img, (wc, hc), interpolation=cv2.INTER_AREA)
-    # block centres scaled to about [-1, 1] (keeps the normal equations well conditioned)
-    u = ((np.arange(wc) + 0.5) / wc - 0.5)[None, :] * 2.0
-    v = ((np.arange(hc) + 0.5) / hc - 0.5)[:, None] * 2.0
-    ones = np.ones((hc, wc))
-    basis = np.stack([ones, u * ones, v * ones, u * u * ones, u * v, v * v * ones], axis=2).reshape(-1, 6)
+    ch, cw = h // hc, w // wc
+    # whole blocks only: OpenCV's area resize is several times faster at an integer ratio
+    cells = cv2.resize(img[: hc * ch, : wc * cw], (wc, hc), interpolation=cv2.INTER_AREA)
+    basis, basis_t, rows_basis, cols_basis = _quadratic_basis(hc, wc, h, w)
     values = cells.reshape(-1).astype(np.float64)
     # start without the most extreme tenth of the blocks on either side: the mark's, mostly
-    lo, hi = np.partition(values, [values.size // 10, values.size - 1 - values.size // 10])[
-        [values.size // 10, values.size - 1 - values.size // 10]
-    ]
+    k_lo, k_hi = values.size // 10, values.size - 1 - values.size // 10
+    lo, hi = np.partition(values, [k_lo, k_hi])[[k_lo, k_hi]]
     keep = (values >= lo) & (values <= hi)
     coef = np.zeros(6)
+    ridge = 1e-9 * np.eye(6)
     for _ in range(iterations):
-        b = basis[keep]
-        coef = np.linalg.solve(b.T @ b + 1e-9 * np.eye(6), b.T @ values[keep])
+        bk = basis_t * keep  # the kept blocks' rows of the basis, the others zero
+        coef = solve_spd(bk @ basis + ridge, bk @ values)
         res = values - basis @ coef
-        med = median(res[keep])
-        dev = np.abs(res - med)
+        dev = np.abs(res - median(res[keep]))
         sd = 1.4826 * median(dev[keep])
         keep = dev <= _BACKGROUND_SD * max(sd, _MIN_SD)
-        if keep.sum() < 6:
+        if np.count_nonzero(keep) < 6:
             break
-    cell_surface = (basis @ coef).reshape(hc, wc).astype(np.float32)
-    surface = cv2.resize(cell_surface, (w, h), interpolation=cv2.INTER_LINEAR)
+    c0, c1, c2, c3, c4, c5 = (float(c) for c in coef)
+    # c0 + c1 u + c2 v + c3 u^2 + c4 u v + c5 v^2 = [1, v, v^2] M [1, u, u^2]^T
+    m = np.array([[c0, c1, c3], [c2, c4, 0.0], [c5, 0.0, 0.0]], np.float32)
+    surface = rows_basis @ (m @ cols_basis)
     rows = img[::3]
     noise_sd = 1.4826 * median(np.abs(rows[:, 1:] - rows[:, :-1])) / math.sqrt(2.0)
     return Background(surface=surface, noise_sd=noise_sd, coefficients=coef)
@@ -136,19 +165,23 @@ def stretch_contrast(image: np.ndarray, low: float, high: float) -> np.ndarray:
         raise ValueError(f"image: expected uint8, got {image.dtype}")
     if low == high:
         raise ValueError(f"low = high = {low!r}: expected two different levels")
-    levels = np.arange(256, dtype=np.float64)
-    lut = np.clip(np.rint((levels - low) * 255.0 / (high - low)), 0, 255).astype(np.uint8)
+    lut = np.clip(np.rint((_LEVELS - low) * (255.0 / (high - low))), 0, 255).astype(np.uint8)
     return cv2.LUT(image, lut)
 
 
 def threshold(image: np.ndarray, level: float = 127.5) -> np.ndarray:
     """Paper step 3: pixels above ``level`` -> 1 (object), the others -> 0. Returns uint8 0/1."""
-    return (np.asarray(image) > level).astype(np.uint8)
+    img = np.asarray(image)
+    if img.dtype == np.uint8 and img.ndim == 2 and math.isfinite(level):
+        # integer levels: v > level exactly when v > floor(level)
+        t = float(min(max(math.floor(level), -1), 255))
+        return cv2.threshold(img, t, 1, cv2.THRESH_BINARY)[1] if t >= 0 else np.ones_like(img)
+    return (img > level).astype(np.uint8)
 
 
 def invert(binary: np.ndarray) -> np.ndarray:
     """Paper step 4: swap object and background of a 0/1 image."""
-    return (1 - np.asarray(binary, dtype=np.uint8)).astype(np.uint8)
+    return np.subtract(1, np.asarray(binary, dtype=np.uint8), dtype=np.uint8)
 
 
 def morphology(binary: np.ndarray, radius_px: int = 1) -> np.ndarray:
