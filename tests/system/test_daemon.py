@@ -54,7 +54,8 @@ def station(tmp_path: Path, request) -> Iterator[Station]:
         _write_matrix(tmp_path / "nanoalign-matrix.json")
     sp, dp = free_port(), free_port()
     stage = spawn_stage(stage_cfg, sp, seed=opts.get("seed", 1))
-    daemon = spawn_daemon(daemon_cfg, sp, dp, cwd=tmp_path)
+    daemon = spawn_daemon(daemon_cfg, sp, dp, cwd=tmp_path,
+                          record=tmp_path / "run.rrd" if opts.get("record") else None)
     session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}", f"tcp/127.0.0.1:{sp}")))
     ctl = DaemonClient(session, "sim1")
     observer = StageClient(session, "sim1", src="test-observer", subscribe_frames=False, subscribe_truth=True)
@@ -169,13 +170,27 @@ def test_camera_frames_lost_faults(station: Station) -> None:
     assert "camera frames lost" in st["fault"]
 
 
-def test_sigterm_stops_the_daemon_cleanly(station: Station) -> None:
+@pytest.mark.parametrize("station", [{"record": True}], indirect=True)
+def test_sigterm_stops_the_daemon_cleanly_and_keeps_every_tick(station: Station, verify_rrd) -> None:
+    from rerun.chunk import RrdReader
+
+    ctl = station.ctl
+    st = ctl.request("status")
+    ctl.request("align", {"target_px": [420.0, 230.0]})
+    st = ctl.wait_mode(("aligning",), 10.0, after_tick=st["tick"])
     d = station.daemon
-    os.kill(d.pid, signal.SIGTERM)
+    os.kill(d.pid, signal.SIGTERM)  # in the middle of an alignment
     assert d.wait(timeout=20) == 0
     assert "stage commanded to 0 V" in d.stdout.read()
-    ev = station.observer.wait_event("stopped", 5.0)
-    assert ev.kind == "stopped"
+    station.observer.wait_event("stopped", 5.0)
+    path = station.workdir / "run.rrd"
+    verify_rrd(path)  # complete, footer included
+    ticks = []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path.lstrip("/") == "loop/lateness_ms":
+            ticks += chunk.to_record_batch().to_pydict()["tick"]
+    # every tick from the first to the last, none lost, at least up to the one we saw aligning
+    assert sorted(ticks) == list(range(1, max(ticks) + 1)) and max(ticks) >= st["tick"]
 
 
 def test_daemon_tells_systemd_it_is_ready_and_alive(tmp_path: Path) -> None:

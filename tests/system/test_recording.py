@@ -10,14 +10,12 @@ import subprocess
 import sys
 import textwrap
 import time
-from pathlib import Path
 
 import pytest
 from rerun.chunk import RrdReader
 
 pytestmark = pytest.mark.system
 
-RERUN = str(Path(sys.executable).with_name("rerun"))
 
 # Logs a tick every 5 ms (with a small frame every tick, every 3rd recorded) until SIGTERM,
 # whose handler closes the recorder itself, as the daemon's shutdown path does.
@@ -67,13 +65,11 @@ def _readline(proc: subprocess.Popen, deadline: float) -> str:
     raise AssertionError("no line from the recording process before the deadline")
 
 
-def test_sigterm_leaves_a_verifying_file_with_every_tick(tmp_path):
+def test_sigterm_leaves_a_verifying_file_with_every_tick(tmp_path, verify_rrd):
     path = tmp_path / "sig.rrd"
     script = tmp_path / "record.py"
     script.write_text(SCRIPT)
-    home = tmp_path / "home"
-    env = dict(os.environ, XDG_CONFIG_HOME=str(home / "config"), XDG_DATA_HOME=str(home / "data"))
-    proc = subprocess.Popen([sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen([sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 30.0
         assert _readline(proc, deadline).strip() == "ready"
@@ -90,10 +86,7 @@ def test_sigterm_leaves_a_verifying_file_with_every_tick(tmp_path):
     assert summary["closed"] is True and summary["dropped"] == 0
     assert summary["given"] >= 20 and summary["logged"] == summary["given"]
 
-    # the CLI starts Rerun's usage analytics: switch them off in its own config dir first
-    subprocess.run([RERUN, "analytics", "disable"], env=env, check=True, capture_output=True, timeout=60)
-    out = subprocess.run([RERUN, "rrd", "verify", str(path)], env=env, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stdout + out.stderr
+    verify_rrd(path)
 
     ticks, images = [], 0
     for chunk in RrdReader(path).stream():

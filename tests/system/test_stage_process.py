@@ -9,7 +9,6 @@ import signal
 import numpy as np
 import pytest
 
-from daemon.io import messages as m
 
 pytestmark = pytest.mark.system
 

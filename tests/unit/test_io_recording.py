@@ -2,12 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import socket
-import subprocess
-import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -21,29 +17,7 @@ from daemon.errors import ConfigError
 from daemon.io.recording import Recorder, RerunConfig, load_rerun_config, resolve_path
 from daemon.records import CommandRecord, StaticRecord, TickRecord, VisionRecord
 
-RERUN = str(Path(sys.executable).with_name("rerun"))
 W, H = 96, 64  # a small frame keeps the files and the test fast
-
-
-@pytest.fixture(scope="module")
-def cli_env(tmp_path_factory) -> dict[str, str]:
-    """Environment for the rerun CLI: its own config dir with analytics switched off.
-
-    The CLI (not the SDK) starts Rerun's usage analytics, which read ``analytics.json`` from
-    the XDG config dir; with it disabled nothing is sent.
-    """
-    root = tmp_path_factory.mktemp("rerun-home")
-    env = dict(os.environ, XDG_CONFIG_HOME=str(root / "config"), XDG_DATA_HOME=str(root / "data"))
-    subprocess.run([RERUN, "analytics", "disable"], env=env, check=True, capture_output=True, timeout=60)
-    cfg = json.loads((root / "config" / "rerun" / "analytics.json").read_text())
-    assert cfg["analytics_enabled"] is False
-    return env
-
-
-def verify(path: str | Path, env: dict[str, str]) -> None:
-    out = subprocess.run([RERUN, "rrd", "verify", str(path)], env=env, capture_output=True, text=True,
-                         timeout=60)
-    assert out.returncode == 0, out.stdout + out.stderr
 
 
 def read_rows(path: str | Path) -> dict[str, list[dict]]:
@@ -127,7 +101,7 @@ def test_resolve_path_fills_station_and_utc_time():
 # ------------------------------------------------------------------ recordings
 
 
-def test_ticks_round_trip(tmp_path, cli_env):
+def test_ticks_round_trip(tmp_path, verify_rrd):
     n, every = 25, 4
     events = {3: ("warn: request align ignored: mode idle",), 7: ("error: fault: stage gone; stage commanded to 0 V",),
               8: ("something without a level",)}
@@ -139,7 +113,7 @@ def test_ticks_round_trip(tmp_path, cli_env):
                                         mode="idle" if i < 10 else "aligning"))
     assert rec.close(timeout_s=10.0)
     assert (rec.logged, rec.dropped, rec.errors) == (n, 0, 0)
-    verify(rec.path, cli_env)
+    verify_rrd(rec.path)
 
     rows = read_rows(rec.path)
     # one row per tick, on both timelines, values as given
@@ -201,12 +175,12 @@ def test_ticks_round_trip(tmp_path, cli_env):
     assert bounds["static"] and bounds["Boxes2D:half_sizes"][0] == pytest.approx([W / 2, H / 2])
 
 
-def test_raw_images_and_no_images(tmp_path, cli_env):
+def test_raw_images_and_no_images(tmp_path, verify_rrd):
     rec = Recorder(config(tmp_path, image_every_n=1, image_format="raw"))
     for i in range(3):
         rec.log_tick(tick_record(i))
     rec.close()
-    verify(rec.path, cli_env)
+    verify_rrd(rec.path)
     images = read_rows(rec.path)["camera/image"]
     assert len(images) == 3
     assert "Image:buffer" in images[0] and len(images[0]["Image:buffer"][0]) == W * H
@@ -219,21 +193,21 @@ def test_raw_images_and_no_images(tmp_path, cli_env):
     assert "camera/image" not in rows and len(rows["loop/lateness_ms"]) == 3
 
 
-def test_recorder_without_ticks_still_writes_a_valid_file(tmp_path, cli_env):
+def test_recorder_without_ticks_still_writes_a_valid_file(tmp_path, verify_rrd):
     rec = Recorder(config(tmp_path))
     rec.log_static(static_record(stage_from_image=None, target_px=None))
     assert rec.close()
-    verify(rec.path, cli_env)
+    verify_rrd(rec.path)
     rows = read_rows(rec.path)
     assert "loop/lateness_ms" not in rows and "calibration/stage_from_image" not in rows
     assert rows["config/toml"][0]["static"]
 
     bare = Recorder(RerunConfig(path=str(tmp_path / "sub" / "bare.rrd")))
     bare.close()
-    verify(bare.path, cli_env)
+    verify_rrd(bare.path)
 
 
-def test_full_queue_drops_the_oldest_and_counts_without_blocking(tmp_path, cli_env):
+def test_full_queue_drops_the_oldest_and_counts_without_blocking(tmp_path, verify_rrd):
     rec = Recorder(config(tmp_path, queue_max=5, image_every_n=0))
     # Holding the queue's lock stalls the background thread (it pops under that lock) while this
     # thread, re-entering the RLock, keeps queueing: the recorder must drop instead of waiting.
@@ -243,7 +217,7 @@ def test_full_queue_drops_the_oldest_and_counts_without_blocking(tmp_path, cli_e
             assert rec.log_tick(tick_record(i, image=False))
         assert rec.dropped == 15
     assert rec.close()
-    verify(rec.path, cli_env)
+    verify_rrd(rec.path)
     rows = read_rows(rec.path)
     assert [r["tick"] for r in rows["loop/lateness_ms"]] == list(range(15, 20))  # the newest survive
     assert rows["config/toml"][0]["static"]  # the static record is never dropped
@@ -251,12 +225,12 @@ def test_full_queue_drops_the_oldest_and_counts_without_blocking(tmp_path, cli_e
     assert any("15 ticks dropped" in r["TextLog:text"][0] for r in rows["events"])
 
 
-def test_close_is_idempotent_and_later_ticks_are_refused(tmp_path, cli_env):
+def test_close_is_idempotent_and_later_ticks_are_refused(tmp_path, verify_rrd):
     rec = Recorder(config(tmp_path))
     rec.log_tick(tick_record(0, image=False))
     assert rec.close() and rec.close()
     assert rec.log_tick(tick_record(1, image=False)) is False
-    verify(rec.path, cli_env)
+    verify_rrd(rec.path)
     assert len(read_rows(rec.path)["loop/lateness_ms"]) == 1
 
 
@@ -302,21 +276,21 @@ def test_grpc_server_binds_loopback_and_a_busy_port_is_a_config_error(tmp_path):
         rec.close()
 
 
-def test_close_gives_up_on_a_stuck_writer_and_still_leaves_a_valid_file(tmp_path, cli_env):
+def test_close_gives_up_on_a_stuck_writer_and_still_leaves_a_valid_file(tmp_path, verify_rrd):
     rec = Recorder(config(tmp_path, image_every_n=0))
     with rec._lock:  # the background thread cannot take a record: it is "stuck"
         for i in range(4):
             rec.log_tick(tick_record(i, image=False))
         assert rec.close(timeout_s=0.2) is False
         assert rec.dropped == 4
-    verify(rec.path, cli_env)
+    verify_rrd(rec.path)
     assert "loop/lateness_ms" not in read_rows(rec.path)
 
 
-def test_recorder_takes_the_raw_recording_table(tmp_path, cli_env):
+def test_recorder_takes_the_raw_recording_table(tmp_path, verify_rrd):
     rec = Recorder({"path": str(tmp_path / "{station}.rrd"), "image_every_n": 0}, station="s9")
     assert rec.path == str(tmp_path / "s9.rrd")
     rec.close()
-    verify(rec.path, cli_env)
+    verify_rrd(rec.path)
     with pytest.raises(ConfigError, match=r"recording\.queue_max"):
         Recorder({"queue_max": -1})
