@@ -132,6 +132,9 @@ class Daemon:
         self._last_frame_seq = -1
         self._last_frame_t = clock()
         self._home_seq = -1
+        self._stalled_pulses = 0  # consecutive non-zero pulses that moved no axis
+        self._pulse_counts: tuple[int, int] | None = None  # counts when the last pulse was sent
+        self._pulse_nonzero = False
         self._events: list[str] = []
         self._last_vision: FiducialResult | None = None
         self._tick = 0
@@ -328,6 +331,8 @@ class Daemon:
             ttl_s = self.config.faults.pulse_ttl_s
             seq = self.client.pulse(vx, vy, ttl_s=ttl_s)
             self._pending = (seq, t0)
+            self._pulse_counts = state.counts if state else None
+            self._pulse_nonzero = (vx, vy) != (0.0, 0.0)
             crec = CommandRecord(seq=seq, op="pulse", vx=vx, vy=vy, on_s=0.010, ttl_s=ttl_s)
         # record
         rec = self._record(t0, lateness_s, state, frame, image, vrec, crec)
@@ -369,6 +374,7 @@ class Daemon:
                 self._pending = (self._home_seq, self.clock())
                 self._set_mode("homing", "going to the reference mark")
             elif req.op == "identify":
+                self._stalled_pulses = 0
                 self._stepper = IdentificationStepper(self._identify_factory, frames_per_point=2,
                                                       um_per_count=self._um_per_count())
                 self._used_frame_seq = self._last_frame_seq  # only frames from now on
@@ -380,6 +386,7 @@ class Daemon:
                     self._event("warn", "align ignored: no characteristic matrix or no target")
                     continue
                 a = self.config.align
+                self._stalled_pulses = 0
                 self._stepper = AlignmentStepper(
                     self.matrix, self.target_px, self._align_factory,
                     AlignmentConfig(tolerance_um=a.tolerance_um, margin_um=a.margin_um,
@@ -422,6 +429,7 @@ class Daemon:
                 self._pending = None
                 self._confirmed_stamp_ns = state.stamp_ns
                 self._confirmed_at = now
+                self._account_motion(state.counts)
             elif dropped is not None:
                 # the stage dropped it (expired, stale, queue full): to the stepper it is a pulse
                 # that did not move, like a stall; its compensator and filter handle that
@@ -433,6 +441,8 @@ class Daemon:
                 raise NanoalignError(f"stage did not execute command {seq} within {f.command_timeout_s} s")
             else:
                 return None
+        if state.fault:
+            raise NanoalignError(f"stage fault: {state.fault}")
         if any(state.at_min) or any(state.at_max):
             raise NanoalignError(f"travel limit reached (at_min={state.at_min}, at_max={state.at_max})")
         if self.mode == "homing":
@@ -482,6 +492,17 @@ class Daemon:
             else:
                 raise NanoalignError(f"alignment failed: {out.reason} after {out.pulses} pulses")
         return None
+
+    def _account_motion(self, counts: tuple[int, int]) -> None:
+        """Count non-zero pulses that moved nothing; a run of them is a stall fault."""
+        if self._pulse_counts is None or not self._pulse_nonzero:
+            return
+        if counts == self._pulse_counts:
+            self._stalled_pulses += 1
+            if self._stalled_pulses >= self.config.faults.stall_pulses:
+                raise NanoalignError(f"stall: {self._stalled_pulses} pulses without motion at counts {counts}")
+        else:
+            self._stalled_pulses = 0
 
     def _record(self, t0, lateness_s, state, frame, image, vrec, crec) -> TickRecord:
         error_um = None

@@ -59,6 +59,9 @@ class FaultConfig:
     command_timeout_s: float = rule(0.5, gt=0.0, max=60.0)
     #: a pulse not started by the stage within this long after it arrives is dropped there
     pulse_ttl_s: float = rule(0.1, gt=0.0, max=10.0)
+    #: this many consecutive non-zero pulses without a count of motion on any axis: "stall"
+    #: (the compensating voltage has had its chance by then)
+    stall_pulses: int = rule(25, min=2, max=100000)
 
     def __post_init__(self) -> None:
         check_rules(self, "faults")

@@ -218,3 +218,24 @@ def test_daemon_tells_systemd_it_is_ready_and_alive(tmp_path: Path) -> None:
                 end_process(p)
                 if p.stdout:
                     p.stdout.close()
+
+
+STALLING_STAGE = """
+[stage.x]
+stall_probability = 1.0
+stall_falloff_v = 1000.0
+[stage.y]
+stall_probability = 1.0
+stall_falloff_v = 1000.0
+"""
+
+
+@pytest.mark.parametrize("station", [{"stage_toml": STALLING_STAGE, "daemon_toml": "[faults]\nstall_pulses = 6\n"}],
+                         indirect=True)
+def test_stalled_motors_fault(station: Station) -> None:
+    ctl = station.ctl
+    st = ctl.request("status")
+    ctl.request("align", {"target_px": [400.0, 250.0]})
+    st = ctl.wait_mode(("fault",), 30.0, after_tick=st["tick"])
+    assert "stall: 6 pulses without motion" in st["fault"]
+    station.observer.wait_event("stopped", 5.0)
