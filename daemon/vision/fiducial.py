@@ -37,7 +37,7 @@ from daemon.vision.edges import (
     sample_spokes,
     spoke_angles,
 )
-from daemon.vision.fit import Circle, GeometricFit, fit_circle_kasa
+from daemon.vision.fit import Circle, GeometricFit
 from daemon.vision.pipeline import CoarseSearch, coarse_search, region_outline, small_to_full_px
 
 _NAN2 = (math.nan, math.nan)
@@ -194,7 +194,7 @@ def find_fiducial(
     if len(outline) < 6:
         return miss("the mark's outline is too short to fit a circle")
     try:
-        c0 = fit_circle_kasa(small_to_full_px(outline, d))
+        c0 = _kasa(small_to_full_px(outline, d))
     except FitError as exc:
         return miss(f"the mark's outline is not a circle ({exc})")
     if not cfg.min_radius_px <= c0.radius_px <= cfg.max_radius_px:
@@ -343,6 +343,28 @@ def fit_spoke_circle(
     if not (r > 0 and math.isfinite(x) and math.isfinite(y)):
         raise FitError("points: the circle fit diverged")
     return GeometricFit(Circle(x, y, r), cov, res, math.sqrt(cost / n_inl), 1), mask
+
+
+def _kasa(points: np.ndarray) -> Circle:
+    """The Kåsa fit (``fit.fit_circle_kasa``) of (N, 2) finite points in closed form: on
+    centred coordinates its normal equations split into a 2x2 system for the centre and the
+    mean of x^2 + y^2. Raises ``FitError`` for (nearly) collinear points."""
+    q = points - points.mean(axis=0)
+    z = np.einsum("ij,ij->i", q, q)
+    sxx, sxy, syy = float(q[:, 0] @ q[:, 0]), float(q[:, 0] @ q[:, 1]), float(q[:, 1] @ q[:, 1])
+    bx, by = (float(v) for v in z @ q)
+    det = sxx * syy - sxy * sxy
+    if not det > 1e-12 * (sxx + syy) ** 2:
+        raise FitError("points: are collinear or degenerate; the algebraic fit gave no circle")
+    # minimise sum (z + A x + B y + D)^2: [sxx sxy; sxy syy] (A, B) = -(bx, by), D = -mean(z)
+    a = -(syy * bx - sxy * by) / det
+    b = -(sxx * by - sxy * bx) / det
+    r2 = 0.25 * (a * a + b * b) + float(z.mean())
+    mean = points.mean(axis=0)
+    x, y = float(mean[0]) - 0.5 * a, float(mean[1]) - 0.5 * b
+    if not (r2 > 0.0 and math.isfinite(x) and math.isfinite(y)):
+        raise FitError("points: are nearly collinear; the circle's radius is not finite")
+    return Circle(x, y, math.sqrt(r2))
 
 
 def _expand(mask: np.ndarray, sub: np.ndarray) -> np.ndarray:

@@ -50,16 +50,23 @@ def median(values: np.ndarray) -> float:
 
 
 def decimate(image: np.ndarray, factor: int) -> np.ndarray:
-    """Shrink a frame by an integer ``factor``: each output pixel is the bilinear value at its
-    block's centre (the mean of the 2 x 2 pixels there), which is 4x cheaper than averaging the
-    whole block and enough for a coarse search.
+    """Shrink a frame by an integer ``factor``: for a power of two each output pixel is the mean
+    of its factor x factor block (repeated halvings, each an exact 2 x 2 mean, the cheapest
+    way OpenCV has to average a block); otherwise it is the bilinear value at the block's
+    centre (the mean of the 2 x 2 pixels there). Either way the value belongs to the block's
+    centre. Rows and columns beyond the last whole block are dropped.
 
     Returns float32 (rows // factor, cols // factor).
     """
     if factor == 1:
         return image.astype(np.float32)
     h, w = image.shape[0] // factor, image.shape[1] // factor
-    small = cv2.resize(image[: h * factor, : w * factor], (w, h), interpolation=cv2.INTER_LINEAR)
+    small = image[: h * factor, : w * factor]
+    if factor & (factor - 1) == 0:
+        while small.shape[0] > h:
+            small = cv2.resize(small, (small.shape[1] // 2, small.shape[0] // 2), interpolation=cv2.INTER_LINEAR)
+    else:
+        small = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
     return small.astype(np.float32)
 
 
