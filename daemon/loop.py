@@ -510,6 +510,7 @@ class Daemon:
             b = np.asarray(self.target_px) - np.asarray(self._last_vision.center_px)
             e = self.matrix.stage_from_image(b)
             error_um = (float(e[0]), float(e[1]))
+        est = getattr(self._stepper, "estimate", None)
         return TickRecord(
             tick=self._tick, t_s=self._timer.next_s - self.config.period_s, stamp_ns=time.time_ns(),
             lateness_ms=lateness_s * 1e3, busy_ms=(self.clock() - t0) * 1e3, overruns=self._timer.overruns,
@@ -520,6 +521,7 @@ class Daemon:
             state_age_ms=(time.time_ns() - state.stamp_ns) * 1e-6 if state else None,
             frame_seq=frame.seq if frame else None,
             image=image, vision=vrec, target_px=self.target_px, error_um=error_um,
+            estimate_um=est[0] if est else None, estimate_sd_um=est[1] if est else None,
             command=crec, events=tuple(self._events))
 
 

@@ -339,6 +339,16 @@ class AlignmentStepper:
         """Whether the next call needs a vision result (else None may be passed)."""
         return self._positioner is None or self.config.vision_during_positioning
 
+    @property
+    def estimate(self) -> tuple[tuple[float, float], tuple[float, float]] | None:
+        """The running positioning's Kalman estimate of the stage position (µm, scale frame)
+        and its SD (µm), or None between positionings."""
+        f = self._positioner.filter if self._positioner is not None else None
+        if f is None:
+            return None
+        x, sd = f.x_um, f.sd_um
+        return (float(x[0]), float(x[1])), (float(sd[0]), float(sd[1]))
+
     def _offset_um(self) -> np.ndarray:
         return np.mean(np.asarray(self._offsets_um), axis=0)
 
