@@ -338,13 +338,23 @@ What the figures say (100 frames per condition, the run above):
   "contrast 20" is 0.031 px, above 0.02 px — but its bound is 0.027 px: with the camera's
   default noise (read 2 + shot) no unbiased estimator reaches 0.02 px on a 20-grey-level edge.
   Read noise 10 (0.018 px, bound 0.015 px) is the other one above 0.01 px.
-- The covariance is slightly optimistic: e·Σ⁻¹·e averages 2.2-2.6 instead of 2 (3.1 with
-  dust), i.e. the reported SDs are ~5-15 % (dust ~25 %) too small.
-- Time: 1.5-1.7 ms per frame on one thread (≤ 2 ms), but 1.4-1.6x *slower* than
-  HOUGH_GRADIENT (given the true radius ±30 % and a 5x5 Gaussian pre-blur), which is ~100x
-  less accurate and fails on low contrast and heavy noise; faster than Hough only at read noise
-  10, where Hough itself slows down. Most of our time is numpy call overhead (a few hundred
-  small calls), not arithmetic.
+- The covariance is slightly optimistic: e·Σ⁻¹·e averages 2.2-2.6 instead of 2 (3.0 with
+  dust), i.e. the reported SDs are ~5-15 % (dust ~20 %) too small.
+- Time: about 1.1-1.3 ms per circle frame on one thread (≤ 2 ms; was 1.5-1.7 ms before the
+  spoke passes and the coarse search were cut to fewer, larger numpy calls), but still about
+  1.0-1.2x HOUGH_GRADIENT's time (given the true radius ±30 % and a 5x5 Gaussian pre-blur),
+  which is ~100x less accurate and fails on low contrast and heavy noise; faster than Hough
+  only at high read noise (5-10), where Hough itself slows down. What remains is
+  still mostly per-call overhead (~200 numpy/OpenCV calls on a cache-cold frame): the
+  background fit (~0.15 ms), decimation (~0.05 ms) and the two spoke passes.
+- Why the covariance is optimistic (not fixed yet): repeated frames at one position show
+  the reported centre variance close to the true one on average (within ~5 %), but it does not
+  follow the true variance from one sub-pixel position to the next (±15 %), and the per-frame
+  estimate (residual scatter times a correlation factor of about 1.15 from lags 1-3) is noisy;
+  the factor's lag 2-3 terms are pure noise (their true correlation is ~0), dropping them
+  changes e·Σ⁻¹·e by only a few per cent. The leak of the first pass's error into the final
+  centre is ~3 % of the variance. A model-based per-spoke variance (from each profile's misfit
+  and the interpolation's known pixel sharing) is the likely fix.
 - Crosses: 0.012 px (noise 2) and 0.023 px (noise 5, blur 2), 2.3-3.5x their bound: the
   centroid of each cross-bar profile uses the data less efficiently than the circle's edge model;
   the cross's reported "radius" (half arm length, from the coarse outline) is only good to ~1.5 px.
