@@ -34,6 +34,8 @@ from multiprocessing import get_context
 import numpy as np
 
 from daemon import paper
+from daemon.control.factory import build_controllers
+from daemon.control.factory import posterior_sd_um as fused_sd_um
 from daemon.control import (
     Compensator,
     DPPolicy,
@@ -78,29 +80,26 @@ def step_models(stage: SimulatedStage) -> tuple[StepModel, StepModel]:
 
 def posterior_sd_um(settings: Settings, um_per_count: float) -> float:
     """SD of the fused estimate right after a pulse: encoder cell and one camera frame."""
-    return 1.0 / math.sqrt(12.0 / um_per_count**2 + 1.0 / settings.vision_sd_um**2)
+    return fused_sd_um(um_per_count, settings.vision_sd_um)
 
 
 def controllers(kind: str, models, tol_um: float, settings: Settings, um_per_count: float):
-    """(controllers, stop_on, compensators) for one benchmark arm."""
+    """(controllers, stop_on, compensators) for one benchmark arm: what the daemon builds."""
     name, source = kind.split("/")
-    if source == "encoder":
-        return [make_controller("paper", m, tol_um) for m in models], "encoder", (Compensator(), Compensator())
+    stop_on = "encoder" if source == "encoder" else "estimate"
     conf = settings.confidence[tol_um]
-    sd = posterior_sd_um(settings, um_per_count)
-    if name == "paper":
-        ctrls = [make_controller("paper", m, tol_um, confidence=conf) for m in models]
-        return ctrls, "estimate", (Compensator(), Compensator())
-    if name == "dp":
+    policies = None
+    if name == "dp" and stop_on == "estimate":
+        sd = posterior_sd_um(settings, um_per_count)
         key = ("dp", tol_um, conf, sd, tuple(m.rows() for m in models))
         if key not in _CACHE:
             band = StopRule(tol_um, conf).band_um(sd)
             _CACHE[key] = [DPPolicy.solve(m, band, expected_sd_um=sd) for m in models]
-        ctrls = [make_controller("dp", m, tol_um, confidence=conf, expected_sd_um=sd, dp_policy=p) for m, p in zip(models, _CACHE[key])]
-    else:
-        ctrls = [make_controller(name, m, tol_um, confidence=conf, expected_sd_um=sd) for m in models]
-    # Better controllers already expect stalls; compensate only when they repeat.
-    return ctrls, "estimate", (Compensator(after_stalls=2), Compensator(after_stalls=2))
+        policies = _CACHE[key]
+    ctrls, comps = build_controllers(name, models, tol_um, stop_on=stop_on, confidence=conf,
+                                     vision_sd_um=settings.vision_sd_um, um_per_count=um_per_count,
+                                     dp_policies=policies)
+    return ctrls, stop_on, comps
 
 
 def vision_for(stage: SimulatedStage, rng: np.random.Generator, sd_um: float):

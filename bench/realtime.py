@@ -7,7 +7,7 @@ in this process (same stepper, controller and vision, no clock, no network), so 
 real time (frames arriving at 30 Hz against a 30 ms tick, a pulse confirmed only by a later
 stage state) is a ratio, not an absolute.
 
-    python bench/daemon.py [--alignments 20] [--range-um 0.5] [--record]
+    python bench/realtime.py [--alignments 20] [--range-um 0.5] [--record]
 """
 
 from __future__ import annotations
