@@ -140,7 +140,7 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
     """Centre of a cross-shaped mark in an 8-bit frame; see the module docstring."""
     from daemon.vision.fiducial import FiducialResult, Intermediates, run_coarse_search
 
-    coarse = run_coarse_search(image, cfg)
+    coarse = run_coarse_search(image, cfg, keep_intermediates)
 
     def miss(reason: str, coverage: float = 0.0) -> FiducialResult:
         inter = Intermediates(coarse) if keep_intermediates else None

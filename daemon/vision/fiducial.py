@@ -38,7 +38,7 @@ from daemon.vision.edges import (
     spoke_angles,
 )
 from daemon.vision.fit import Circle, GeometricFit
-from daemon.vision.pipeline import CoarseSearch, coarse_search, region_outline, small_to_full_px
+from daemon.vision.pipeline import CoarseSearch, coarse_search, region_outline
 
 _NAN2 = (math.nan, math.nan)
 _NAN22 = ((math.nan, math.nan), (math.nan, math.nan))
@@ -122,8 +122,9 @@ def _check_image(image: np.ndarray) -> np.ndarray:
     return img
 
 
-def run_coarse_search(image: np.ndarray, config: VisionConfig) -> CoarseSearch:
-    """The coarse search with the thresholds of ``config`` (sizes converted to shrunk pixels)."""
+def run_coarse_search(image: np.ndarray, config: VisionConfig, intermediates: bool = True) -> CoarseSearch:
+    """The coarse search with the thresholds of ``config`` (sizes converted to shrunk pixels);
+    ``intermediates`` as in ``pipeline.coarse_search``."""
     d = config.decimation
     # a partial mark may show half its area; the morphology erodes a little more
     min_area = max(4, int(0.25 * math.pi * (config.min_radius_px / d) ** 2))
@@ -136,6 +137,7 @@ def run_coarse_search(image: np.ndarray, config: VisionConfig) -> CoarseSearch:
         min_area_px=min_area,
         morphology_radius_px=config.morphology_radius_px,
         second_area_fraction=config.second_mark_area_fraction,
+        intermediates=intermediates,
     )
 
 
@@ -178,7 +180,7 @@ def find_fiducial(
         from daemon.vision.cross import find_cross  # a separate module: a different geometry
 
         return find_cross(img, cfg, keep_intermediates=keep_intermediates)
-    coarse = run_coarse_search(img, cfg)
+    coarse = run_coarse_search(img, cfg, keep_intermediates)
     keeping = keep_intermediates
     passes: list[SpokePass] = []
     c0: Circle | None = None
@@ -194,7 +196,8 @@ def find_fiducial(
     if len(outline) < 6:
         return miss("the mark's outline is too short to fit a circle")
     try:
-        c0 = _kasa(small_to_full_px(outline, d))
+        cs = _kasa(outline)  # on the shrunk frame: the fit is equivariant under scaling and shifts
+        c0 = Circle((cs.x_px + 0.5) * d - 0.5, (cs.y_px + 0.5) * d - 0.5, cs.radius_px * d)
     except FitError as exc:
         return miss(f"the mark's outline is not a circle ({exc})")
     if not cfg.min_radius_px <= c0.radius_px <= cfg.max_radius_px:
@@ -346,22 +349,28 @@ def fit_spoke_circle(
 
 
 def _kasa(points: np.ndarray) -> Circle:
-    """The Kåsa fit (``fit.fit_circle_kasa``) of (N, 2) finite points in closed form: on
-    centred coordinates its normal equations split into a 2x2 system for the centre and the
-    mean of x^2 + y^2. Raises ``FitError`` for (nearly) collinear points."""
-    q = points - points.mean(axis=0)
-    z = np.einsum("ij,ij->i", q, q)
-    sxx, sxy, syy = float(q[:, 0] @ q[:, 0]), float(q[:, 0] @ q[:, 1]), float(q[:, 1] @ q[:, 1])
-    bx, by = (float(v) for v in z @ q)
-    det = sxx * syy - sxy * sxy
-    if not det > 1e-12 * (sxx + syy) ** 2:
+    """The Kåsa fit (``fit.fit_circle_kasa``) of (N, 2) finite points in closed form, from
+    one product of the moments (coordinates taken from the first point, for precision): with
+    D eliminated the normal equations are a 2x2 system on the centred moments. Raises
+    ``FitError`` for (nearly) collinear points."""
+    n = len(points)
+    ox, oy = float(points[0, 0]), float(points[0, 1])
+    v = np.empty((n, 4))
+    q = np.subtract(points, (ox, oy), out=v[:, :2])
+    np.einsum("ij,ij->i", q, q, out=v[:, 2])
+    v[:, 3] = 1.0
+    (sxx, sxy, sxz, sx), (_, syy, syz, sy), (_, _, _, sz), _ = (v.T @ v).tolist()
+    # centred moments: minimise sum (z + A x + B y + D)^2, D = -(sz + A sx + B sy) / n
+    cxx, cxy, cyy = sxx - sx * sx / n, sxy - sx * sy / n, syy - sy * sy / n
+    bx, by = sxz - sx * sz / n, syz - sy * sz / n
+    det = cxx * cyy - cxy * cxy
+    if not det > 1e-12 * (cxx + cyy) ** 2:
         raise FitError("points: are collinear or degenerate; the algebraic fit gave no circle")
-    # minimise sum (z + A x + B y + D)^2: [sxx sxy; sxy syy] (A, B) = -(bx, by), D = -mean(z)
-    a = -(syy * bx - sxy * by) / det
-    b = -(sxx * by - sxy * bx) / det
-    r2 = 0.25 * (a * a + b * b) + float(z.mean())
-    mean = points.mean(axis=0)
-    x, y = float(mean[0]) - 0.5 * a, float(mean[1]) - 0.5 * b
+    a = -(cyy * bx - cxy * by) / det
+    b = -(cxx * by - cxy * bx) / det
+    d = -(sz + a * sx + b * sy) / n
+    r2 = 0.25 * (a * a + b * b) - d
+    x, y = ox - 0.5 * a, oy - 0.5 * b
     if not (r2 > 0.0 and math.isfinite(x) and math.isfinite(y)):
         raise FitError("points: are nearly collinear; the circle's radius is not finite")
     return Circle(x, y, math.sqrt(r2))

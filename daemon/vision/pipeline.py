@@ -58,8 +58,13 @@ def decimate(image: np.ndarray, factor: int) -> np.ndarray:
 
     Returns float32 (rows // factor, cols // factor).
     """
+    return _shrink(image, factor).astype(np.float32)
+
+
+def _shrink(image: np.ndarray, factor: int) -> np.ndarray:
+    """``decimate`` in the image's own dtype (for uint8: each halving rounded to an integer)."""
     if factor == 1:
-        return image.astype(np.float32)
+        return image
     h, w = image.shape[0] // factor, image.shape[1] // factor
     small = image[: h * factor, : w * factor]
     if factor & (factor - 1) == 0:
@@ -67,7 +72,22 @@ def decimate(image: np.ndarray, factor: int) -> np.ndarray:
             small = cv2.resize(small, (small.shape[1] // 2, small.shape[0] // 2), interpolation=cv2.INTER_LINEAR)
     else:
         small = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
-    return small.astype(np.float32)
+    return small
+
+
+def noise_sd(image: np.ndarray) -> float:
+    """Robust SD of an image's pixel noise (grey levels) from differences of horizontal
+    neighbours on every third row: 1.4826 * median |difference| / sqrt(2) (robust to the few
+    edges). For uint8 the median comes from a histogram (one pass, no sort)."""
+    rows = image[::3]
+    if image.dtype == np.uint8:
+        diff = cv2.absdiff(rows[:, 1:], rows[:, :-1])
+        counts = np.cumsum(np.bincount(diff.reshape(-1), minlength=256))
+        # the k-th smallest value (k = size // 2) is the first level whose count exceeds k
+        med = float(np.searchsorted(counts, diff.size // 2, side="right"))
+    else:
+        med = median(np.abs(rows[:, 1:] - rows[:, :-1]))
+    return 1.4826 * med / math.sqrt(2.0)
 
 
 def small_to_full_px(xy_small: np.ndarray, factor: int) -> np.ndarray:
@@ -112,7 +132,9 @@ def _quadratic_basis(hc: int, wc: int, h: int, w: int) -> tuple[np.ndarray, np.n
     return out
 
 
-def estimate_background(image: np.ndarray, iterations: int = 3, cell_px: int = 6) -> Background:
+def estimate_background(
+    image: np.ndarray, iterations: int = 3, cell_px: int = 6, *, noise_sd_grey: float | None = None
+) -> Background:
     """Fit a quadratic illumination surface to an image, ignoring the mark as outliers.
 
     The fit runs on ``cell_px`` x ``cell_px`` block means (six coefficients need few points;
@@ -121,7 +143,7 @@ def estimate_background(image: np.ndarray, iterations: int = 3, cell_px: int = 6
     robust SDs of the previous surface, so the mark (a minority of the blocks, far from the
     surface) stops pulling it. The surface is evaluated at every pixel. The noise SD is
     measured on the image itself, from differences of horizontal neighbours (robust to the
-    few edges). Image (rows, cols).
+    few edges; ``noise_sd``), unless the caller knows it (``noise_sd_grey``). Image (rows, cols).
     """
     img = np.asarray(image, dtype=np.float32)
     h, w = img.shape
@@ -150,9 +172,8 @@ def estimate_background(image: np.ndarray, iterations: int = 3, cell_px: int = 6
     # c0 + c1 u + c2 v + c3 u^2 + c4 u v + c5 v^2 = [1, v, v^2] M [1, u, u^2]^T
     m = np.array([[c0, c1, c3], [c2, c4, 0.0], [c5, 0.0, 0.0]], np.float32)
     surface = rows_basis @ (m @ cols_basis)
-    rows = img[::3]
-    noise_sd = 1.4826 * median(np.abs(rows[:, 1:] - rows[:, :-1])) / math.sqrt(2.0)
-    return Background(surface=surface, noise_sd=noise_sd, coefficients=coef)
+    sd = noise_sd(img) if noise_sd_grey is None else float(noise_sd_grey)
+    return Background(surface=surface, noise_sd=sd, coefficients=coef)
 
 
 def flatten(image: np.ndarray, background: Background) -> np.ndarray:
@@ -172,8 +193,23 @@ def stretch_contrast(image: np.ndarray, low: float, high: float) -> np.ndarray:
         raise ValueError(f"image: expected uint8, got {image.dtype}")
     if low == high:
         raise ValueError(f"low = high = {low!r}: expected two different levels")
+    return cv2.LUT(image, _stretch_lut(float(low), float(high)))
+
+
+@lru_cache(maxsize=64)
+def _stretch_lut(low: float, high: float) -> np.ndarray:
     lut = np.clip(np.rint((_LEVELS - low) * (255.0 / (high - low))), 0, 255).astype(np.uint8)
-    return cv2.LUT(image, lut)
+    lut.setflags(write=False)
+    return lut
+
+
+@lru_cache(maxsize=64)
+def _binary_lut(low: float, high: float, inverted: bool) -> np.ndarray:
+    """``stretch_contrast``, ``threshold`` (127.5) and, if ``inverted``, ``invert`` as one table."""
+    obj = _stretch_lut(low, high) > 127
+    lut = (~obj if inverted else obj).astype(np.uint8)
+    lut.setflags(write=False)
+    return lut
 
 
 def threshold(image: np.ndarray, level: float = 127.5) -> np.ndarray:
@@ -198,9 +234,16 @@ def morphology(binary: np.ndarray, radius_px: int = 1) -> np.ndarray:
     """
     if radius_px <= 0:
         return np.array(binary, dtype=np.uint8)
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
+    k = _ellipse(radius_px)
     opened = cv2.morphologyEx(binary, cv2.MORPH_OPEN, k)
     return cv2.morphologyEx(opened, cv2.MORPH_CLOSE, k)
+
+
+@lru_cache(maxsize=8)
+def _ellipse(radius_px: int) -> np.ndarray:
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
+    k.setflags(write=False)
+    return k
 
 
 @dataclass(frozen=True, eq=False)
@@ -248,8 +291,9 @@ def region_outline(region: Region, shape: tuple[int, int]) -> np.ndarray:
     (rows, cols): there the frame, not the mark, cut the region. (N, 2) float64."""
     h, w = shape
     pts = region.outline_px
-    inside = (pts[:, 0] > 0) & (pts[:, 0] < w - 1) & (pts[:, 1] > 0) & (pts[:, 1] < h - 1)
-    return pts[inside]
+    # outline pixels have integer coordinates: 0 < x < w - 1 is 1 <= x <= w - 2
+    inside = cv2.inRange(pts.reshape(-1, 1, 2), (1.0, 1.0), (w - 2.0, h - 2.0))
+    return pts[inside.reshape(-1) != 0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -287,14 +331,17 @@ def coarse_search(
     min_area_px: int,
     morphology_radius_px: int,
     second_area_fraction: float,
+    intermediates: bool = True,
 ) -> CoarseSearch:
     """Steps 1-5 on the shrunk frame: find the one region that is the mark.
 
-    ``min_area_px`` is in shrunk pixels. ``polarity`` is "dark", "bright" or "auto" (the sign of
+    ``min_area_px`` is in shrunk pixels. Without ``intermediates`` the stretched and
+    thresholded images are not kept (None): steps 2-4 then run as one lookup table. ``polarity`` is "dark", "bright" or "auto" (the sign of
     the deviations from the background with the larger energy beyond the noise).
     """
-    small = decimate(image, factor)
-    bg = estimate_background(small)
+    small_u8 = _shrink(image, factor)
+    small = small_u8.astype(np.float32)  # = decimate(image, factor)
+    bg = estimate_background(small, noise_sd_grey=noise_sd(small_u8))
     dev = small - bg.surface
     # what counts as "standing out": above the noise and above the configured floor
     level = max(min_contrast * 0.5, min_contrast_sd * bg.noise_sd)
@@ -324,11 +371,16 @@ def coarse_search(
     bg_code = FLAT_OFFSET
     mark_code = FLAT_OFFSET + sign * contrast * FLAT_SCALE
     low, high = (mark_code, bg_code) if polarity == "dark" else (bg_code, mark_code)
-    stretched = stretch_contrast(flat, low, high)
-    binary = threshold(stretched)
-    if polarity == "dark":
-        binary = invert(binary)  # the paper's dark hole becomes the object
-    cleaned = morphology(binary, morphology_radius_px)
+    if intermediates:
+        stretched = stretch_contrast(flat, low, high)
+        binary = threshold(stretched)
+        if polarity == "dark":
+            binary = invert(binary)  # the paper's dark hole becomes the object
+        cleaned = morphology(binary, morphology_radius_px)
+    else:
+        stretched = binary = None
+        lut = _binary_lut(float(low), float(high), polarity == "dark")
+        cleaned = morphology(cv2.LUT(flat, lut), morphology_radius_px)
     regions = find_regions(cleaned, min_area_px)
     kw = dict(stretched=stretched, binary=binary, cleaned=cleaned, regions=tuple(regions))
     if not regions:
