@@ -119,9 +119,11 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     client = DaemonClient(session, args.station)
     try:
         body = {"target_px": list(args.target)} if args.target else None
+        if args.repetitions is not None:
+            body = {"repetitions": args.repetitions}
         reply = client.request(args.op, body, timeout_s=args.timeout)
         print(json.dumps(reply, indent=2))
-        if args.wait and args.op in ("home", "identify", "align"):
+        if args.wait and args.op in ("home", "identify", "characterize", "align"):
             st = client.wait_mode(("idle", "fault"), timeout_s=args.wait, after_tick=0)
             print(json.dumps({"mode": st["mode"], "fault": st["fault"], "last_result": st["last_result"]}, indent=2))
             return 0 if st["mode"] == "idle" else 1
@@ -184,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=cmd_daemon)
 
     p = sub.add_parser("ctl", help="send a request to a running daemon")
-    p.add_argument("op", choices=("status", "align", "identify", "home", "stop", "reset", "target"))
+    p.add_argument("op", choices=("status", "align", "identify", "characterize", "home", "stop", "reset", "target"))
+    p.add_argument("--repetitions", type=int, help="characterize: recorded pulses per voltage and axis")
     p.add_argument("--target", type=float, nargs=2, metavar=("X_PX", "Y_PX"), help="target point in image px")
     p.add_argument("--station", default="sim1")
     p.add_argument("--connect", action="append", help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7448)")

@@ -46,9 +46,15 @@ from daemon.control import (
     StepModel,
     paper_positioner_factory,
 )
+from daemon.control.characterize import CharacterizationPlanner, paper_plan
 from daemon.control.factory import make_positioner_factory
 from daemon.errors import CalibrationError, NanoalignError, ProtocolError
-from daemon.io.calibration import load_characteristic_matrix, load_characterization, save_characteristic_matrix
+from daemon.io.calibration import (
+    load_characteristic_matrix,
+    load_characterization,
+    save_characteristic_matrix,
+    save_characterization,
+)
 from daemon.io.clock import Deadlines
 from daemon.io.daemon_config import DaemonConfig
 from daemon.io.keys import StationKeys
@@ -57,8 +63,9 @@ from daemon.io.systemd import Notifier
 from daemon.records import CommandRecord, StaticRecord, TickRecord, VisionRecord
 from daemon.vision import FiducialResult, find_fiducial
 
-MODES = ("idle", "homing", "identifying", "aligning", "fault")
-REQUESTS = ("align", "identify", "home", "stop", "reset", "target")
+MODES = ("idle", "homing", "characterizing", "identifying", "aligning", "fault")
+REQUESTS = ("align", "identify", "characterize", "home", "stop", "reset", "target")
+BUSY_MODES = ("homing", "characterizing", "identifying", "aligning")
 
 
 class RecorderLike:
@@ -74,6 +81,7 @@ class Request:
     op: str
     id: int
     target_px: tuple[float, float] | None = None
+    repetitions: int | None = None  # characterize: recorded pulses per voltage and axis
 
 
 def parse_request(op: str, payload: bytes, request_id: int) -> Request:
@@ -88,7 +96,7 @@ def parse_request(op: str, payload: bytes, request_id: int) -> Request:
             raise ProtocolError(f"request body is not JSON: {exc}") from exc
         if not isinstance(body, dict):
             raise ProtocolError("request body: expected a JSON object")
-    allowed = {"target_px"} if op in ("align", "target") else set()
+    allowed = {"target_px"} if op in ("align", "target") else {"repetitions"} if op == "characterize" else set()
     extra = sorted(set(body) - allowed)
     if extra:
         raise ProtocolError(f"unknown field {extra[0]!r} for {op!r}")
@@ -101,7 +109,12 @@ def parse_request(op: str, payload: bytes, request_id: int) -> Request:
         target = (float(t[0]), float(t[1]))
     elif op == "target":
         raise ProtocolError("target: expected a body {\"target_px\": [x, y]}")
-    return Request(op=op, id=request_id, target_px=target)
+    reps = None
+    if "repetitions" in body:
+        reps = body["repetitions"]
+        if isinstance(reps, bool) or not isinstance(reps, int) or not 2 <= reps <= 10000:
+            raise ProtocolError(f"repetitions = {reps!r}: expected an integer in [2, 10000]")
+    return Request(op=op, id=request_id, target_px=target, repetitions=reps)
 
 
 class Daemon:
@@ -144,10 +157,8 @@ class Daemon:
         self.lateness_ms: collections.deque[float] = collections.deque(maxlen=2000)
         self._load_calibration()
         self._models = self._step_models()
-        a = config.align
-        self._align_factory = make_positioner_factory(
-            a.controller, self._models, a.tolerance_um - a.margin_um, stop_on=a.stop_on,
-            confidence=a.confidence, vision_sd_um=a.vision_sd_um, adapt_gain=a.adapt_gain)
+        self._align_factory = None
+        self._build_align_factory()
         # the search's moves are known from the encoder; 50 nm is plenty for identification
         self._identify_factory = paper_positioner_factory(0.05)
         k = self.keys
@@ -191,10 +202,11 @@ class Daemon:
 
     def _check_acceptable(self, req: Request) -> None:
         """Refuse at once what the current state cannot do (the loop re-checks on its tick)."""
-        busy = self.mode in ("homing", "identifying", "aligning")
-        if req.op in ("align", "identify", "home") and self.mode == "fault":
+        busy = self.mode in BUSY_MODES
+        starts = ("align", "identify", "characterize", "home")
+        if req.op in starts and self.mode == "fault":
             raise NanoalignError(f"in fault ({self.fault_reason}): send reset first")
-        if req.op in ("align", "identify", "home") and busy:
+        if req.op in starts and busy:
             raise NanoalignError(f"busy {self.mode}: send stop first")
         if req.op == "align" and self.matrix is None:
             raise NanoalignError("no characteristic matrix: run identify first")
@@ -327,7 +339,7 @@ class Daemon:
         # act
         crec = None
         if command is not None:
-            vx, vy = command.voltages_v
+            vx, vy = command
             ttl_s = self.config.faults.pulse_ttl_s
             seq = self.client.pulse(vx, vy, ttl_s=ttl_s)
             self._pending = (seq, t0)
@@ -373,6 +385,10 @@ class Daemon:
                 self._home_seq = self.client.send("home")
                 self._pending = (self._home_seq, self.clock())
                 self._set_mode("homing", "going to the reference mark")
+            elif req.op == "characterize":
+                plan = paper_plan(req.repetitions or 50)
+                self._stepper = CharacterizationPlanner(plan, self._um_per_count())
+                self._set_mode("characterizing", f"Section 3.1: {plan.recorded_pulses} recorded pulses")
             elif req.op == "identify":
                 self._stalled_pulses = 0
                 self._stepper = IdentificationStepper(self._identify_factory, frames_per_point=2,
@@ -401,11 +417,12 @@ class Daemon:
     def _um_per_count(self) -> float:
         return self.client.state.um_per_count if self.client.state else 0.02
 
-    def _decide(self, now: float, state, frame, vision: FiducialResult | None) -> PulseCommand | None:
+    def _decide(self, now: float, state, frame, vision: FiducialResult | None) -> tuple[float, float] | None:
+        """The pulse (vx, vy) to send this tick, or None."""
         f = self.config.faults
         if self.mode == "fault":
             return None
-        active = self.mode in ("homing", "identifying", "aligning")
+        active = self.mode in BUSY_MODES
         # stage gone: its token went away, or its state stopped coming
         if active or self.mode == "idle":
             if state is None or not self.client.alive:
@@ -449,6 +466,8 @@ class Daemon:
             if state.homed:
                 self._set_mode("idle", f"homed at counts {state.counts}")
             return None
+        if self.mode == "characterizing":
+            return self._characterize_step(state)
         # a frame is evidence only if exposed after the confirming state, and used once
         mark = None
         if (vision is not None and frame is not None and frame.seq > self._used_frame_seq
@@ -465,7 +484,7 @@ class Daemon:
         except CalibrationError as exc:
             raise NanoalignError(f"identification failed: {exc}") from exc
         if isinstance(out, PulseCommand):
-            return out
+            return out.voltages_v
         if isinstance(out, AwaitFrame):
             return None
         if isinstance(out, IdentificationResult):
@@ -492,6 +511,48 @@ class Daemon:
             else:
                 raise NanoalignError(f"alignment failed: {out.reason} after {out.pulses} pulses")
         return None
+
+    def _characterize_step(self, state) -> tuple[float, float] | None:
+        """One step of the Section 3.1 procedure on whatever stage this is (no camera needed)."""
+        planner: CharacterizationPlanner = self._stepper  # type: ignore[assignment]
+        if not planner.started:
+            planner.start(state)
+        else:
+            planner.observe(state)  # the state that confirmed the last pulse
+        cmd = planner.next_command()
+        if cmd is not None:
+            return (cmd.vx, cmd.vy)
+        result = planner.result()
+        path = self.config.calibration.characterization_file or "nanoalign-characterization.json"
+        save_characterization(path, result, {"station": self.config.station})
+        self._models = (result.to_step_model("x"), result.to_step_model("y"))
+        self._build_align_factory()
+        self.last_result = {"op": "characterize", "success": True, "file": str(path),
+                            "pulses": planner.plan.recorded_pulses + planner.return_pulses_total,
+                            "table": {a: [[r.voltage, r.n, r.mean_um, r.sd_um, r.stall_fraction]
+                                          for r in result.stats[a]] for a in result.axes}}
+        self._stepper = None
+        self._set_mode("idle", f"characterised: saved {path}; its step models drive the controllers")
+        return None
+
+    def _build_align_factory(self) -> None:
+        """(Re)build the alignment positioners from the current step models.
+
+        The dp controller solves its policy (seconds): built off the loop's thread, swapped in
+        when ready; until then the previous factory stays in use.
+        """
+        a = self.config.align
+        models = self._models
+
+        def build() -> None:
+            self._align_factory = make_positioner_factory(
+                a.controller, models, a.tolerance_um - a.margin_um, stop_on=a.stop_on,
+                confidence=a.confidence, vision_sd_um=a.vision_sd_um, adapt_gain=a.adapt_gain)
+
+        if a.controller == "dp" and getattr(self, "_align_factory", None) is not None:
+            threading.Thread(target=build, name="dp-solve", daemon=True).start()
+        else:
+            build()
 
     def _account_motion(self, counts: tuple[int, int]) -> None:
         """Count non-zero pulses that moved nothing; a run of them is a stall fault."""

@@ -199,6 +199,10 @@ class CharacterizationPlanner:
         self.return_pulses_total = 0
 
     # -- stepping -------------------------------------------------------------------------
+    @property
+    def started(self) -> bool:
+        return self._start_counts is not None
+
     def start(self, reading: _Reading) -> None:
         """Begin from the stage's current reading; its position is the one to return toward."""
         self._start_counts = tuple(reading.counts)  # type: ignore[assignment]

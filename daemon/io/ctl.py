@@ -16,7 +16,7 @@ import zenoh
 from daemon.errors import NanoalignError
 from daemon.io.keys import StationKeys
 
-OPS = ("status", "align", "identify", "home", "stop", "reset", "target")
+OPS = ("status", "align", "identify", "characterize", "home", "stop", "reset", "target")
 
 
 class DaemonClient:

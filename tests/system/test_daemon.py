@@ -239,3 +239,26 @@ def test_stalled_motors_fault(station: Station) -> None:
     st = ctl.wait_mode(("fault",), 30.0, after_tick=st["tick"])
     assert "stall: 6 pulses without motion" in st["fault"]
     station.observer.wait_event("stopped", 5.0)
+
+
+def test_characterize_over_zenoh_then_align_with_the_measured_steps(station: Station) -> None:
+    from daemon.io.calibration import load_characterization
+
+    ctl = station.ctl
+    with pytest.raises(NanoalignError, match="repetitions"):
+        ctl.request("characterize", {"repetitions": 1})
+    st = ctl.request("status")
+    ctl.request("characterize", {"repetitions": 12})
+    st = ctl.wait_mode(("idle", "fault"), 60.0, after_tick=st["tick"] + 1)
+    assert st["mode"] == "idle", st["fault"]
+    r = st["last_result"]
+    assert r["op"] == "characterize" and r["success"] and r["pulses"] >= 2 * 8 * 12
+    result = load_characterization(station.workdir / "nanoalign-characterization.json")
+    for axis in ("x", "y"):
+        for row in result.stats[axis]:
+            mean, sd = paper.TABLE1[axis][round(row.voltage, 6)]
+            assert row.n == 12
+            assert abs(row.mean_um - mean) < 6 * sd / np.sqrt(12) + 0.02  # loose: 12 pulses a row
+    ctl.request("align", {"target_px": [395.0, 240.0]})
+    st = ctl.wait_mode(("idle", "fault"), 60.0, after_tick=st["tick"] + 1)
+    assert st["mode"] == "idle" and st["last_result"]["success"], st
