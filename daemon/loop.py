@@ -324,7 +324,7 @@ class Daemon:
             self._last_frame_t = t0
             image = frame.image
             a = time.perf_counter()
-            vision = find_fiducial(frame.image, self.config.vision)
+            vision = find_fiducial(frame.image, self.config.vision, keep_intermediates=True)
             vrec = _vision_record(frame.seq, vision, (time.perf_counter() - a) * 1e3)
             self._last_vision = vision
         if self.target_px is None and frame is not None:
@@ -587,9 +587,31 @@ class Daemon:
 
 
 def _vision_record(frame_seq: int, v: FiducialResult, elapsed_ms: float) -> VisionRecord:
+    points, inliers, binary, factor = _vision_intermediates(v)
     return VisionRecord(frame_seq=frame_seq, found=v.found, reason=v.reason, center_px=tuple(v.center_px),
                         radius_px=v.radius_px, covariance_px2=v.covariance_px2, rms_residual_px=v.rms_residual_px,
-                        coverage=v.coverage, n_edge_points=v.n_edge_points, elapsed_ms=elapsed_ms)
+                        coverage=v.coverage, n_edge_points=v.n_edge_points, elapsed_ms=elapsed_ms,
+                        edge_points_px=points, edge_inliers=inliers, binary=binary, binary_factor=factor)
+
+
+def _vision_intermediates(v: FiducialResult):
+    """(edge points (N, 2) px, inlier mask (N,), shrunk binary image, its factor) for display."""
+    inter = v.intermediates
+    if inter is None:
+        return None, None, None, 1
+    coarse = inter.coarse
+    binary = coarse.cleaned if coarse.cleaned is not None else coarse.binary
+    points = inliers = None
+    if inter.passes:
+        last = inter.passes[-1]
+        radius = np.asarray(last.edges.radius_px, dtype=float)
+        cos, sin = last.spokes.cos_sin()
+        cx, cy = last.spokes.center_px
+        points = np.stack([cx + radius * cos, cy + radius * sin], axis=1)
+        inliers = np.asarray(last.inliers, dtype=bool)
+        keep = np.isfinite(points).all(axis=1)
+        points, inliers = points[keep], inliers[keep]
+    return points, inliers, binary, int(coarse.factor)
 
 
 __all__ = ["Daemon", "MODES", "REQUESTS", "Request", "parse_request"]

@@ -26,6 +26,12 @@ class VisionRecord:
     coverage: float
     n_edge_points: int
     elapsed_ms: float  # time vision took in the tick
+    #: the final spoke pass's edge points (N, 2) px (x, y), and which of them the fit used (N,)
+    edge_points_px: np.ndarray | None = field(default=None, repr=False)
+    edge_inliers: np.ndarray | None = field(default=None, repr=False)
+    #: the coarse search's thresholded (and cleaned) image on the shrunk frame, and its factor
+    binary: np.ndarray | None = field(default=None, repr=False)
+    binary_factor: int = 1
 
 
 @dataclass(frozen=True)

@@ -498,6 +498,18 @@ class Recorder:
             self._rec.log("camera/image", rr.Image(image))
         self.images += 1
 
+    def _write_vision_intermediates(self, v: VisionRecord) -> None:
+        """The final pass's edge points on the image (fit in green, rejected in red) and the
+        coarse search's thresholded image: what the pipeline saw, next to what it concluded."""
+        rr = self._rr
+        if v.edge_points_px is not None and len(v.edge_points_px):
+            pts = np.asarray(v.edge_points_px, dtype=np.float32) + 0.5
+            ok = np.ones(len(pts), bool) if v.edge_inliers is None else np.asarray(v.edge_inliers, bool)
+            colors = np.where(ok[:, None], np.array([[60, 220, 90]], np.uint8), np.array([[240, 60, 60]], np.uint8))
+            self._rec.log("camera/image/edges", rr.Points2D(pts, radii=0.6, colors=colors))
+        if v.binary is not None:
+            self._rec.log("vision/binary", rr.Image(np.asarray(v.binary, dtype=np.uint8) * (255 if v.binary.max() <= 1 else 1)))
+
     def _write_vision(self, v: VisionRecord, overlay: bool = True) -> None:
         rr = self._rr
         log = self._rec.log
@@ -521,6 +533,7 @@ class Recorder:
         log("vision/n_edge_points", rr.Scalars(float(v.n_edge_points)))
         if not overlay:
             return
+        self._write_vision_intermediates(v)
         centre = [[cx + 0.5, cy + 0.5]]
         log("camera/image/center", rr.Points2D(centre, radii=2.0, colors=[_CENTER_COLOR]))
         if math.isfinite(v.radius_px) and v.radius_px > 0:

@@ -294,3 +294,24 @@ def test_recorder_takes_the_raw_recording_table(tmp_path, verify_rrd):
     verify_rrd(rec.path)
     with pytest.raises(ConfigError, match=r"recording\.queue_max"):
         Recorder({"queue_max": -1})
+
+
+def test_vision_intermediates_are_shown_with_their_image(tmp_path, verify_rrd):
+    import dataclasses
+
+    rec = Recorder(config(tmp_path, image_every_n=1))
+    edges = np.array([[40.0 + 12 * math.cos(a), 30.0 + 12 * math.sin(a)] for a in np.linspace(0, 6.2, 40)])
+    inliers = np.arange(40) % 10 != 3
+    binary = np.zeros((16, 24), np.uint8)
+    binary[5:10, 8:14] = 1
+    for i in range(3):
+        r = tick_record(i)
+        v = dataclasses.replace(r.vision, edge_points_px=edges, edge_inliers=inliers, binary=binary, binary_factor=4)
+        rec.log_tick(dataclasses.replace(r, vision=v))
+    assert rec.close(timeout_s=10.0)
+    verify_rrd(rec.path)
+    rows = read_rows(rec.path)
+    pts = [r for r in rows["camera/image/edges"] if "Points2D:positions" in r]
+    assert len(pts) == 3 and len(pts[0]["Points2D:positions"]) == 40
+    assert pts[0]["Points2D:positions"][0] == pytest.approx([52.5, 30.5])  # pixel-corner convention
+    assert len(rows["vision/binary"]) == 3
