@@ -127,6 +127,67 @@ def sample_spokes(
     return Spokes((cx, cy), angles, radii, profiles, inside, cos, sin)
 
 
+@lru_cache(maxsize=32)
+def _window_geometry(n: int, first_px: float, step_px: float, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """For ``n`` spokes (``spoke_angles(n)``) and radial offsets first + step * (0..m-1): the
+    offsets (m,) and the (2n, 3) matrix whose rows (cos, 1, 0) and (sin, 0, 1) turn the
+    (3, k) matrix of radii and centre x, y into the spokes' x (first n rows) and y.
+    Read-only; depends only on the arguments."""
+    _, cos, sin = _spoke_trig(n)
+    offsets = first_px + step_px * np.arange(m, dtype=np.float64)
+    u = np.zeros((2 * n, 3))
+    u[:n, 0], u[n:, 0] = cos, sin
+    u[:n, 1] = u[n:, 2] = 1.0
+    for a in (offsets, u):
+        a.setflags(write=False)
+    return offsets, u
+
+
+@lru_cache(maxsize=16)
+def _frame_bounds(n: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Lowest and highest sample coordinate inside an (h, w) frame for the (2n, 2) matrix of
+    spoke ends (x rows, then y rows). Read-only."""
+    lo = np.zeros((2 * n, 2))
+    hi = np.empty((2 * n, 2))
+    hi[:n], hi[n:] = w - 1.0, h - 1.0
+    for a in (lo, hi):
+        a.setflags(write=False)
+    return lo, hi
+
+
+def sample_spoke_window(
+    image: np.ndarray, center_px: tuple[float, float], n: int, radius_px: float, first_px: float, step_px: float, m: int
+) -> Spokes:
+    """``sample_spokes(image, center_px, n, radius_px + first_px + step_px * arange(m))`` with
+    the per-spoke geometry cached: the sample positions are one matrix product, the profiles
+    one ``cv2.remap``. The radii must be positive (the spokes' ends are then their extremes)."""
+    n, m = int(n), int(m)
+    offsets, u = _window_geometry(n, float(first_px), float(step_px), m)
+    angles, cos, sin = _spoke_trig(n)
+    radii = radius_px + offsets
+    cx, cy = float(center_px[0]), float(center_px[1])
+    h, w = image.shape[:2]
+    r_max = max(abs(float(radii[0])), abs(float(radii[-1])))
+    x0, y0 = max(int(cx - r_max) - 1, 0), max(int(cy - r_max) - 1, 0)
+    x1, y1 = min(int(cx + r_max) + 3, w), min(int(cy + r_max) + 3, h)
+    if x1 <= x0 or y1 <= y0:
+        profiles = np.zeros((n, m), np.float32)
+        return Spokes((cx, cy), angles, radii, profiles, np.zeros(n, bool), cos, sin)
+    # rows: radii, then the centre in the box's coordinates (constant along the spoke)
+    v = np.empty((3, m))
+    v[0] = radii
+    v[1] = cx - x0
+    v[2] = cy - y0
+    xy = (u @ v).astype(np.float32)  # (2n, m): x of every sample, then y
+    lo, hi = _frame_bounds(n, h, w)
+    ends = u @ np.array([[float(radii[0]), float(radii[-1])], [cx, cx], [cy, cy]])
+    ok = cv2.inRange(ends, lo, hi)
+    inside = ok.reshape(2, n, 2).min(axis=(0, 2)) != 0
+    roi = image[y0:y1, x0:x1].astype(np.float32)
+    profiles = cv2.remap(roi, xy[:n], xy[n:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return Spokes((cx, cy), angles, radii, profiles, inside, cos, sin)
+
+
 @dataclass(frozen=True, eq=False)
 class EdgeEstimates:
     """One edge per spoke: ``radius_px`` (n,) along the spoke, ``contrast`` (n,) outer minus

@@ -34,7 +34,7 @@ from daemon.vision.edges import (
     Spokes,
     edges_by_area,
     edges_linearised,
-    sample_spokes,
+    sample_spoke_window,
     spoke_angles,
 )
 from daemon.vision.fit import Circle, GeometricFit
@@ -209,8 +209,8 @@ def find_fiducial(
 
     # -- first pass: wide windows from the coarse centre, area-balance edges
     half1 = min(max(_PASS1_HALF_WINDOW_PX, 1.5 * d), 0.8 * c0.radius_px)
-    radii1 = c0.radius_px + np.arange(-half1, half1 + 0.5, 1.0)
-    s1 = sample_spokes(img, (c0.x_px, c0.y_px), n_early, radii1)
+    m1 = int(math.ceil(2.0 * half1 + 0.5))  # the length of arange(-half1, half1 + 0.5, 1)
+    s1 = sample_spoke_window(img, (c0.x_px, c0.y_px), n_early, c0.radius_px, -half1, 1.0, m1)
     e1 = edges_by_area(s1)
     ok1 = e1.ok & (e1.contrast * coarse.contrast < 0)  # outer minus inner = -(mark - background)
     if ok1.sum() < max(6, 0.5 * cfg.min_coverage * n_early):
@@ -430,8 +430,10 @@ def _model_pass(
     """Spokes from ``circle``'s centre with windows centred on its radius, one model-fitted edge
     per spoke, rejection of spokes whose profile is not a clean edge, robust geometric fit."""
     m_half = max(3, int(math.ceil(half_window_px / cfg.spoke_step_px)))
-    radii = circle.radius_px + cfg.spoke_step_px * np.arange(-m_half, m_half + 1)
-    spokes = sample_spokes(img, (circle.x_px, circle.y_px), n_spokes, radii)
+    step = cfg.spoke_step_px
+    spokes = sample_spoke_window(
+        img, (circle.x_px, circle.y_px), n_spokes, circle.radius_px, -m_half * step, step, 2 * m_half + 1
+    )
     # the fraction of the circumference inside the frame (a spoke is used only if its whole
     # window is, so fewer spokes than that give edge points near the frame's border)
     h, w = img.shape

@@ -342,15 +342,23 @@ def coarse_search(
     small_u8 = _shrink(image, factor)
     small = small_u8.astype(np.float32)  # = decimate(image, factor)
     bg = estimate_background(small, noise_sd_grey=noise_sd(small_u8))
-    dev = small - bg.surface
     # what counts as "standing out": above the noise and above the configured floor
     level = max(min_contrast * 0.5, min_contrast_sd * bg.noise_sd)
+
+    def excess(side: float) -> np.ndarray:
+        """max(side * (small - surface) - level, 0): how far each pixel stands out on one side."""
+        e = cv2.addWeighted(small, side, bg.surface, -side, -level)
+        return cv2.threshold(e, 0.0, 0.0, cv2.THRESH_TOZERO)[1]
+
     if polarity == "auto":
         # the side whose deviations beyond the level carry more energy: the mark's deep ones
         # outweigh the many shallow ones where the quadratic misses the illumination
-        dark_excess = np.maximum(-dev - level, 0.0)
-        bright_excess = np.maximum(dev - level, 0.0)
-        polarity = "dark" if float(np.vdot(dark_excess, dark_excess)) >= float(np.vdot(bright_excess, bright_excess)) else "bright"
+        dark_excess, bright_excess = excess(-1.0), excess(1.0)
+        dark = cv2.norm(dark_excess, cv2.NORM_L2SQR) >= cv2.norm(bright_excess, cv2.NORM_L2SQR)
+        polarity = "dark" if dark else "bright"
+        beyond = dark_excess if dark else bright_excess
+    else:
+        beyond = excess(-1.0 if polarity == "dark" else 1.0)
     sign = -1.0 if polarity == "dark" else 1.0
     flat = flatten(small, bg)
 
@@ -360,12 +368,12 @@ def coarse_search(
         return CoarseSearch(factor, small, bg, flat, polarity=polarity, contrast=0.0,
                             noise_sd=bg.noise_sd, reason=reason, **base)  # type: ignore[arg-type]
 
-    standing = dev[sign * dev > level] * sign
+    standing = beyond[beyond > 0.0]  # the deviations beyond the level, minus the level
     if standing.size < min_area_px:
         return miss(f"no mark: no {polarity} region stands out from the background by {level:.1f} grey levels")
     # the mark's level: a high percentile of the deviations, i.e. its interior, not its blurred rim
     k90 = int(0.9 * (standing.size - 1))
-    contrast = float(np.partition(standing, k90)[k90])
+    contrast = level + float(np.partition(standing, k90)[k90])
     if contrast < min_contrast:
         return miss(f"no mark: contrast {contrast:.1f} below min_contrast {min_contrast:.1f} grey levels")
     bg_code = FLAT_OFFSET
