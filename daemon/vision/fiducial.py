@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -148,19 +149,30 @@ def _inflation(residuals: np.ndarray, inliers: np.ndarray) -> float:
     Neighbouring spokes share pixels through the interpolation (and dust or a scratch moves
     several at once), so the residuals' scatter alone would understate the centre's variance.
     """
-    w = inliers.astype(np.float64)
-    r = np.where(inliers, residuals, 0.0)
-    r = (r - r.sum() / max(w.sum(), 1.0)) * w
-    var = float(r @ r) / max(w.sum(), 1.0)
+    n = len(inliers)
+    lags = _CORRELATION_LAGS
+    if n <= lags:
+        return 1.0
+    # residuals (centred over the inliers, zero elsewhere) and weights, each extended by its
+    # first ``lags`` entries so that row k of a strided view is the sequence shifted by k
+    ext = np.zeros((2, n + lags))
+    w, r = ext[0, :n], ext[1, :n]
+    w[inliers] = 1.0
+    count = float(np.count_nonzero(inliers))
+    r[inliers] = residuals[inliers]
+    r[inliers] -= float(r.sum()) / max(count, 1.0)
+    ext[:, n:] = ext[:, :lags]
+    shifted = np.lib.stride_tricks.as_strided(ext, (2, lags + 1, n), (ext.strides[0], 8, 8))
+    sums = np.einsum("akn,an->ak", shifted, ext[:, :n])  # (2, lags + 1): pairs and products
+    pairs, prods = sums[0].tolist(), sums[1].tolist()
+    var = prods[0] / max(count, 1.0)
     if not var > 0:
         return 1.0
     factor = 1.0
-    for lag in range(1, _CORRELATION_LAGS + 1):
-        pairs = float(w[lag:] @ w[:-lag]) + float(w[:lag] @ w[-lag:])
-        if pairs < 10:
+    for lag in range(1, lags + 1):
+        if pairs[lag] < 10:
             break
-        cov = float(r[lag:] @ r[:-lag]) + float(r[:lag] @ r[-lag:])
-        factor += 2.0 * cov / pairs / var
+        factor += 2.0 * prods[lag] / pairs[lag] / var
     return max(factor, 1.0)
 
 
@@ -260,9 +272,8 @@ def find_fiducial(
             out.coverage,
         )
     x, y, r = fit.circle
-    pts = out.points
-    residuals = np.full(len(pts), np.nan)
-    residuals[inliers] = np.hypot(pts[inliers, 0] - x, pts[inliers, 1] - y) - r
+    residuals = np.full(len(inliers), np.nan)
+    residuals[inliers] = fit.residuals_px  # the inliers' distances from the circle, in spoke order
     cov = fit.covariance_px2[:2, :2] * _inflation(residuals, inliers)
     return FiducialResult(
         found=True,
@@ -406,6 +417,28 @@ def _relative_step(coarse: CoarseSearch) -> float:
     return background / mark - 1.0
 
 
+@lru_cache(maxsize=16)
+def _unit_rows(n: int) -> np.ndarray:
+    """(2n, 3) rows (cos, 1, 0) then (sin, 0, 1) of ``spoke_angles(n)``: times (r, x, y) they
+    give the points at radius r from (x, y), x first. Read-only."""
+    th = spoke_angles(n)
+    u = np.zeros((2 * n, 3))
+    u[:n, 0], u[n:, 0] = np.cos(th), np.sin(th)
+    u[:n, 1] = u[n:, 2] = 1.0
+    u.setflags(write=False)
+    return u
+
+
+def _edge_coverage(shape: tuple[int, int], circle: Circle, n: int) -> float:
+    """The fraction of ``n`` equally spaced points of ``circle`` inside a frame of ``shape``
+    (rows, cols), i.e. within [-0.5, cols - 0.5] x [-0.5, rows - 0.5]."""
+    h, w = shape
+    xy = (_unit_rows(n) @ np.array([circle.radius_px, circle.x_px, circle.y_px])).reshape(2, n)
+    x, y = xy
+    inside = (np.abs(x - 0.5 * (w - 1)) <= 0.5 * w) & (np.abs(y - 0.5 * (h - 1)) <= 0.5 * h)
+    return float(np.count_nonzero(inside)) / n
+
+
 @dataclass(frozen=True, eq=False)
 class _PassOutcome:
     record: SpokePass
@@ -436,14 +469,11 @@ def _model_pass(
     )
     # the fraction of the circumference inside the frame (a spoke is used only if its whole
     # window is, so fewer spokes than that give edge points near the frame's border)
-    h, w = img.shape
-    edge = spokes.points_px(np.full(n_spokes, circle.radius_px))
-    seen = (edge[:, 0] >= -0.5) & (edge[:, 0] <= w - 0.5) & (edge[:, 1] >= -0.5) & (edge[:, 1] <= h - 0.5)
-    coverage = float(np.count_nonzero(seen)) / n_spokes
+    coverage = _edge_coverage(img.shape, circle, n_spokes)
     model = edges_linearised(spokes, sigma_px, relative_step, width_iterations=width_iterations)
-    sign_ok = model.contrast * coarse.contrast < 0  # outer minus inner = -(mark - background)
-    ok = spokes.inside & sign_ok & np.isfinite(model.t0_px)
-    ok &= np.abs(np.where(ok, model.t0_px, 0.0)) < half_window_px - model.sigma_px
+    # outer minus inner = -(mark - background); |t0| inside the window (NaN compares False)
+    ok = spokes.inside & ((model.contrast * coarse.contrast) < 0)
+    ok &= np.abs(model.t0_px) < half_window_px - model.sigma_px
     points = spokes.points_px(model.radius_px)
 
     def give_up(reason: str) -> _PassOutcome:

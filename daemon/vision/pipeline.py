@@ -158,13 +158,21 @@ def estimate_background(
     lo, hi = np.partition(values, [k_lo, k_hi])[[k_lo, k_hi]]
     keep = (values >= lo) & (values <= hi)
     coef = np.zeros(6)
-    ridge = 1e-9 * np.eye(6)
+    # the basis with the values as a 7th column: one product gives the normal equations
+    basis_values = np.empty((values.size, 7))
+    basis_values[:, :6] = basis
+    basis_values[:, 6] = values
     for _ in range(iterations):
-        bk = basis_t * keep  # the kept blocks' rows of the basis, the others zero
-        coef = solve_spd(bk @ basis + ridge, bk @ values)
+        normal = (basis_t * keep) @ basis_values  # the kept blocks only: (6, 7)
+        normal.reshape(-1)[0:42:8] += 1e-9  # a tiny ridge on the diagonal
+        ok, sol = cv2.solve(normal[:, :6], normal[:, 6:], flags=cv2.DECOMP_CHOLESKY)
+        coef = sol[:, 0] if ok else solve_spd(normal[:, :6].copy(), normal[:, 6].copy())
         res = values - basis @ coef
-        dev = np.abs(res - median(res[keep]))
-        sd = 1.4826 * median(dev[keep])
+        kept = res[keep]
+        k = kept.size // 2
+        dev = np.abs(res - float(np.partition(kept, k)[k]))
+        kept = dev[keep]
+        sd = 1.4826 * float(np.partition(kept, k)[k])
         keep = dev <= _BACKGROUND_SD * max(sd, _MIN_SD)
         if np.count_nonzero(keep) < 6:
             break
@@ -341,7 +349,7 @@ def coarse_search(
     """
     small_u8 = _shrink(image, factor)
     small = small_u8.astype(np.float32)  # = decimate(image, factor)
-    bg = estimate_background(small, noise_sd_grey=noise_sd(small_u8))
+    bg = estimate_background(small, iterations=2, noise_sd_grey=noise_sd(small_u8))
     # what counts as "standing out": above the noise and above the configured floor
     level = max(min_contrast * 0.5, min_contrast_sd * bg.noise_sd)
 
