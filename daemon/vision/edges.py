@@ -213,18 +213,33 @@ def edges_by_area(spokes: Spokes, end_samples: int = 3) -> EdgeEstimates:
     """
     p = spokes.profiles
     r = spokes.radii_px
+    m = p.shape[1]
     dt = float(r[1] - r[0])
-    inner = np.add.reduce(p[:, :end_samples], axis=1, dtype=np.float64) / end_samples
-    outer = np.add.reduce(p[:, -end_samples:], axis=1, dtype=np.float64) / end_samples
+    # the inner and outer end levels and the profile's sum, all from one product
+    sums = p @ _end_weights(m, end_samples)
+    inner, outer, total = sums.T
     contrast = outer - inner
     with np.errstate(divide="ignore", invalid="ignore"):
-        # a flat profile (outside the frame: replicated border) has no contrast and no edge
-        scale = 1.0 / contrast
-        q = (p - inner[:, None].astype(np.float32)) * scale[:, None].astype(np.float32)
-        radius = (r[-1] + 0.5 * dt) - np.add.reduce(q, axis=1, dtype=np.float64) * dt
-        sigma = (0.5 * dt) * np.count_nonzero(np.abs(q - np.float32(0.5)) < np.float32(0.34), axis=1)
-    ok = spokes.inside & np.isfinite(radius) & (radius > r[0]) & (radius < r[-1])
+        # a flat profile (outside the frame: replicated border) has no contrast and no edge;
+        # its radius is NaN or infinite, and no sample counts for its width
+        radius = (float(r[-1]) + 0.5 * dt) - (total - m * inner) * dt / contrast
+    mid = (inner + 0.5 * contrast).astype(np.float32)
+    half = (0.34 * np.abs(contrast)).astype(np.float32)
+    # samples with |q - 0.5| < 0.34, q the profile scaled from 0 (inner) to 1 (outer)
+    near = np.abs(p - mid[:, None]) < half[:, None]
+    sigma = (0.5 * dt) * np.count_nonzero(near, axis=1)
+    ok = spokes.inside & (radius > r[0]) & (radius < r[-1])  # NaN compares False
     return EdgeEstimates(radius, contrast, sigma, np.zeros(len(p)), ok)
+
+
+@lru_cache(maxsize=16)
+def _end_weights(m: int, end_samples: int) -> np.ndarray:
+    """(m, 3) weights: the mean of the first and of the last ``end_samples``, and the sum."""
+    wts = np.zeros((m, 3))
+    wts[:end_samples, 0] = wts[m - end_samples :, 1] = 1.0 / end_samples
+    wts[:, 2] = 1.0
+    wts.setflags(write=False)
+    return wts
 
 
 @dataclass(frozen=True, eq=False)
