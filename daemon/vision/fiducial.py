@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass
 from functools import lru_cache
 
+import cv2
 import numpy as np
 
 from daemon.errors import FitError
@@ -307,21 +308,29 @@ def fit_spoke_circle(
     idx = np.flatnonzero(ok)
     if len(idx) < 4:
         raise FitError(f"points: a circle with its scatter needs at least 4 points, got {len(idx)}")
-    rho = radius_px[idx]
     cos_all, sin_all = spokes.cos_sin()
-    design = np.empty((len(idx), 3))
-    design[:, 0] = 1.0
-    cos = np.take(cos_all, idx, out=design[:, 1])
-    sin = np.take(sin_all, idx, out=design[:, 2])
+    # columns 1, cos, sin (the design) and rho: one product of the kept rows gives the
+    # normal equations and their right-hand side
+    ext = np.empty((len(idx), 4))
+    ext[:, 0] = 1.0
+    cos = np.take(cos_all, idx, out=ext[:, 1])
+    sin = np.take(sin_all, idx, out=ext[:, 2])
+    rho = np.take(radius_px, idx, out=ext[:, 3])
+    design = ext[:, :3]
     inl = np.ones(len(idx), bool)
     n_inl = len(idx)
-    a, b = design, rho
+    sub = ext
     sol = np.zeros(3)
     for _ in range(max_iterations):
-        sol = solve_spd(a.T @ a, a.T @ b)
+        normal = sub.T @ sub
+        solved, x = cv2.solve(normal[:3, :3], normal[:3, 3:], flags=cv2.DECOMP_CHOLESKY)
+        sol = x[:, 0] if solved else np.linalg.solve(normal[:3, :3], normal[:3, 3])
         res = rho - design @ sol
-        dev = np.abs(res - _median(res[inl]))
-        scale = max(1.4826 * _median(dev[inl]), 1e-4)
+        kept = res[inl] if n_inl < len(idx) else res
+        k = kept.size // 2
+        dev = np.abs(res - float(np.partition(kept, k)[k]))
+        kept = dev[inl] if n_inl < len(idx) else dev
+        scale = max(1.4826 * float(np.partition(kept, k)[k]), 1e-4)
         new = dev <= outlier_sd * scale
         n_new = int(np.count_nonzero(new))
         if n_new < 4:
@@ -329,7 +338,7 @@ def fit_spoke_circle(
         if n_new == n_inl and np.array_equal(new, inl):
             break
         inl, n_inl = new, n_new
-        a, b = design[inl], rho[inl]
+        sub = ext[inl]
     if n_inl < len(idx):
         rho_i, cos_i, sin_i = rho[inl], cos[inl], sin[inl]
     else:
