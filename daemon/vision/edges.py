@@ -297,32 +297,42 @@ def edges_linearised(
     t = r - r_ref
     m = len(t)
     s = float(sigma_px)
-    design = np.empty((m, 5))
-    design[:, 0] = 1.0
+    k = float(relative_step)
+    rows = np.empty((5, m))  # the design's columns as rows: 1, t (1 + k S), S, S', S' t / s
+    rows[0] = 1.0
     inside = spokes.inside
     with np.errstate(divide="ignore", invalid="ignore"):
         for it in range(width_iterations + 1):
-            u = t / s
-            th = np.tanh(_K * u)
-            step = 0.5 + 0.5 * th
-            dstep = (0.5 * _K) * (1.0 - th * th)
-            design[:, 1] = t * (1.0 + relative_step * step)
-            design[:, 2] = step
-            design[:, 3] = dstep
-            design[:, 4] = dstep * u
-            # all spokes at once: coef = (P D) (D^T D)^-1, (n, 5)
-            pd = p @ design
-            coef = pd @ inv_spd(design.T @ design)
-            # the model's d/dt0 is -gamma S' / s and its d/ds is -gamma S' u / s
-            neg_s_over_gamma = -s / coef[:, 2]
-            t0 = coef[:, 3] * neg_s_over_gamma
+            th = np.tanh(t * (_K / s))
+            step, dstep = rows[2], rows[3]
+            np.multiply(th, 0.5, out=step)
+            step += 0.5
+            np.multiply(th, th, out=dstep)
+            dstep *= -0.5 * _K
+            dstep += 0.5 * _K
+            np.multiply(step, k, out=rows[1])
+            rows[1] += 1.0
+            rows[1] *= t
+            np.multiply(dstep, t, out=rows[4])
+            rows[4] *= 1.0 / s
+            inv = inv_spd(rows @ rows.T)
             if it == width_iterations:
+                # all spokes at once: coef = (P D) (D^T D)^-1, (n, 5)
+                pd = p @ rows.T
+                coef = pd @ inv
+                # the model's d/dt0 is -gamma S' / s and its d/ds is -gamma S' u / s
+                t0 = coef[:, 3] * (-s / coef[:, 2])
                 break
-            ds = coef[:, 4] * neg_s_over_gamma
-            good = inside & (np.abs(t0) < s) & np.isfinite(ds)
+            # only (gamma, eps, zeta) for the width: t0 / s = -eps / gamma, ds / s = -zeta / gamma
+            g = p @ (rows.T @ inv[:, 2:])
+            ratio = g[:, 1:] / g[:, :1]
+            good = inside & (np.abs(ratio[:, 0]) < 1.0) & np.isfinite(ratio[:, 1])
             if not good.any():
+                pd = p @ rows.T
+                coef = pd @ inv
+                t0 = coef[:, 3] * (-s / coef[:, 2])
                 break
-            s = float(np.clip(s + _median(ds[good]), 0.7 * s, 1.5 * s))
+            s = float(np.clip(s + s * _median(-ratio[good, 1]), 0.7 * s, 1.5 * s))
     # residual sum of squares of a least-squares fit: |p|^2 - coef . (P D)
     rss = np.einsum("ij,ij->i", p, p) - np.einsum("ij,ij->i", coef, pd)
     misfit = np.sqrt(np.maximum(rss, 0.0) / m)
