@@ -313,8 +313,8 @@ def fit_spoke_circle(
     # normal equations and their right-hand side
     ext = np.empty((len(idx), 4))
     ext[:, 0] = 1.0
-    cos = np.take(cos_all, idx, out=ext[:, 1])
-    sin = np.take(sin_all, idx, out=ext[:, 2])
+    np.take(cos_all, idx, out=ext[:, 1])
+    np.take(sin_all, idx, out=ext[:, 2])
     rho = np.take(radius_px, idx, out=ext[:, 3])
     design = ext[:, :3]
     inl = np.ones(len(idx), bool)
@@ -339,24 +339,23 @@ def fit_spoke_circle(
             break
         inl, n_inl = new, n_new
         sub = ext[inl]
-    if n_inl < len(idx):
-        rho_i, cos_i, sin_i = rho[inl], cos[inl], sin[inl]
-    else:
-        rho_i, cos_i, sin_i = rho, cos, sin
+    cos_i, sin_i, rho_i = sub[:, 1], sub[:, 2], sub[:, 3]  # the inliers' rows (sub = ext[inl])
     cx, cy = spokes.center_px
     dx, dy, r = float(sol[1]), float(sol[2]), float(sol[0])
     # one exact geometric Gauss-Newton step from the linear solution (already within ~|d|^2/2R)
-    jac = np.empty((n_inl, 3))  # d(distance - r) = -jac . (dx, dy, dr)
-    px = np.multiply(rho_i, cos_i, out=jac[:, 0])
+    jd = np.empty((n_inl, 4))  # columns: jac, with d(distance - r) = -jac . (dx, dy, dr), then d
+    jac = jd[:, :3]
+    px = np.multiply(rho_i, cos_i, out=jd[:, 0])
     px -= dx
-    py = np.multiply(rho_i, sin_i, out=jac[:, 1])
+    py = np.multiply(rho_i, sin_i, out=jd[:, 1])
     py -= dy
-    d = np.hypot(px, py)
-    jac[:, :2] /= d[:, None]
-    jac[:, 2] = 1.0
-    jtj = jac.T @ jac
+    d = np.hypot(px, py, out=jd[:, 3])
+    jd[:, :2] /= d[:, None]
+    jd[:, 2] = 1.0
     d -= r
-    step = solve_spd(jtj, jac.T @ d)
+    normal = jd.T @ jd
+    jtj = normal[:3, :3]
+    step = solve_spd(jtj, normal[:3, 3])
     x, y, r = cx + dx + float(step[0]), cy + dy + float(step[1]), r + float(step[2])
     res = d - jac @ step  # residuals after the step (linear in it)
     cost = float(res @ res)
@@ -452,7 +451,6 @@ def _edge_coverage(shape: tuple[int, int], circle: Circle, n: int) -> float:
 class _PassOutcome:
     record: SpokePass
     model: EdgeModel
-    points: np.ndarray
     fit: GeometricFit | None
     coverage: float
     reason: str
@@ -483,19 +481,18 @@ def _model_pass(
     # outer minus inner = -(mark - background); |t0| inside the window (NaN compares False)
     ok = spokes.inside & ((model.contrast * coarse.contrast) < 0)
     ok &= np.abs(model.t0_px) < half_window_px - model.sigma_px
-    points = spokes.points_px(model.radius_px)
 
     def give_up(reason: str) -> _PassOutcome:
-        return _PassOutcome(SpokePass(spokes, model, ok, None), model, points, None, coverage, reason)
+        return _PassOutcome(SpokePass(spokes, model, ok, None), model, None, coverage, reason)
 
-    if ok.sum() < cfg.min_edge_points:
-        return give_up(_reason_few(int(ok.sum()), n_spokes, cfg))
+    if np.count_nonzero(ok) < cfg.min_edge_points:
+        return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
     # dust and scratches bend the profile even where they barely move the edge
     ok &= model.misfit <= _MISFIT_FACTOR * max(_median(model.misfit[ok]), 1e-3)
-    if ok.sum() < cfg.min_edge_points:
-        return give_up(_reason_few(int(ok.sum()), n_spokes, cfg))
+    if np.count_nonzero(ok) < cfg.min_edge_points:
+        return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
     try:
         fit, inliers = fit_spoke_circle(spokes, model.radius_px, ok, cfg.outlier_sd)
     except FitError as exc:
         return give_up(f"the circle fit failed ({exc})")
-    return _PassOutcome(SpokePass(spokes, model, inliers, fit.circle), model, points, fit, coverage, "")
+    return _PassOutcome(SpokePass(spokes, model, inliers, fit.circle), model, fit, coverage, "")
