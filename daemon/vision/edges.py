@@ -332,7 +332,7 @@ def edges_linearised(
                 coef = pd @ inv
                 t0 = coef[:, 3] * (-s / coef[:, 2])
                 break
-            s = float(np.clip(s + s * _median(-ratio[good, 1]), 0.7 * s, 1.5 * s))
+            s = min(max(s + s * _median(-ratio[good, 1]), 0.7 * s), 1.5 * s)
     # residual sum of squares of a least-squares fit: |p|^2 - coef . (P D)
     rss = np.einsum("ij,ij->i", p, p) - np.einsum("ij,ij->i", coef, pd)
     misfit = np.sqrt(np.maximum(rss, 0.0) / m)

@@ -217,7 +217,7 @@ def find_fiducial(
         return miss(
             f"the mark's radius {c0.radius_px:.1f} px is outside [{cfg.min_radius_px}, {cfg.max_radius_px}] px"
         )
-    n_final = int(np.clip(round(2.0 * math.pi * c0.radius_px / cfg.spoke_spacing_px), cfg.min_spokes, cfg.max_spokes))
+    n_final = int(min(max(round(2.0 * math.pi * c0.radius_px / cfg.spoke_spacing_px), cfg.min_spokes), cfg.max_spokes))
     n_early = max(cfg.min_spokes, n_final // 4)
 
     # -- first pass: wide windows from the coarse centre, area-balance edges
@@ -229,7 +229,7 @@ def find_fiducial(
     if ok1.sum() < max(6, 0.5 * cfg.min_coverage * n_early):
         passes.append(SpokePass(s1, e1, ok1, None))
         return miss(f"the mark's edge was found on only {int(ok1.sum())} of {n_early} spokes")
-    sigma = float(np.clip(_median(e1.sigma_px[ok1]), 0.3, _MAX_SIGMA_PX))
+    sigma = min(max(_median(e1.sigma_px[ok1]), 0.3), _MAX_SIGMA_PX)
     try:
         fit, inl = fit_spoke_circle(s1, e1.radius_px, ok1, cfg.outlier_sd)
     except FitError as exc:
@@ -326,11 +326,13 @@ def fit_spoke_circle(
         solved, x = cv2.solve(normal[:3, :3], normal[:3, 3:], flags=cv2.DECOMP_CHOLESKY)
         sol = x[:, 0] if solved else np.linalg.solve(normal[:3, :3], normal[:3, 3])
         res = rho - design @ sol
-        kept = res[inl] if n_inl < len(idx) else res
+        kept = res[inl] if n_inl < len(idx) else res.copy()  # partitioned in place below
         k = kept.size // 2
-        dev = np.abs(res - float(np.partition(kept, k)[k]))
-        kept = dev[inl] if n_inl < len(idx) else dev
-        scale = max(1.4826 * float(np.partition(kept, k)[k]), 1e-4)
+        kept.partition(k)
+        dev = np.abs(res - float(kept[k]))
+        kept = dev[inl] if n_inl < len(idx) else dev.copy()
+        kept.partition(k)
+        scale = max(1.4826 * float(kept[k]), 1e-4)
         new = dev <= outlier_sd * scale
         n_new = int(np.count_nonzero(new))
         if n_new < 4:

@@ -168,11 +168,13 @@ def estimate_background(
         ok, sol = cv2.solve(normal[:, :6], normal[:, 6:], flags=cv2.DECOMP_CHOLESKY)
         coef = sol[:, 0] if ok else solve_spd(normal[:, :6].copy(), normal[:, 6].copy())
         res = values - basis @ coef
-        kept = res[keep]
+        kept = res[keep]  # a copy: partitioned in place
         k = kept.size // 2
-        dev = np.abs(res - float(np.partition(kept, k)[k]))
+        kept.partition(k)
+        dev = np.abs(res - float(kept[k]))
         kept = dev[keep]
-        sd = 1.4826 * float(np.partition(kept, k)[k])
+        kept.partition(k)
+        sd = 1.4826 * float(kept[k])
         keep = dev <= _BACKGROUND_SD * max(sd, _MIN_SD)
         if np.count_nonzero(keep) < 6:
             break
@@ -381,7 +383,8 @@ def coarse_search(
         return miss(f"no mark: no {polarity} region stands out from the background by {level:.1f} grey levels")
     # the mark's level: a high percentile of the deviations, i.e. its interior, not its blurred rim
     k90 = int(0.9 * (standing.size - 1))
-    contrast = level + float(np.partition(standing, k90)[k90])
+    standing.partition(k90)  # a copy of the pixels: partitioned in place
+    contrast = level + float(standing[k90])
     if contrast < min_contrast:
         return miss(f"no mark: contrast {contrast:.1f} below min_contrast {min_contrast:.1f} grey levels")
     bg_code = FLAT_OFFSET
