@@ -82,7 +82,7 @@ def noise_sd(image: np.ndarray) -> float:
     rows = image[::3]
     if image.dtype == np.uint8:
         diff = cv2.absdiff(rows[:, 1:], rows[:, :-1])
-        counts = np.cumsum(np.bincount(diff.reshape(-1), minlength=256))
+        counts = np.cumsum(cv2.calcHist([diff], [0], None, [256], [0, 256]).reshape(-1))
         # the k-th smallest value (k = size // 2) is the first level whose count exceeds k
         med = float(np.searchsorted(counts, diff.size // 2, side="right"))
     else:
@@ -213,13 +213,15 @@ def _stretch_lut(low: float, high: float) -> np.ndarray:
     return lut
 
 
-@lru_cache(maxsize=64)
-def _binary_lut(low: float, high: float, inverted: bool) -> np.ndarray:
-    """``stretch_contrast``, ``threshold`` (127.5) and, if ``inverted``, ``invert`` as one table."""
-    obj = _stretch_lut(low, high) > 127
-    lut = (~obj if inverted else obj).astype(np.uint8)
-    lut.setflags(write=False)
-    return lut
+def _first_object_code(low: float, high: float) -> int:
+    """For low < high: the lowest 8-bit code that ``stretch_contrast(., low, high)`` maps above
+    127 (so ``threshold`` makes it object), 256 if none: codes from it up are object. Found
+    with the table's own arithmetic, so it agrees with the table exactly."""
+    scale = 255.0 / (high - low)
+    v = min(max(int(math.floor(low + 0.5 * (high - low))) - 2, 0), 256)
+    while v < 256 and round((v - low) * scale) < 128:  # round: half to even, as np.rint
+        v += 1
+    return v
 
 
 def threshold(image: np.ndarray, level: float = 127.5) -> np.ndarray:
@@ -398,8 +400,12 @@ def coarse_search(
         cleaned = morphology(binary, morphology_radius_px)
     else:
         stretched = binary = None
-        lut = _binary_lut(float(low), float(high), polarity == "dark")
-        cleaned = morphology(cv2.LUT(flat, lut), morphology_radius_px)
+        first = _first_object_code(float(low), float(high))
+        kind = cv2.THRESH_BINARY_INV if polarity == "dark" else cv2.THRESH_BINARY
+        objects = cv2.threshold(flat, first - 1, 1, kind)[1] if first > 0 else None
+        if objects is None:  # every code is object (dark: background)
+            objects = np.full_like(flat, 0 if polarity == "dark" else 1)
+        cleaned = morphology(objects, morphology_radius_px)
     regions = find_regions(cleaned, min_area_px)
     kw = dict(stretched=stretched, binary=binary, cleaned=cleaned, regions=tuple(regions))
     if not regions:
