@@ -231,7 +231,7 @@ def find_fiducial(
         return miss(f"the mark's edge was found on only {int(ok1.sum())} of {n_early} spokes")
     sigma = min(max(_median(e1.sigma_px[ok1]), 0.3), _MAX_SIGMA_PX)
     try:
-        fit, inl = fit_spoke_circle(s1, e1.radius_px, ok1, cfg.outlier_sd)
+        fit, inl = fit_spoke_circle(s1, e1.radius_px, ok1, cfg.outlier_sd, polish=False)
     except FitError as exc:
         passes.append(SpokePass(s1, e1, ok1, None))
         return miss(f"the first circle fit failed ({exc})")
@@ -294,7 +294,13 @@ def find_fiducial(
 
 
 def fit_spoke_circle(
-    spokes: Spokes, radius_px: np.ndarray, ok: np.ndarray, outlier_sd: float, max_iterations: int = 8
+    spokes: Spokes,
+    radius_px: np.ndarray,
+    ok: np.ndarray,
+    outlier_sd: float,
+    max_iterations: int = 8,
+    *,
+    polish: bool = True,
 ) -> tuple[GeometricFit, np.ndarray]:
     """Robust circle through edge points given as radii along spokes: fast because linear.
 
@@ -303,6 +309,10 @@ def fit_spoke_circle(
     outlier rejection (as in ``fit_circle_robust``) iterates 3x3 solves. One exact
     Gauss-Newton step of the geometric fit then polishes the inliers' circle and gives its
     covariance sigma^2 (J^T J)^-1 (3x3, of x, y, r).
+    Without ``polish`` the linear solution is returned as it is (its centre is off by less
+    than |d|^2 / 2R only in the radius and an ellipticity the centre does not see; for a circle
+    that only has to place the next pass's windows), with the linear residuals and a NaN
+    covariance.
     Returns the fit and the (n,) inlier mask over all spokes.
     """
     idx = np.flatnonzero(ok)
@@ -344,6 +354,15 @@ def fit_spoke_circle(
     cos_i, sin_i, rho_i = sub[:, 1], sub[:, 2], sub[:, 3]  # the inliers' rows (sub = ext[inl])
     cx, cy = spokes.center_px
     dx, dy, r = float(sol[1]), float(sol[2]), float(sol[0])
+    mask = np.zeros(len(ok), bool)
+    mask[idx[inl]] = True
+    if not polish:
+        x, y = cx + dx, cy + dy
+        if not (r > 0 and math.isfinite(x) and math.isfinite(y)):
+            raise FitError("points: the circle fit diverged")
+        res = res[inl] if n_inl < len(idx) else res
+        cost = float(res @ res)
+        return GeometricFit(Circle(x, y, r), np.full((3, 3), np.nan), res, math.sqrt(cost / n_inl), 0), mask
     # one exact geometric Gauss-Newton step from the linear solution (already within ~|d|^2/2R)
     jd = np.empty((n_inl, 4))  # columns: jac, with d(distance - r) = -jac . (dx, dy, dr), then d
     jac = jd[:, :3]
@@ -362,8 +381,6 @@ def fit_spoke_circle(
     res = d - jac @ step  # residuals after the step (linear in it)
     cost = float(res @ res)
     cov = cost / max(n_inl - 3, 1) * inv_spd(jtj)
-    mask = np.zeros(len(ok), bool)
-    mask[idx[inl]] = True
     if not (r > 0 and math.isfinite(x) and math.isfinite(y)):
         raise FitError("points: the circle fit diverged")
     return GeometricFit(Circle(x, y, r), cov, res, math.sqrt(cost / n_inl), 1), mask

@@ -347,9 +347,10 @@ def coarse_search(
 ) -> CoarseSearch:
     """Steps 1-5 on the shrunk frame: find the one region that is the mark.
 
-    ``min_area_px`` is in shrunk pixels. Without ``intermediates`` the stretched and
-    thresholded images are not kept (None): steps 2-4 then run as one lookup table. ``polarity`` is "dark", "bright" or "auto" (the sign of
-    the deviations from the background with the larger energy beyond the noise).
+    ``min_area_px`` is in shrunk pixels. ``polarity`` is "dark", "bright" or "auto" (the sign
+    of the deviations from the background with the larger energy beyond the noise). Without
+    ``intermediates`` the stretched and thresholded images are not kept (None): steps 2-4
+    then run as one threshold with the same outcome.
     """
     small_u8 = _shrink(image, factor)
     small = small_u8.astype(np.float32)  # = decimate(image, factor)
