@@ -72,6 +72,7 @@ class RecorderLike:
     """What the loop needs of a recorder (daemon.io.recording.Recorder)."""
 
     def log_static(self, record: StaticRecord) -> None: ...
+    def wants_image(self) -> bool: ...
     def log_tick(self, record: TickRecord) -> None: ...
     def close(self, timeout_s: float = 5.0) -> None: ...
 
@@ -324,7 +325,9 @@ class Daemon:
             self._last_frame_t = t0
             image = frame.image
             a = time.perf_counter()
-            vision = find_fiducial(frame.image, self.config.vision, keep_intermediates=True)
+            # intermediates only for frames whose image is recorded: they are for display
+            keep = self.recorder is not None and self.recorder.wants_image()
+            vision = find_fiducial(frame.image, self.config.vision, keep_intermediates=keep)
             vrec = _vision_record(frame.seq, vision, (time.perf_counter() - a) * 1e3)
             self._last_vision = vision
         if self.target_px is None and frame is not None:

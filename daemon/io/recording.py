@@ -263,6 +263,12 @@ class Recorder:
         """Queue the run's constants, to be logged once as static (never dropped)."""
         return self._put(("static", record), force=True)
 
+    def wants_image(self) -> bool:
+        """Whether the next tick that carries a new frame will have its image recorded (so the
+        caller can keep the vision intermediates for that frame only)."""
+        n = self.config.image_every_n
+        return self.active and n > 0 and self._frames_seen % n == 0
+
     def log_tick(self, record: TickRecord) -> bool:
         """Queue one tick; returns at once. Never blocks: a full queue drops its oldest tick.
 
