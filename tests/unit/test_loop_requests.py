@@ -1,0 +1,60 @@
+"""The daemon's pure parts: request validation and what it extracts from vision for display."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from daemon.errors import ProtocolError
+from daemon.loop import _vision_record, parse_request
+from daemon.sim import SimulatedStage
+from daemon.vision import find_fiducial
+
+
+@pytest.mark.parametrize(
+    ("op", "body", "expect"),
+    [
+        ("align", b"", (None, None)),
+        ("align", b'{"target_px": [400, 240.5]}', ((400.0, 240.5), None)),
+        ("target", b'{"target_px": [1.5, 2]}', ((1.5, 2.0), None)),
+        ("characterize", b'{"repetitions": 20}', (None, 20)),
+        ("stop", b"", (None, None)),
+    ],
+)
+def test_valid_requests(op: str, body: bytes, expect) -> None:
+    r = parse_request(op, body, 7)
+    assert (r.op, r.id, r.target_px, r.repetitions) == (op, 7, *expect)
+
+
+@pytest.mark.parametrize(
+    ("op", "body", "message"),
+    [
+        ("fly", b"", "unknown request"),
+        ("align", b"[1, 2]", "JSON object"),
+        ("align", b"{", "not JSON"),
+        ("align", b'{"target_px": [1, 2, 3]}', "target_px"),
+        ("align", b'{"target_px": [true, 2]}', "target_px"),
+        ("align", b'{"target_px": [Infinity, 2]}', "target_px"),
+        ("align", b'{"repetitions": 3}', "unknown field"),
+        ("stop", b'{"now": true}', "unknown field"),
+        ("target", b"", "expected a body"),
+        ("characterize", b'{"repetitions": 1}', "repetitions"),
+        ("characterize", b'{"repetitions": 2.5}', "repetitions"),
+    ],
+)
+def test_invalid_requests_name_the_problem(op: str, body: bytes, message: str) -> None:
+    with pytest.raises(ProtocolError, match=message):
+        parse_request(op, body, 1)
+
+
+def test_vision_record_carries_edges_and_the_thresholded_image() -> None:
+    stage = SimulatedStage.from_config({"camera": {"dust_count": 2}}, seed=3)
+    image, truth = stage.frame()
+    v = find_fiducial(image, keep_intermediates=True)
+    r = _vision_record(5, v, 1.0)
+    assert r.found and r.frame_seq == 5
+    d = np.hypot(*(r.edge_points_px - np.asarray(truth.center_px)).T)
+    assert np.median(np.abs(d[r.edge_inliers] - truth.radius_px)) < 0.1  # points on the edge
+    assert r.binary is not None and r.binary_factor >= 1
+    bare = _vision_record(6, find_fiducial(image), 1.0)
+    assert bare.edge_points_px is None and bare.binary is None
