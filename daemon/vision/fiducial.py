@@ -226,9 +226,9 @@ def find_fiducial(
     s1 = sample_spoke_window(img, (c0.x_px, c0.y_px), n_early, c0.radius_px, -half1, 1.0, m1)
     e1 = edges_by_area(s1)
     ok1 = e1.ok & (e1.contrast * coarse.contrast < 0)  # outer minus inner = -(mark - background)
-    if ok1.sum() < max(6, 0.5 * cfg.min_coverage * n_early):
+    if np.count_nonzero(ok1) < max(6, 0.5 * cfg.min_coverage * n_early):
         passes.append(SpokePass(s1, e1, ok1, None))
-        return miss(f"the mark's edge was found on only {int(ok1.sum())} of {n_early} spokes")
+        return miss(f"the mark's edge was found on only {np.count_nonzero(ok1)} of {n_early} spokes")
     sigma = min(max(_median(e1.sigma_px[ok1]), 0.3), _MAX_SIGMA_PX)
     try:
         fit, inl = fit_spoke_circle(s1, e1.radius_px, ok1, cfg.outlier_sd, polish=False)
@@ -256,7 +256,7 @@ def find_fiducial(
         circle, sigma, fit = out.fit.circle, out.model.sigma_px, out.fit
     n_seen = int(np.count_nonzero(out.record.spokes.inside))
     inliers = out.record.inliers
-    n_used = int(inliers.sum())
+    n_used = int(np.count_nonzero(inliers))
     outlier_fraction = 1.0 - n_used / max(n_seen, 1)
     if outlier_fraction > cfg.max_outlier_fraction:
         return miss(
