@@ -115,7 +115,8 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     from daemon.io.zenoh_session import open_session
 
     session = open_session(ZenohConfig(mode="client" if args.client else "peer", listen=(),
-                                       connect=tuple(args.connect or ["tcp/127.0.0.1:7448"])))
+                                       connect=tuple(args.connect or ["tcp/127.0.0.1:7448"]),
+                                       config_file=str(args.zenoh_config or "")))
     client = DaemonClient(session, args.station)
     try:
         body = {"target_px": list(args.target)} if args.target else None
@@ -192,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--station", default="sim1")
     p.add_argument("--connect", action="append", help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7448)")
     p.add_argument("--client", action="store_true", help="connect as a Zenoh client (through a router)")
+    p.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 config (credentials, TLS) applied first")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the reply")
     p.add_argument("--wait", type=float, default=0.0, help="for home/identify/align: wait up to this many s for the end")
     p.set_defaults(func=cmd_ctl)

@@ -262,3 +262,56 @@ def test_characterize_over_zenoh_then_align_with_the_measured_steps(station: Sta
     ctl.request("align", {"target_px": [395.0, 240.0]})
     st = ctl.wait_mode(("idle", "fault"), 60.0, after_tick=st["tick"] + 1)
     assert st["mode"] == "idle" and st["last_result"]["success"], st
+
+
+def _wait_line(proc, text: str, timeout_s: float) -> str:
+    """Read the process's output until a line containing ``text``, with a deadline."""
+    import select
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0 or proc.poll() is not None:
+            raise AssertionError(f"no line with {text!r} within {timeout_s} s (exit code {proc.poll()})")
+        ready, _, _ = select.select([proc.stdout], [], [], left)
+        if ready:
+            line = proc.stdout.readline()
+            if text in line:
+                return line
+
+
+def test_station_with_password_authentication(tmp_path: Path) -> None:
+    from daemon.errors import ConfigError
+
+    users = tmp_path / "users.txt"
+    users.write_text("stage:s3cret\ndaemon:d3mon\noperator:op-pw\n")
+    for who, pw in (("stage", "s3cret"), ("daemon", "d3mon"), ("operator", "op-pw"), ("intruder", "guess")):
+        (tmp_path / f"{who}.json5").write_text(json.dumps(
+            {"transport": {"auth": {"usrpwd": {"user": who, "password": pw, "dictionary_file": str(users)}}}}))
+    (tmp_path / "sim.toml").write_text(f'[zenoh]\nconfig_file = "{tmp_path / "stage.json5"}"\n')
+    (tmp_path / "daemon.toml").write_text(f'[zenoh]\nconfig_file = "{tmp_path / "daemon.json5"}"\n')
+    sp, dp = free_port(), free_port()
+    stage = spawn_stage(tmp_path / "sim.toml", sp)
+    daemon = spawn_daemon(tmp_path / "daemon.toml", sp, dp, cwd=tmp_path)
+    try:
+        _wait_line(daemon, "nanoalign daemon: station", 60.0)  # its session listens by then
+        session = open_session(ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{dp}",),
+                                           config_file=str(tmp_path / "operator.json5")))
+        ctl = DaemonClient(session, "sim1")
+        try:
+            st = ctl.wait_status(lambda s: s["stage_alive"] and s["target_px"] is not None, 60.0,
+                                 "the daemon to see the stage")
+            assert st["mode"] == "idle"
+        finally:
+            ctl.close()
+            session.close()
+        for bad in (tmp_path / "intruder.json5", None):
+            with pytest.raises(ConfigError, match="cannot open a Zenoh session"):
+                open_session(ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{dp}",),
+                                         config_file=str(bad) if bad else ""))
+    finally:
+        for p in (daemon, stage):
+            end_process(p)
+            if p.stdout:
+                p.stdout.close()
