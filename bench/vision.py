@@ -8,7 +8,8 @@ the RMS error to the Cramér-Rao lower bound, and the mean normalised error e^T 
 (2 when the reported covariance is honest). On the same frames, in the same process, it runs
 cv2.HoughCircles (HOUGH_GRADIENT and HOUGH_GRADIENT_ALT, given the true radius +-30 %),
 Otsu + moments centroid, Otsu + minEnclosingCircle and Otsu + fitEllipse. Times are medians
-over the frames, repeated ``--reps`` times (median of the repetitions), and reported as ratios
+over the frames, repeated ``--reps`` times (the fastest repetition, the least disturbed by other load on the
+shared machine, for every method alike), and reported as ratios
 to HOUGH_GRADIENT measured in the same run, because the machine is shared and noisy.
 
 Cramér-Rao bound: the Fisher information of the camera's own noise-free image model
@@ -219,7 +220,7 @@ def run_condition(name: str, n: int, reps: int, seed: int) -> dict:
             "max": math.sqrt(float(np.max(e2))),
             "radius_rms": math.sqrt(float(np.mean(np.square(rerrs)))) if rerrs else math.nan,
             "fails": fails,
-            "time_s": statistics.median(times),
+            "time_s": min(times),  # the least disturbed repetition (shared machine)
             "nees": statistics.mean(nees) if nees else math.nan,
             "sq_errors": e2,
         }
@@ -252,7 +253,7 @@ def tables(results: list[dict], n: int, reps: int) -> str:
         f"Over all conditions: RMS {math.sqrt(float(np.nanmean(all_sq))):.4f} px "
         f"(circles only {math.sqrt(float(np.nanmean(circ_sq))):.4f} px), "
         f"median time {statistics.median(times) * 1e3:.2f} ms; "
-        f"{n} frames per condition, times = median of {reps} repetitions."
+        f"{n} frames per condition, times = the fastest of {reps} repetitions (each a median over the frames)."
     )
     lines.append("")
     lines.append("Baselines on the same frames (RMS centre error px, failures, time as a ratio to HOUGH_GRADIENT):")
@@ -314,7 +315,7 @@ SECTION_HEAD = """## Vision
 ### Finding the fiducial's centre (Section 5) — `bench/vision.py`
 
 ```
-/work/venv/bin/python bench/vision.py --write-docs      # 100 frames per condition, ~3 min
+/work/venv/bin/python bench/vision.py --write-docs --reps 5   # 100 frames per condition, ~1.5 min
 ```
 
 Frames from the simulated camera (768 × 494, 8 bit, mark radius 53.3 px, blur 1 px, read noise 2,
@@ -323,7 +324,8 @@ sub-pixel centres; `find_fiducial` with the default `VisionConfig` (only `mark` 
 A failure is `found=False` or an answer more than 1 px off. "e·Σ⁻¹·e" is the mean normalised
 error with the reported covariance (2 when it is honest). The Cramér–Rao bound assumes the
 levels and illumination known (optimistic); for "clean" the only noise is the 8-bit rounding.
-Times on one thread (`cv2.setNumThreads(1)`), shared 2-core VM.
+Times on one thread (`cv2.setNumThreads(1)`), shared 2-core VM; each method's time is the
+fastest of the repetitions' medians over the frames (the least disturbed by other load).
 
 """
 
@@ -340,13 +342,23 @@ What the figures say (100 frames per condition, the run above):
   Read noise 10 (0.018 px, bound 0.015 px) is the other one above 0.01 px.
 - The covariance is slightly optimistic: e·Σ⁻¹·e averages 2.2-2.6 instead of 2 (3.0 with
   dust), i.e. the reported SDs are ~5-15 % (dust ~20 %) too small.
-- Time: about 1.1-1.3 ms per circle frame on one thread (≤ 2 ms; was 1.5-1.7 ms before the
-  spoke passes and the coarse search were cut to fewer, larger numpy calls), but still about
-  1.0-1.2x HOUGH_GRADIENT's time (given the true radius ±30 % and a 5x5 Gaussian pre-blur),
-  which is ~100x less accurate and fails on low contrast and heavy noise; faster than Hough
-  only at high read noise (5-10), where Hough itself slows down. What remains is
-  still mostly per-call overhead (~200 numpy/OpenCV calls on a cache-cold frame): the
-  background fit (~0.15 ms), decimation (~0.05 ms) and the two spoke passes.
+- Time: about 0.9 ms per circle frame on one thread (≤ 2 ms), 0.79-0.93x
+  HOUGH_GRADIENT's time in the same run (given the true radius ±30 % and a 5x5 Gaussian
+  pre-blur; 0.46x at read noise 10, where Hough itself slows down), which is ~100x less
+  accurate and fails on low contrast and heavy noise. It was 1.1-1.3 ms and 1.0-1.2x Hough
+  before the per-frame calls were cut from ~700 to ~500 (profile of 300 frames): the noise SD
+  from a histogram of the shrunk 8-bit frame instead of a sort, the polarity and the mark's
+  level from two OpenCV images instead of full-frame numpy passes, the lookup table,
+  threshold and inversion as one threshold when no intermediates are kept, two robust
+  background iterations instead of three (the third moved no centre by more than 0.002 px),
+  spoke sample positions from one cached-geometry matrix product, the area-balance edges and
+  the Kåsa fit each from one product of moments, the edge model's width iterations solving
+  only for the three coefficients they use, and no Gauss-Newton polish of the first pass's
+  circle (it only places the model pass's windows). Not yet 0.8x everywhere (0.84-0.86x on
+  most conditions, dust 0.93x, partial marks 0.89x; run-to-run scatter on this shared machine
+  is about ±0.05): what is left is still per-call overhead (~500 calls), spread over the
+  background fit (~0.07 ms), the edge model (~0.09 ms), the two spoke samplings (~0.09 ms,
+  mostly cv2.remap) and the robust circle fits (~0.08 ms).
 - Why the covariance is optimistic (not fixed yet): repeated frames at one position show
   the reported centre variance close to the true one on average (within ~5 %), but it does not
   follow the true variance from one sub-pixel position to the next (±15 %), and the per-frame
