@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from daemon.vision import pipeline as P
-from daemon.vision.edges import edges_by_area, edges_linearised, sample_spokes, spoke_angles
+from daemon.vision.edges import edges_by_area, edges_linearised, sample_spoke_window, sample_spokes, spoke_angles
 
 
 def disk(h: int, w: int, cx: float, cy: float, r: float, inside: float, outside: float) -> np.ndarray:
@@ -132,3 +132,46 @@ def _ray_circle(c: tuple[float, float], th: np.ndarray, centre: tuple[float, flo
     dx, dy = c[0] - centre[0], c[1] - centre[1]
     b = dx * np.cos(th) + dy * np.sin(th)
     return -b + np.sqrt(b * b - (dx * dx + dy * dy - r * r))
+
+
+def test_spoke_window_matches_the_general_sampler() -> None:
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (60, 80)).astype(np.uint8)
+    # spokes near the border: some leave the frame
+    for center, radius in (((40.3, 30.6), 12.2), ((8.7, 30.1), 10.4), ((70.2, 50.5), 7.9)):
+        win = sample_spoke_window(img, center, 48, radius, -4.0, 0.5, 17)
+        ref = sample_spokes(img, center, 48, radius + (-4.0 + 0.5 * np.arange(17)))
+        assert np.array_equal(win.inside, ref.inside)
+        assert np.allclose(win.radii_px, ref.radii_px)
+        assert np.allclose(win.profiles[win.inside], ref.profiles[ref.inside], atol=2e-3)
+
+
+def test_noise_sd_histogram_matches_the_sort() -> None:
+    rng = np.random.default_rng(4)
+    img = np.clip(rng.normal(100.0, 3.0, (40, 60)), 0, 255).astype(np.uint8)
+    assert P.noise_sd(img) == pytest.approx(P.noise_sd(img.astype(np.float32)))
+
+
+@pytest.mark.parametrize("polarity", ["dark", "bright"])
+def test_coarse_search_without_intermediates_finds_the_same_region(polarity: str) -> None:
+    inside, outside = (40, 190) if polarity == "dark" else (190, 40)
+    img = disk(120, 160, 70.3, 60.6, 20.0, inside, outside)
+    img = np.clip(img + np.random.default_rng(5).normal(0.0, 3.0, img.shape), 0, 255).astype(np.uint8)
+    kw = dict(factor=2, polarity="auto", min_contrast=8.0, min_contrast_sd=6.0, min_area_px=10,
+              morphology_radius_px=1, second_area_fraction=0.2)
+    full = P.coarse_search(img, **kw)
+    lean = P.coarse_search(img, intermediates=False, **kw)
+    assert lean.stretched is None and lean.binary is None
+    assert full.polarity == lean.polarity == polarity
+    assert np.array_equal(full.cleaned, lean.cleaned)
+    assert full.region is not None and lean.region is not None
+    assert full.region.centroid_px == lean.region.centroid_px
+
+
+def test_first_object_code_agrees_with_the_stretch_table() -> None:
+    rng = np.random.default_rng(6)
+    for _ in range(2000):
+        low = float(rng.uniform(-40.0, 280.0))
+        high = low + float(rng.uniform(0.01, 300.0))
+        obj = P.stretch_contrast(np.arange(256, dtype=np.uint8)[None, :], low, high)[0] > 127
+        assert np.array_equal(obj, np.arange(256) >= P._first_object_code(low, high))
