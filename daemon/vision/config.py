@@ -7,11 +7,10 @@ image pixels unless the name says otherwise; levels are grey levels of the 8-bit
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 from daemon.errors import ConfigError
-from daemon.io.config import rule
+from daemon.io.config import check_rules, rule
 
 
 @dataclass(frozen=True)
@@ -60,22 +59,8 @@ class VisionConfig:
     min_edge_points: int = rule(24, min=3)
 
     def __post_init__(self) -> None:
-        # Range rules live next to the fields; check them here too so that a config built in
-        # code fails as loudly as one loaded from TOML.
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            meta = f.metadata
-            if "choices" in meta and value not in meta["choices"]:
-                raise ConfigError(
-                    f"vision.{f.name} = {value!r}: expected one of {', '.join(map(repr, meta['choices']))}"
-                )
-            if isinstance(value, (int, float)) and not isinstance(value, bool):
-                if "min" in meta and value < meta["min"]:
-                    raise ConfigError(f"vision.{f.name} = {value!r}: expected >= {meta['min']}")
-                if "max" in meta and value > meta["max"]:
-                    raise ConfigError(f"vision.{f.name} = {value!r}: expected <= {meta['max']}")
-                if "gt" in meta and not value > meta["gt"]:
-                    raise ConfigError(f"vision.{f.name} = {value!r}: expected > {meta['gt']}")
+        # a config built in code fails as loudly as one loaded from TOML
+        check_rules(self, "vision")
         if self.max_radius_px <= self.min_radius_px:
             raise ConfigError(
                 f"vision.max_radius_px = {self.max_radius_px!r}: expected above min_radius_px = {self.min_radius_px!r}"
