@@ -115,13 +115,11 @@ def test_identify_then_align(station: Station) -> None:
 
 @pytest.mark.parametrize(
     ("op", "body", "message"),
+    # every malformed case is checked on the pure parser (tests/unit/test_loop_requests.py);
+    # here: the error travels back over Zenoh, and state-dependent refusals
     [
-        ("align", b"{not json", "not JSON"),
-        ("align", b'{"target_px": [1.0]}', "target_px"),
         ("align", b'{"target_px": [NaN, 3.0]}', "target_px"),
         ("align", b'{"target_px": [5000.0, 10.0]}', "outside the 768x494 image"),
-        ("align", b'{"speed": 3}', "unknown field"),
-        ("target", b"", "expected a body"),
         ("fly", b"", "unknown request"),
     ],
 )
