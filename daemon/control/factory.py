@@ -51,6 +51,9 @@ def build_controllers(
     if stop_on == "encoder":
         if controller != "paper":
             raise ConfigError(f"stop_on = 'encoder' is the paper's published rule: controller {controller!r} needs 'estimate'")
+        # below half a count (tolerance < q / 2) no reading satisfies |E| <= tolerance for many
+        # targets and the loop dithers to its budget: the daemon's config refuses it, benchmarks
+        # may still measure it
         return [make_controller("paper", m, tolerance_um) for m in models], (Compensator(), Compensator())
     if controller == "paper":
         return ([make_controller("paper", m, tolerance_um, confidence=confidence) for m in models],
@@ -85,6 +88,9 @@ def make_positioner_factory(
     ``adapt_gain``: re-estimate the step gain online from the pulses seen (drift), rebuilding
     the controllers for the new gain.
     """
+    if adapt_gain and controller == "dp":
+        raise ConfigError("adapt_gain with controller 'dp' would re-solve the policy (seconds) inside a control "
+                          "tick at every gain change: use controller 'greedy', or adapt_gain = false")
     models = tuple(models)
     ctrls, comps = build_controllers(controller, models, tolerance_um, stop_on=stop_on, confidence=confidence,
                                      vision_sd_um=vision_sd_um, um_per_count=um_per_count)

@@ -43,6 +43,13 @@ class AlignConfig:
         check_rules(self, "align")
         if len(self.target_px) not in (0, 2):
             raise ConfigError(f"align.target_px = {list(self.target_px)!r}: expected [] or [x, y] (px)")
+        if self.adapt_gain and self.controller == "dp":
+            raise ConfigError("align.adapt_gain = true with align.controller = 'dp': the policy would be re-solved "
+                              "(seconds) inside a control tick; use 'greedy' or adapt_gain = false")
+        if self.stop_on == "encoder" and self.tolerance_um - self.margin_um < 0.010:
+            raise ConfigError(f"align.stop_on = 'encoder' with tolerance - margin = "
+                              f"{(self.tolerance_um - self.margin_um) * 1e3:.1f} nm: a 20 nm scale cannot read errors "
+                              f"below half a count; use stop_on = 'estimate'")
         if self.margin_um >= self.tolerance_um:
             raise ConfigError(f"align.margin_um = {self.margin_um!r}: expected below tolerance_um = {self.tolerance_um!r}")
 

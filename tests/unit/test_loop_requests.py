@@ -58,3 +58,27 @@ def test_vision_record_carries_edges_and_the_thresholded_image() -> None:
     assert r.binary is not None and r.binary_factor >= 1
     bare = _vision_record(6, find_fiducial(image), 1.0)
     assert bare.edge_points_px is None and bare.binary is None
+
+
+@pytest.mark.parametrize(
+    ("align", "message"),
+    [
+        ({"controller": "dp", "adapt_gain": True}, "adapt_gain"),
+        ({"controller": "paper", "stop_on": "encoder", "tolerance_um": 0.010}, "half a count"),
+        ({"controller": "greedy", "stop_on": "encoder"}, "published rule"),
+        ({"margin_um": 0.03}, "margin_um"),
+        ({"target_px": [1.0]}, "target_px"),
+    ],
+)
+def test_daemon_config_refuses_combinations_that_cannot_work(align: dict, message: str) -> None:
+    from daemon.errors import ConfigError
+    from daemon.io.daemon_config import load_daemon_config
+
+    with pytest.raises(ConfigError, match=message):
+        cfg, _ = load_daemon_config({"align": align})
+        from daemon.control import StepModel
+        from daemon.control.factory import make_positioner_factory
+
+        a = cfg.align
+        make_positioner_factory(a.controller, [StepModel.paper("x"), StepModel.paper("y")],
+                                a.tolerance_um - a.margin_um, stop_on=a.stop_on, adapt_gain=a.adapt_gain)
