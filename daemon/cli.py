@@ -80,9 +80,17 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     if args.record:
         over["recording"] = {"path": str(args.record)}
     config, text = load_daemon_config(args.config, over)
-    recorder = _make_recorder(config)
     session = open_session(config.zenoh)
-    d = Daemon(config, session, recorder=recorder, config_text=text)
+    recorder = None
+    try:
+        recorder = _make_recorder(config)
+        d = Daemon(config, session, recorder=recorder, config_text=text)
+    except BaseException:
+        # a refused calibration file or config: nothing may keep the process alive
+        if recorder is not None:
+            recorder.close()
+        session.close()
+        raise
 
     def on_signal(signum: int, _frame: object) -> None:
         d.request_stop()

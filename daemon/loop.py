@@ -178,9 +178,12 @@ class Daemon:
 
     def _step_models(self) -> tuple[StepModel, StepModel]:
         f = self.config.calibration.characterization_file
-        if not f:
+        if not f or not Path(f).exists():
+            self.models_source = "Table 1 (paper)"
             return (StepModel.paper("x"), StepModel.paper("y"))
+        # a corrupt file is refused loudly at start, like the matrix
         result = load_characterization(f)
+        self.models_source = str(f)
         return (result.to_step_model("x"), result.to_step_model("y"))
 
     # ------------------------------------------------------------------ API (callbacks: validate, store)
@@ -238,6 +241,7 @@ class Daemon:
             "homed": st.homed if st else False,
             "target_px": list(self.target_px) if self.target_px else None,
             "matrix": [list(r) for r in np.asarray(self.matrix.matrix).tolist()] if self.matrix else None,
+            "step_models": self.models_source,
             "mark": {"found": v.found, "reason": v.reason, "center_px": list(v.center_px)
                      if v.found else None} if v else None,
             "last_result": self.last_result,
@@ -529,6 +533,7 @@ class Daemon:
         path = self.config.calibration.characterization_file or "nanoalign-characterization.json"
         save_characterization(path, result, {"station": self.config.station})
         self._models = (result.to_step_model("x"), result.to_step_model("y"))
+        self.models_source = str(path)
         self._build_align_factory()
         self.last_result = {"op": "characterize", "success": True, "file": str(path),
                             "pulses": planner.plan.recorded_pulses + planner.return_pulses_total,

@@ -78,8 +78,9 @@ class FaultConfig:
 class CalibrationConfig:
     #: characteristic matrix file (written by identification, read at start if it exists)
     matrix_file: str = "nanoalign-matrix.json"
-    #: characterisation file to take the step models from ("" = the paper's Table 1)
-    characterization_file: str = ""
+    #: characterisation file (written by characterize, read at start when it exists); without
+    #: one the step models are the paper's Table 1
+    characterization_file: str = "nanoalign-characterization.json"
 
 
 @dataclass(frozen=True)

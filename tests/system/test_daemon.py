@@ -313,3 +313,17 @@ def test_station_with_password_authentication(tmp_path: Path) -> None:
             end_process(p)
             if p.stdout:
                 p.stdout.close()
+
+
+def test_corrupt_calibration_file_refused_at_start(tmp_path: Path) -> None:
+    (tmp_path / "nanoalign-matrix.json").write_text('{"version": 1, "kind": "characteristic_matrix"')  # truncated
+    (tmp_path / "daemon.toml").write_text("")
+    sp, dp = free_port(), free_port()
+    daemon = spawn_daemon(tmp_path / "daemon.toml", sp, dp, cwd=tmp_path)
+    try:
+        assert daemon.wait(timeout=60) == 2
+        out = daemon.stdout.read()
+        assert "nanoalign-matrix.json" in out and "error" in out
+    finally:
+        end_process(daemon)
+        daemon.stdout.close()
