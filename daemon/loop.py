@@ -252,6 +252,8 @@ class Daemon:
 
     def _event(self, level: str, message: str) -> None:
         self._events.append(f"{level}: {message}")
+        # events are rare: one line each for the journal (systemd) or the terminal
+        print(f"nanoalign daemon: {level}: {message}", flush=True)
         self._pub_event.put(json.dumps({"v": 1, "type": "event", "level": level, "message": message,
                                         "mode": self.mode, "tick": self._tick, "stamp_ns": time.time_ns()}).encode())
 
