@@ -27,7 +27,7 @@ from daemon import paper  # noqa: E402
 from daemon.control import AlignmentConfig, AlignmentStepper, StepModel, run_alignment  # noqa: E402
 from daemon.control import identify_characteristic_matrix  # noqa: E402
 from daemon.control.factory import make_positioner_factory  # noqa: E402
-from daemon.demo import end_process, spawn_daemon, spawn_stage  # noqa: E402
+from daemon.io.processes import end_process, spawn_daemon, spawn_stage  # noqa: E402
 from daemon.io.calibration import save_characteristic_matrix  # noqa: E402
 from daemon.io.config import ZenohConfig  # noqa: E402
 from daemon.io.ctl import DaemonClient  # noqa: E402

@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from daemon.demo import end_process, spawn_stage  # noqa: E402
+from daemon.io.processes import end_process, spawn_stage  # noqa: E402
 from daemon.io.config import ZenohConfig  # noqa: E402
 from daemon.io.stage_client import StageClient  # noqa: E402
 from daemon.io.zenoh_session import free_port, open_session  # noqa: E402

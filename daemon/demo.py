@@ -11,10 +11,7 @@
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,43 +23,8 @@ from daemon.errors import NanoalignError
 from daemon.io.config import ZenohConfig
 from daemon.io.ctl import DaemonClient
 from daemon.io.stage_client import StageClient
+from daemon.io.processes import end_process, spawn_daemon, spawn_stage
 from daemon.io.zenoh_session import free_port, open_session
-
-
-def spawn_stage(config_path: Path | None, port: int, station: str = "sim1", seed: int = 0,
-                extra: list[str] | None = None) -> subprocess.Popen:
-    """Start ``nanoalign stage`` as a child process listening on 127.0.0.1:port."""
-    cmd = [sys.executable, "-m", "daemon.cli", "stage", "--station", station, "--seed", str(seed),
-           "--listen", f"tcp/127.0.0.1:{port}"]
-    if config_path is not None:
-        cmd += ["--config", str(config_path)]
-    return subprocess.Popen(cmd + (extra or []), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def spawn_daemon(config_path: Path | None, stage_port: int, port: int, station: str = "sim1",
-                 record: Path | None = None, cwd: Path | None = None,
-                 env: dict[str, str] | None = None) -> subprocess.Popen:
-    """Start ``nanoalign daemon`` connecting to the stage and listening on 127.0.0.1:port."""
-    cmd = [sys.executable, "-m", "daemon.cli", "daemon", "--station", station,
-           "--connect", f"tcp/127.0.0.1:{stage_port}", "--listen", f"tcp/127.0.0.1:{port}"]
-    if config_path is not None:
-        cmd += ["--config", str(config_path)]
-    if record is not None:
-        cmd += ["--record", str(record)]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=cwd,
-                            env=None if env is None else {**os.environ, **env})
-
-
-def end_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
-    """SIGTERM the process by its PID and wait; SIGKILL if it does not end in time."""
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(timeout_s)
-    return proc.returncode
 
 
 def _true_error_nm(truth_client: StageClient, target_px: tuple[float, float], a: np.ndarray) -> np.ndarray:
@@ -150,7 +112,7 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
         session.close()
         for name, proc in (("daemon", daemon), ("stage", stage)):
             code = end_process(proc)
-            out = proc.stdout.read() if proc.stdout else ""
+            out = proc.output.text()
             last = out.strip().splitlines()[-1] if out.strip() else ""
             print(f"demo: {name} ended (exit {code}): {last}")
             if code != 0:

@@ -6,7 +6,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from daemon.demo import end_process, spawn_stage
+from daemon.io.processes import end_process, spawn_stage
 from daemon.io.config import ZenohConfig
 from daemon.io.stage_client import StageClient
 from daemon.io.zenoh_session import free_port, open_session
@@ -20,8 +20,6 @@ def stage_proc() -> Iterator[tuple[object, int]]:
         yield proc, port
     finally:
         end_process(proc)
-        if proc.stdout:
-            proc.stdout.close()
 
 
 @pytest.fixture()

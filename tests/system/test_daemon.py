@@ -15,7 +15,7 @@ import pytest
 
 from daemon import paper
 from daemon.control import identify_characteristic_matrix
-from daemon.demo import end_process, spawn_daemon, spawn_stage
+from daemon.io.processes import end_process, spawn_daemon, spawn_stage
 from daemon.errors import NanoalignError
 from daemon.io.calibration import save_characteristic_matrix
 from daemon.io.config import ZenohConfig
@@ -71,8 +71,6 @@ def station(tmp_path: Path, request) -> Iterator[Station]:
         session.close()
         for p in (daemon, stage):
             end_process(p)
-            if p.stdout:
-                p.stdout.close()
 
 
 def _true_error_nm(observer: StageClient, target_px) -> np.ndarray:
@@ -179,7 +177,8 @@ def test_sigterm_stops_the_daemon_cleanly_and_keeps_every_tick(station: Station,
     d = station.daemon
     os.kill(d.pid, signal.SIGTERM)  # in the middle of an alignment
     assert d.wait(timeout=20) == 0
-    assert "stage commanded to 0 V" in d.stdout.read()
+    d.output.join()
+    assert "stage commanded to 0 V" in d.output.text()
     station.observer.wait_event("stopped", 5.0)
     path = station.workdir / "run.rrd"
     verify_rrd(path)  # complete, footer included
@@ -214,8 +213,6 @@ def test_daemon_tells_systemd_it_is_ready_and_alive(tmp_path: Path) -> None:
         finally:
             for p in (daemon, stage):
                 end_process(p)
-                if p.stdout:
-                    p.stdout.close()
 
 
 STALLING_STAGE = """
@@ -262,23 +259,6 @@ def test_characterize_over_zenoh_then_align_with_the_measured_steps(station: Sta
     assert st["mode"] == "idle" and st["last_result"]["success"], st
 
 
-def _wait_line(proc, text: str, timeout_s: float) -> str:
-    """Read the process's output until a line containing ``text``, with a deadline."""
-    import select
-    import time
-
-    deadline = time.monotonic() + timeout_s
-    while True:
-        left = deadline - time.monotonic()
-        if left <= 0 or proc.poll() is not None:
-            raise AssertionError(f"no line with {text!r} within {timeout_s} s (exit code {proc.poll()})")
-        ready, _, _ = select.select([proc.stdout], [], [], left)
-        if ready:
-            line = proc.stdout.readline()
-            if text in line:
-                return line
-
-
 def test_station_with_password_authentication(tmp_path: Path) -> None:
     from daemon.errors import ConfigError
 
@@ -293,7 +273,7 @@ def test_station_with_password_authentication(tmp_path: Path) -> None:
     stage = spawn_stage(tmp_path / "sim.toml", sp)
     daemon = spawn_daemon(tmp_path / "daemon.toml", sp, dp, cwd=tmp_path)
     try:
-        _wait_line(daemon, "nanoalign daemon: station", 60.0)  # its session listens by then
+        daemon.output.wait_line("nanoalign daemon: station", 60.0)  # its session listens by then
         session = open_session(ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{dp}",),
                                            config_file=str(tmp_path / "operator.json5")))
         ctl = DaemonClient(session, "sim1")
@@ -311,8 +291,6 @@ def test_station_with_password_authentication(tmp_path: Path) -> None:
     finally:
         for p in (daemon, stage):
             end_process(p)
-            if p.stdout:
-                p.stdout.close()
 
 
 def test_corrupt_calibration_file_refused_at_start(tmp_path: Path) -> None:
@@ -322,8 +300,8 @@ def test_corrupt_calibration_file_refused_at_start(tmp_path: Path) -> None:
     daemon = spawn_daemon(tmp_path / "daemon.toml", sp, dp, cwd=tmp_path)
     try:
         assert daemon.wait(timeout=60) == 2
-        out = daemon.stdout.read()
+        daemon.output.join()
+        out = daemon.output.text()
         assert "nanoalign-matrix.json" in out and "error" in out
     finally:
         end_process(daemon)
-        daemon.stdout.close()

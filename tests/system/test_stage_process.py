@@ -98,4 +98,5 @@ def test_stop_wins_and_sigterm_ends_at_zero_volts(client, stage_proc) -> None:
     last = client.wait_for(lambda c: c.state if c.state.output_v == (0.0, 0.0) else None, 5.0, "final state")
     assert last.output_v == (0.0, 0.0)
     client.wait_for(lambda c: not c.alive, 5.0, "the liveliness token to go")
-    assert "stopped at 0 V" in proc.stdout.read()
+    proc.output.join()
+    assert "stopped at 0 V" in proc.output.text()
