@@ -104,7 +104,7 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     finally:
         d.shutdown()
         session.close()
-    print("nanoalign daemon: stopped, stage commanded to 0 V, recording closed", flush=True)
+    print("nanoalign daemon: stopped, stage commanded to 0 V" + (", recording closed" if recorder else ""), flush=True)
     return 0
 
 
