@@ -122,14 +122,20 @@ class Daemon:
     """The nanoalign daemon on one Zenoh session. ``run()`` until ``request_stop()``."""
 
     def __init__(self, config: DaemonConfig, session: zenoh.Session, recorder: RecorderLike | None = None,
-                 config_text: str = "", clock: Callable[[], float] = time.monotonic):
+                 config_text: str = "", clock: Callable[[], float] = time.monotonic,
+                 stage: StageClient | None = None, wall_ns: Callable[[], int] = time.time_ns):
+        """``stage``: the stage link (default: a StageClient over ``session``; the in-process
+        ``daemon.sim.link.LockstepLink`` for deterministic runs). ``clock`` (s, monotonic) and
+        ``wall_ns`` (ns, the stamps' clock) are injected so a test can step them."""
         self.config = config
         self.session = session
         self.recorder = recorder
         self.config_text = config_text
         self.clock = clock
+        self.wall_ns = wall_ns
         self.keys = StationKeys(config.station)
-        self.client = StageClient(session, config.station, src=f"nanoalign-daemon-{config.station}")
+        self.client = stage if stage is not None else StageClient(
+            session, config.station, src=f"nanoalign-daemon-{config.station}")
         self.mode = "idle"
         self.fault_reason = ""
         self.last_result: dict[str, Any] = {}
@@ -194,15 +200,20 @@ class Daemon:
                 query.reply(query.key_expr, json.dumps(self.status()).encode())
                 return
             try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-                self._request_id += 1
-                req = parse_request(op, payload, self._request_id)
-                self._check_acceptable(req)
-            except (ProtocolError, NanoalignError) as exc:
+                req = self.submit(op, query.payload.to_bytes() if query.payload is not None else b"")
+            except NanoalignError as exc:
                 query.reply_err(json.dumps({"ok": False, "error": str(exc)}).encode())
                 return
-            self._requests.append(req)
             query.reply(query.key_expr, json.dumps({"ok": True, "request": req.id, "op": op}).encode())
+
+    def submit(self, op: str, payload: bytes = b"") -> Request:
+        """Validate a request and queue it for the next tick; NanoalignError (ProtocolError for
+        malformed ones) says why it is refused, and a refused request changes nothing."""
+        self._request_id += 1
+        req = parse_request(op, payload, self._request_id)
+        self._check_acceptable(req)
+        self._requests.append(req)
+        return req
 
     def _check_acceptable(self, req: Request) -> None:
         """Refuse at once what the current state cannot do (the loop re-checks on its tick)."""
@@ -255,7 +266,7 @@ class Daemon:
         # events are rare: one line each for the journal (systemd) or the terminal
         print(f"nanoalign daemon: {level}: {message}", flush=True)
         self._pub_event.put(json.dumps({"v": 1, "type": "event", "level": level, "message": message,
-                                        "mode": self.mode, "tick": self._tick, "stamp_ns": time.time_ns()}).encode())
+                                        "mode": self.mode, "tick": self._tick, "stamp_ns": self.wall_ns()}).encode())
 
     def _set_mode(self, mode: str, why: str) -> None:
         if mode != self.mode:
@@ -438,7 +449,7 @@ class Daemon:
                 if active:
                     raise NanoalignError("stage gone (no liveliness token)")
                 return None
-            age_s = (time.time_ns() - state.stamp_ns) * 1e-9
+            age_s = (self.wall_ns() - state.stamp_ns) * 1e-9
             if age_s > f.stage_timeout_s:
                 if active:
                     raise NanoalignError(f"stage gone (no state for {age_s:.2f} s)")
@@ -583,13 +594,13 @@ class Daemon:
             error_um = (float(e[0]), float(e[1]))
         est = getattr(self._stepper, "estimate", None)
         return TickRecord(
-            tick=self._tick, t_s=self._timer.next_s - self.config.period_s, stamp_ns=time.time_ns(),
+            tick=self._tick, t_s=t0, stamp_ns=self.wall_ns(),
             lateness_ms=lateness_s * 1e3, busy_ms=(self.clock() - t0) * 1e3, overruns=self._timer.overruns,
             mode=self.mode,
             counts=state.counts if state else None,
             position_um=state.position_um if state else None,
             output_v=state.output_v if state else None,
-            state_age_ms=(time.time_ns() - state.stamp_ns) * 1e-6 if state else None,
+            state_age_ms=(self.wall_ns() - state.stamp_ns) * 1e-6 if state else None,
             frame_seq=frame.seq if frame else None,
             image=image, vision=vrec, target_px=self.target_px, error_um=error_um,
             estimate_um=est[0] if est else None, estimate_sd_um=est[1] if est else None,

@@ -50,7 +50,7 @@ class CommandRecord:
 class TickRecord:
     """One tick of the control loop.
 
-    ``t_s`` is the tick's deadline on the daemon's monotonic clock (s since start) and
+    ``t_s`` is when the tick started on the daemon's monotonic clock (s) and
     ``stamp_ns`` its wall-clock time; ``lateness_ms`` how late the tick woke; ``busy_ms`` how long
     the tick's work took. ``mode`` is the state machine's mode after the tick.
     """

@@ -1,0 +1,127 @@
+"""The daemon's own loop on the in-process simulated stage, stepped on a simulated clock.
+
+Deterministic: the same seed gives the same ticks bit for bit. A real Zenoh session (loopback,
+no peers) carries the daemon's status and events; the stage link is the in-process one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from daemon import paper
+from daemon.io.config import ZenohConfig
+from daemon.io.daemon_config import load_daemon_config
+from daemon.io.zenoh_session import open_session
+from daemon.loop import Daemon
+from daemon.sim.link import LockstepLink, run_lockstep
+from daemon.sim.stage import load_sim_config
+
+pytestmark = pytest.mark.system
+A = np.asarray(paper.TABLE4_CASE_I)
+
+
+class Ticks:
+    """A recorder that keeps the tick records in memory."""
+
+    def __init__(self) -> None:
+        self.ticks = []
+
+    def log_static(self, record) -> None:
+        pass
+
+    def wants_image(self) -> bool:
+        return False
+
+    def log_tick(self, record) -> None:
+        self.ticks.append(record)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        pass
+
+
+@pytest.fixture()
+def session() -> Iterator:
+    s = open_session(ZenohConfig())  # loopback only, no peers
+    yield s
+    s.close()
+
+
+def _daemon(session, tmp_path, seed: int, sim: dict | None = None, **daemon_over):
+    link = LockstepLink(load_sim_config(sim or {}), seed=seed)
+    cfg, _ = load_daemon_config(None, {"calibration": {"matrix_file": str(tmp_path / "m.json"),
+                                                       "characterization_file": ""}, **daemon_over})
+    rec = Ticks()
+    d = Daemon(cfg, session, recorder=rec, clock=link.clock.now, stage=link, wall_ns=link.clock.wall_ns)
+    return d, link, rec
+
+
+def _idle(d) -> bool:
+    return d.mode in ("idle", "fault")
+
+
+def _procedure(session, tmp_path, seed: int):
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    d, link, rec = _daemon(session, tmp_path, seed)
+    run_lockstep(d, link, 5)
+    results = []
+    for op, body, budget in (("home", b"", 50), ("identify", b"", 3000),
+                             ("align", b'{"target_px": [401.25, 238.5]}', 1000),
+                             ("align", b'{"target_px": [377.0, 250.75]}', 1000)):
+        d.submit(op, body)
+        run_lockstep(d, link, 2)
+        n = run_lockstep(d, link, budget, until=_idle)
+        assert n < budget and d.mode == "idle", (op, d.mode, d.fault_reason)
+        results.append(dict(d.last_result))
+    d.shutdown()
+    trace = [(r.tick, r.mode, r.counts, r.command and (r.command.vx, r.command.vy),
+              r.vision and r.vision.center_px) for r in rec.ticks]
+    return results, trace, link
+
+
+def test_same_seed_same_ticks_bit_for_bit(session, tmp_path) -> None:
+    res_a, trace_a, link = _procedure(session, tmp_path / "a", 5)
+    res_b, trace_b, _ = _procedure(session, tmp_path / "b", 5)
+    assert trace_a == trace_b and res_a == res_b
+    _, trace_c, _ = _procedure(session, tmp_path / "c", 6)
+    assert trace_c != trace_a
+    ident, align1, align2 = res_a[1], res_a[2], res_a[3]
+    assert np.max(np.abs(np.asarray(ident["matrix"]) - A)) / np.abs(A).max() < 1e-3
+    assert align2["success"] and np.all(np.abs(align2["residual_um"]) <= 0.020)
+    # the TRUE final error of the last alignment, from the simulator's ground truth
+    truth = link.stage.truth().mark_center_px
+    e_nm = np.linalg.solve(A, np.array([377.0, 250.75]) - np.asarray(truth)) * 1e3
+    assert np.all(np.abs(e_nm) <= 20.0), e_nm
+
+
+def test_camera_lost_mid_alignment_faults_after_the_frame_timeout(session, tmp_path) -> None:
+    from daemon.control import identify_characteristic_matrix
+    from daemon.io.calibration import save_characteristic_matrix
+
+    moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0]])
+    tmp_path.mkdir(exist_ok=True)
+    save_characteristic_matrix(tmp_path / "m.json", identify_characteristic_matrix(moves, moves @ A.T))
+    d, link, rec = _daemon(session, tmp_path, 1)
+    run_lockstep(d, link, 5)
+    d.submit("align", b'{"target_px": [600.0, 300.0]}')  # long enough to be mid-way
+    run_lockstep(d, link, 10)
+    assert d.mode == "aligning"
+    link.frames_enabled = False
+    lost_at = d._tick
+    run_lockstep(d, link, 100, until=_idle)
+    assert d.mode == "fault" and "camera frames lost" in d.fault_reason
+    # the fault comes at the configured timeout (0.5 s = 17 ticks of 30 ms), not before
+    assert 0.5 / 0.03 - 2 <= d._tick - lost_at <= 0.5 / 0.03 + 3
+    assert link.events[-1].kind == "stopped"  # 0 V commanded
+    assert any("error: fault: camera frames lost" in e for r in rec.ticks for e in r.events)
+
+
+def test_stage_gone_faults(session, tmp_path) -> None:
+    d, link, _ = _daemon(session, tmp_path, 2)
+    run_lockstep(d, link, 5)
+    d.submit("home")
+    link.alive = False
+    run_lockstep(d, link, 50, until=_idle)
+    assert d.mode == "fault" and "stage gone" in d.fault_reason
