@@ -87,7 +87,8 @@ def test_same_seed_same_ticks_bit_for_bit(session, tmp_path) -> None:
     assert trace_a == trace_b and res_a == res_b
     _, trace_c, _ = _procedure(session, tmp_path / "c", 6)
     assert trace_c != trace_a
-    ident, align1, align2 = res_a[1], res_a[2], res_a[3]
+    ident, align2 = res_a[1], res_a[3]
+    assert res_a[2]["success"]
     assert np.max(np.abs(np.asarray(ident["matrix"]) - A)) / np.abs(A).max() < 1e-3
     assert align2["success"] and np.all(np.abs(align2["residual_um"]) <= 0.020)
     # the TRUE final error of the last alignment, from the simulator's ground truth
