@@ -1,7 +1,7 @@
 """Positioning benchmark: Monte-Carlo two-axis positionings on the simulated stage, in lock-step.
 
-    /work/venv/bin/python bench/alignment.py                 # quick default (a few minutes, 2 cores)
-    /work/venv/bin/python bench/alignment.py --trials 10000 --trials-wide 3000
+    .venv/bin/python bench/alignment.py                 # quick default (a few minutes, 2 cores)
+    .venv/bin/python bench/alignment.py --trials 10000 --trials-wide 3000
 
 Success is ground truth: the TRUE final error (the simulator's ``truth()``) within the tolerance
 on both axes. Compared in one run, for tolerances 20 nm and 10 nm and starts uniform within

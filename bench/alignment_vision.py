@@ -1,7 +1,7 @@
 """Alignment benchmark with REAL vision: rendered frames, find_fiducial, an identified matrix.
 
-    /work/venv/bin/python bench/alignment_vision.py                      # default (~3-4 min, 2 cores)
-    /work/venv/bin/python bench/alignment_vision.py --trials 1000 --trials-wide 500
+    .venv/bin/python bench/alignment_vision.py                      # default (~3-4 min, 2 cores)
+    .venv/bin/python bench/alignment_vision.py --trials 1000 --trials-wide 500
 
 The end-to-end counterpart of ``bench/alignment.py`` (which simulates the camera as truth plus
 2 nm of Gaussian noise). Here every measurement is a rendered 768 x 494 frame of the simulated

@@ -1,6 +1,6 @@
 """Characterisation (Section 3.1) on the simulated stage: Table 1 reproduced, side by side.
 
-    /work/venv/bin/python bench/characterize.py [--repetitions 200] [--seeds 5] [--stall 0.2]
+    .venv/bin/python bench/characterize.py [--repetitions 200] [--seeds 5] [--stall 0.2]
         [--plots DIR] [--out FILE]
 
 For each seed, the paper's procedure (Table 1's voltages, ``repetitions`` pulses each, per axis

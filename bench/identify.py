@@ -1,6 +1,6 @@
 """Characteristic-matrix search (Section 4) on the simulated stage: error per element.
 
-    /work/venv/bin/python bench/identify.py [--seeds 10] [--frames 1]
+    .venv/bin/python bench/identify.py [--seeds 10] [--frames 1]
 
 For each true matrix (Table 4 Case I and II), each move pattern and each seed, the search runs
 in lock-step on a fresh simulated stage: position to every point of the pattern with the paper's
