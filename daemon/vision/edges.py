@@ -260,6 +260,11 @@ class EdgeModel:
     t0_px: np.ndarray
     sigma_px: float
     misfit: np.ndarray
+    #: the final linearised design's columns as rows (5, m) and the inverse of its normal
+    #: matrix (5, 5), shared by all spokes (None when not kept): they give each edge's
+    #: sensitivity to the samples, for the noise propagation
+    design_rows: np.ndarray | None = None
+    normal_inv: np.ndarray | None = None
 
     @property
     def radius_px(self) -> np.ndarray:
@@ -337,7 +342,8 @@ def edges_linearised(
     rss = np.einsum("ij,ij->i", p, p) - np.einsum("ij,ij->i", coef, pd)
     misfit = np.sqrt(np.maximum(rss, 0.0) / m)
     coef_t = coef.T
-    return EdgeModel(r_ref, coef_t[0], coef_t[1], coef_t[2], np.where(np.isfinite(t0), t0, np.nan), s, misfit)
+    t0 = np.where(np.isfinite(t0), t0, np.nan)
+    return EdgeModel(r_ref, coef_t[0], coef_t[1], coef_t[2], t0, s, misfit, rows, inv)
 
 
 def _median(values: np.ndarray) -> float:

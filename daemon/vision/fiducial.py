@@ -12,8 +12,9 @@ The circle pipeline:
    linearised about the predicted edge (``edges.edges_linearised``), rejection of spokes whose
    profile does not look like an edge (dust), robust geometric fit; the last pass uses all the
    spokes, the earlier ones a quarter of them;
-4. the covariance sigma^2 (J^T J)^-1 of the geometric fit, inflated for the correlation of
-   neighbouring spokes (they share pixels through the interpolation).
+4. the covariance from the pixel noise (measured from the profiles' misfits) propagated
+   through each spoke's edge estimator and the circle fit, with the interpolation's sharing
+   of pixels between samples and between neighbouring spokes (``_centre_covariance``).
 
 Every way of failing returns ``found=False`` with a reason; nothing raises for a bad frame.
 """
@@ -51,8 +52,6 @@ _PASS1_HALF_WINDOW_PX = 10.0
 _MAX_SIGMA_PX = 6.0
 # A spoke whose profile misfit exceeds this multiple of the median misfit is not a clean edge.
 _MISFIT_FACTOR = 3.0
-# Residual correlation is summed over this many neighbouring spokes.
-_CORRELATION_LAGS = 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,40 +140,6 @@ def run_coarse_search(image: np.ndarray, config: VisionConfig, intermediates: bo
         second_area_fraction=config.second_mark_area_fraction,
         intermediates=intermediates,
     )
-
-
-def _inflation(residuals: np.ndarray, inliers: np.ndarray) -> float:
-    """Variance factor for correlated neighbouring residuals: 1 + 2 sum_k rho_k (k = 1..3).
-
-    ``residuals`` (n,) in spoke order around the circle; only pairs of inliers count.
-    Neighbouring spokes share pixels through the interpolation (and dust or a scratch moves
-    several at once), so the residuals' scatter alone would understate the centre's variance.
-    """
-    n = len(inliers)
-    lags = _CORRELATION_LAGS
-    if n <= lags:
-        return 1.0
-    # residuals (centred over the inliers, zero elsewhere) and weights, each extended by its
-    # first ``lags`` entries so that row k of a strided view is the sequence shifted by k
-    ext = np.zeros((2, n + lags))
-    w, r = ext[0, :n], ext[1, :n]
-    w[inliers] = 1.0
-    count = float(np.count_nonzero(inliers))
-    r[inliers] = residuals[inliers]
-    r[inliers] -= float(r.sum()) / max(count, 1.0)
-    ext[:, n:] = ext[:, :lags]
-    shifted = np.lib.stride_tricks.as_strided(ext, (2, lags + 1, n), (ext.strides[0], 8, 8))
-    sums = np.einsum("akn,an->ak", shifted, ext[:, :n])  # (2, lags + 1): pairs and products
-    pairs, prods = sums[0].tolist(), sums[1].tolist()
-    var = prods[0] / max(count, 1.0)
-    if not var > 0:
-        return 1.0
-    factor = 1.0
-    for lag in range(1, lags + 1):
-        if pairs[lag] < 10:
-            break
-        factor += 2.0 * prods[lag] / pairs[lag] / var
-    return max(factor, 1.0)
 
 
 def find_fiducial(
@@ -273,9 +238,7 @@ def find_fiducial(
             out.coverage,
         )
     x, y, r = fit.circle
-    residuals = np.full(len(inliers), np.nan)
-    residuals[inliers] = fit.residuals_px  # the inliers' distances from the circle, in spoke order
-    cov = fit.covariance_px2[:2, :2] * _inflation(residuals, inliers)
+    cov = _centre_covariance(out.record.spokes, out.model, inliers, fit.residuals_px)
     return FiducialResult(
         found=True,
         reason="",
@@ -384,6 +347,116 @@ def fit_spoke_circle(
     if not (r > 0 and math.isfinite(x) and math.isfinite(y)):
         raise FitError("points: the circle fit diverged")
     return GeometricFit(Circle(x, y, r), cov, res, math.sqrt(cost / n_inl), 1), mask
+
+
+# the variance of a bilinearly interpolated sample per unit pixel variance, averaged over its
+# sub-pixel position: (2/3)^2
+_SAMPLE_VARIANCE = 4.0 / 9.0
+
+
+@lru_cache(maxsize=1)
+def _sample_noise_kernel() -> tuple[np.ndarray, np.ndarray]:
+    """The covariance of two bilinearly interpolated samples a distance d apart, per unit
+    pixel noise variance, averaged over the samples' sub-pixel position and the direction
+    between them: a table (d, K(d)) for d in [0, 2 sqrt 2] px. Per axis the average of
+    sum_p w_p(u) w_p(u + d) over u is the triangle kernel's autocorrelation
+    A(d) = 2/3 - d^2 + |d|^3 / 2 (|d| <= 1), (2 - |d|)^3 / 6 (1 < |d| < 2), 0 beyond;
+    K(0) = A(0)^2 = 4/9: a sample carries less than a pixel's noise, but neighbouring samples
+    share it. Read-only."""
+    d = np.linspace(0.0, 2.0 * math.sqrt(2.0), 283)
+    phi = (np.arange(90) + 0.5) * (0.5 * math.pi / 90)
+
+    def a(u: np.ndarray) -> np.ndarray:
+        u = np.abs(u)
+        return np.where(u <= 1.0, 2.0 / 3.0 - u * u + 0.5 * u**3, np.where(u < 2.0, (2.0 - u) ** 3 / 6.0, 0.0))
+
+    k = (a(np.outer(d, np.cos(phi))) * a(np.outer(d, np.sin(phi)))).mean(axis=1)
+    for v in (d, k):
+        v.setflags(write=False)
+    return d, k
+
+
+@lru_cache(maxsize=64)
+def _window_kernels(n: int, m: int, step_px: float, first_radius_px: float) -> np.ndarray:
+    """(L + 1, m, m) covariances, per unit pixel noise variance, of the samples of one spoke
+    (L = 0) and of spokes L = 1.. apart (as long as they can share pixels), for ``n`` spokes
+    with ``m`` samples ``step_px`` apart from ``first_radius_px`` (which the callers round: the
+    neighbours' terms change slowly with it). Read-only."""
+    dk, kk = _sample_noise_kernel()
+    radii = first_radius_px + step_px * np.arange(m)
+    dth = 2.0 * math.pi / n
+    mats = [np.interp(np.abs(np.subtract.outer(radii, radii)), dk, kk)]
+    for lag in range(1, n // 2):
+        if 2.0 * first_radius_px * math.sin(0.5 * lag * dth) >= dk[-1]:
+            break
+        d2 = np.add.outer(radii**2, radii**2) - (2.0 * math.cos(lag * dth)) * np.outer(radii, radii)
+        mats.append(np.interp(np.sqrt(np.maximum(d2, 0.0)), dk, kk))
+    out = np.stack(mats)
+    out.setflags(write=False)
+    return out
+
+
+def _centre_covariance(spokes: Spokes, model: EdgeModel, inliers: np.ndarray, residuals_px: np.ndarray) -> np.ndarray:
+    """The centre's 2x2 covariance (px^2) from the pixel noise propagated through the edge
+    model and the circle fit.
+
+    Each edge radius is a linear function of its spoke's samples, t0 = -(s / gamma) g . p with
+    g the row of the shared least-squares solve that gives eps; the samples are bilinear
+    mixtures of pixels, so the covariance of two samples is sigma^2 K(distance) (see
+    ``_sample_noise_kernel``), sigma^2 the pixel noise variance. Then
+    var(t0_j) = sigma^2 (s / gamma_j)^2 g' M_0 g, and spokes L apart (which share pixels on
+    the window's inner side) correlate by rho_L = g' M_L g / g' M_0 g, M_L the covariances
+    between their samples. sigma^2 comes from the profiles' own misfits pooled over the
+    inliers: E[rss_j] = sigma^2 tr((I - H) M_0), H the design's hat matrix (the samples'
+    sharing of pixels makes the misfit understate the pixel noise, to ~2/3); the misfits' part
+    common to all spokes in proportion to their contrast is the edge model's shape error, not
+    noise, and is removed first. The centre's covariance is the circle fit's sandwich
+    (X'X)^-1 X' C X (X'X)^-1, X the rows (cos, sin, 1) of the inliers. When the edge points
+    scatter about the circle more than this predicts (dust or a scratch the rejection kept),
+    it is scaled up by the excess.
+    """
+    rows, inv = model.design_rows, model.normal_inv
+    assert rows is not None and inv is not None
+    n = len(inliers)
+    k = int(np.count_nonzero(inliers))
+    radii = spokes.radii_px
+    m = len(radii)
+    mats = _window_kernels(n, m, round(float(radii[1] - radii[0]), 6), round(float(radii[0]) * 4.0) / 4.0)
+    # g' M_L g = c' (D M_L D') c, c the solve's column for eps (g = D' c), D the design's rows
+    w = rows @ mats @ rows.T  # (L + 1, 5, 5)
+    c = inv[:, 3]
+    q = (w @ c) @ c
+    e_rss = m * _SAMPLE_VARIANCE - float(np.sum(inv * w[0]))
+    # the inliers' contrasts (zero elsewhere) weigh the common part of the residual profiles
+    gam = np.where(inliers, model.gamma, 0.0).astype(np.float32)
+    v = (spokes.profiles.T @ gam).astype(np.float64)  # float32: its noise part is far above the rounding
+    common = v - rows.T @ (inv @ (rows @ v))  # (I - H) v
+    mis = np.where(inliers, model.misfit, 0.0)
+    rss = m * float(mis @ mis) - float(common @ common) / max(float(gam @ gam), 1e-300)
+    sigma2 = max(rss, 0.0) / max((k - 1) * e_rss, 1e-12)
+    # the edges' variances; neighbours L apart have nearly the same row (cos, sin, 1) and SD,
+    # so their covariances scale X' V X by 1 + 2 sum_L rho_L
+    with np.errstate(divide="ignore"):
+        var = np.where(inliers, (sigma2 * float(q[0]) * model.sigma_px**2) / np.square(model.gamma), 0.0)
+    u = _unit_design(n)
+    b = (u * var[:, None]).T @ u
+    b *= 1.0 + 2.0 * float(np.sum(q[1:])) / float(q[0])
+    a_inv = inv_spd((u * inliers[:, None]).T @ u)
+    cov = a_inv @ b @ a_inv
+    # excess scatter of the edge points over the noise model: a model violation, inflate
+    expected = float(np.sum(var)) * max(k - 3, 1) / max(k, 1)
+    excess = float(residuals_px @ residuals_px) / max(expected, 1e-300)
+    return cov[:2, :2] * max(excess, 1.0)
+
+
+@lru_cache(maxsize=16)
+def _unit_design(n: int) -> np.ndarray:
+    """(n, 3) rows (cos, sin, 1) of ``spoke_angles(n)``: the linear circle fit's design for
+    the centre's shift and the radius. Read-only."""
+    th = spoke_angles(n)
+    u = np.stack([np.cos(th), np.sin(th), np.ones(n)], axis=1)
+    u.setflags(write=False)
+    return u
 
 
 def _kasa(points: np.ndarray) -> Circle:

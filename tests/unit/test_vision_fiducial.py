@@ -46,6 +46,19 @@ def test_centre_within_loose_bound(name: str) -> None:
         assert r.coverage == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("overrides", [dict(read_noise=5.0), dict(blur_sigma_px=2.0, read_noise=3.0)])
+def test_covariance_is_calibrated(overrides: dict) -> None:
+    # e' Sigma^-1 e is chi-square with 2 degrees of freedom when the covariance is honest: its
+    # mean over 60 frames is 2 +- 0.26; an optimistic or pessimistic covariance by ~1.4x fails
+    nees = []
+    for img, truth in frames(60, seed=21, **overrides):
+        r = find_fiducial(img)
+        assert r.found, r.reason
+        e = np.subtract(r.center_px, truth.center_px)
+        nees.append(float(e @ np.linalg.solve(r.covariance, e)))
+    assert 1.4 <= np.mean(nees) <= 2.8
+
+
 def test_polarity_can_be_forced() -> None:
     img, truth = frames(1, seed=3)[0]
     r = find_fiducial(img, VisionConfig(polarity="dark"))
