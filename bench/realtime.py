@@ -88,9 +88,9 @@ def realtime(targets, record: bool) -> dict[str, list[float]]:
         st = ctl.wait_mode(("idle",), 60.0)
         st = ctl.wait_status(lambda s: s["target_px"] is not None, 10.0, "a first frame")
         for t in targets:
-            ctl.request("align", {"target_px": list(t)})
+            req = ctl.request("align", {"target_px": list(t)})
             t0, tick0 = time.perf_counter(), st["tick"]
-            st = ctl.wait_mode(("idle", "fault"), 120.0, after_tick=st["tick"] + 1)
+            st = ctl.wait_result(req["request"], 120.0)
             out["s"].append(time.perf_counter() - t0)
             out["ticks"].append(st["tick"] - tick0)
             if st["mode"] == "fault":

@@ -3,6 +3,7 @@
     nanoalign demo                      stage process + daemon: home, identify, align, over Zenoh
     nanoalign daemon --config FILE      run the control daemon until SIGTERM/SIGINT
     nanoalign ctl OP [--target X Y]     send a request to a daemon (status, home, identify, align, ...)
+    nanoalign watch                     follow a daemon's events and status
     nanoalign stage --config FILE       serve the simulated stage on Zenoh until SIGTERM/SIGINT
     nanoalign characterize --out F     characterise the motors (Section 3.1), save a Table 1-like file
     nanoalign version
@@ -77,8 +78,13 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     zen = {k: v for k, v in (("connect", args.connect), ("listen", args.listen)) if v}
     if zen:
         over["zenoh"] = zen
+    rec: dict = {}
     if args.record:
-        over["recording"] = {"path": str(args.record)}
+        rec["path"] = str(args.record)
+    if args.serve_rerun:
+        rec.update(serve_grpc=True, grpc_port=args.serve_rerun)
+    if rec:
+        over["recording"] = rec
     config, text = load_daemon_config(args.config, over)
     session = open_session(config.zenoh)
     recorder = None
@@ -133,12 +139,62 @@ def cmd_ctl(args: argparse.Namespace) -> int:
         reply = client.request(args.op, body, timeout_s=args.timeout)
         print(json.dumps(reply, indent=2))
         if args.wait and args.op in ("home", "identify", "characterize", "align"):
-            st = client.wait_mode(("idle", "fault"), timeout_s=args.wait, after_tick=0)
+            st = client.wait_result(reply["request"], timeout_s=args.wait)
             print(json.dumps({"mode": st["mode"], "fault": st["fault"], "last_result": st["last_result"]}, indent=2))
-            return 0 if st["mode"] == "idle" else 1
+            return 0 if st["last_result"].get("success") else 1
     finally:
         client.close()
         session.close()
+    return 0
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    """Print the daemon's events (and a status line per second) until Ctrl-C."""
+    import json
+    import threading
+
+    from daemon.io.config import ZenohConfig
+    from daemon.io.keys import StationKeys
+    from daemon.io.zenoh_session import open_session
+
+    session = open_session(ZenohConfig(mode="client" if args.client else "peer", listen=(),
+                                       connect=tuple(args.connect or ["tcp/127.0.0.1:7448"]),
+                                       config_file=str(args.zenoh_config or "")))
+    root = StationKeys(args.station).root
+    done = threading.Event()
+    last = {"t": 0.0}
+
+    def on_event(sample) -> None:
+        try:
+            e = json.loads(sample.payload.to_bytes())
+            print(f"[{e.get('level', '?'):5}] tick {e.get('tick')}: {e.get('message')}", flush=True)
+        except ValueError:
+            pass
+
+    def on_status(sample) -> None:
+        import time
+
+        now = time.monotonic()
+        if now - last["t"] < 1.0:
+            return
+        last["t"] = now
+        try:
+            st = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        mark = st.get("mark") or {}
+        centre = mark.get("center_px")
+        print(f"        mode {st['mode']}{' (' + st['fault'] + ')' if st.get('fault') else ''}, counts {st['counts']}, "
+              f"mark {'%.3f, %.3f' % tuple(centre) if centre else mark.get('reason', '-')}", flush=True)
+
+    subs = [session.declare_subscriber(f"{root}/daemon/event", on_event),
+            session.declare_subscriber(f"{root}/daemon/status", on_status)]
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    done.wait(args.seconds if args.seconds > 0 else None)
+    for sub_ in subs:
+        sub_.undeclare()
+    session.close()
     return 0
 
 
@@ -192,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on")
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (the stage's)")
     p.add_argument("--record", type=Path, help="write the Rerun recording to this .rrd file")
+    p.add_argument("--serve-rerun", type=int, metavar="PORT",
+                   help="serve the recording live on 127.0.0.1:PORT (rerun --connect rerun+http://127.0.0.1:PORT/proxy)")
     p.set_defaults(func=cmd_daemon)
 
     p = sub.add_parser("ctl", help="send a request to a running daemon")
@@ -205,6 +263,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the reply")
     p.add_argument("--wait", type=float, default=0.0, help="for home/identify/align: wait up to this many s for the end")
     p.set_defaults(func=cmd_ctl)
+
+    p = sub.add_parser("watch", help="follow a daemon's events and status")
+    p.add_argument("--station", default="sim1")
+    p.add_argument("--connect", action="append", help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7448)")
+    p.add_argument("--client", action="store_true", help="connect as a Zenoh client (through a router)")
+    p.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 config (credentials, TLS) applied first")
+    p.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0: until Ctrl-C)")
+    p.set_defaults(func=cmd_watch)
 
     p = sub.add_parser("characterize", help="characterise the piezo motors and save the result")
     p.add_argument("--config", type=Path, help="simulation TOML (default: built-in defaults)")

@@ -67,11 +67,11 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
     try:
         st = _wait_up(ctl, daemon, stage, 60.0)
         print(f"demo: daemon up in {time.monotonic() - t_start:.1f} s, mode {st['mode']}")
-        ctl.request("home")
-        st = ctl.wait_mode(("idle", "fault"), 30.0, after_tick=st["tick"])
+        req = ctl.request("home")
+        st = ctl.wait_result(req["request"], 30.0)
         print(f"demo: homed, counts {st['counts']}")
-        ctl.request("identify")
-        st = ctl.wait_mode(("idle", "fault"), 120.0, after_tick=st["tick"])
+        req = ctl.request("identify")
+        st = ctl.wait_result(req["request"], 120.0)
         if st["mode"] == "fault":
             raise NanoalignError(f"identification: {st['fault']}")
         m = np.asarray(st["matrix"])
@@ -86,8 +86,8 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
         ok = True
         for tgt in targets:
             label = f"({tgt[0]:.2f}, {tgt[1]:.2f})"
-            ctl.request("align", {"target_px": [float(tgt[0]), float(tgt[1])]})
-            st = ctl.wait_mode(("idle", "fault"), 120.0, after_tick=st["tick"] + 1)
+            req = ctl.request("align", {"target_px": [float(tgt[0]), float(tgt[1])]})
+            st = ctl.wait_result(req["request"], 120.0)
             r = st["last_result"]
             if st["mode"] == "fault":
                 print(f"  {label:>18}  fault: {st['fault']}")

@@ -152,6 +152,7 @@ class Daemon:
         self._last_frame_seq = -1
         self._last_frame_t = clock()
         self._home_seq = -1
+        self._procedure_request = 0  # id of the request whose procedure runs (or ran last)
         self._stalled_pulses = 0  # consecutive non-zero pulses that moved no axis
         self._pulse_counts: tuple[int, int] | None = None  # counts when the last pulse was sent
         self._pulse_nonzero = False
@@ -279,11 +280,20 @@ class Daemon:
             self.client.stop()
         except Exception:  # the session may be gone; the stage's dead-man covers us then
             pass
+        if self.mode in BUSY_MODES and not (self.last_result.get("request") == self._procedure_request):
+            self.last_result = {"op": self.mode, "success": False, "reason": reason}
+            self.last_result["request"] = self._procedure_request
         self._stepper = None
         self._pending = None
         self.fault_reason = reason
         self.mode = "fault"
         self._event("error", f"fault: {reason}; stage commanded to 0 V")
+
+    def _finish(self, result: dict[str, Any], why: str) -> None:
+        """End the running procedure with ``result`` (tagged with its request id): mode idle."""
+        self.last_result = {**result, "request": self._procedure_request}
+        self._stepper = None
+        self._set_mode("idle", why)
 
     # ------------------------------------------------------------------ the loop
     def request_stop(self) -> None:
@@ -385,9 +395,11 @@ class Daemon:
             req = self._requests.popleft()
             if req.op == "stop":
                 self.client.stop()
-                self._stepper, self._pending = None, None
-                if self.mode != "fault":
-                    self._set_mode("idle", "stop requested: 0 V")
+                self._pending = None
+                if self.mode in BUSY_MODES:
+                    self._finish({"op": self.mode, "success": False, "reason": "stopped by the operator"},
+                                 "stop requested: 0 V")
+                self._stepper = None
                 continue
             if req.op == "reset":
                 if self.mode == "fault":
@@ -401,6 +413,7 @@ class Daemon:
             if self.mode != "idle":
                 self._event("warn", f"request {req.op} ignored: mode {self.mode}")
                 continue
+            self._procedure_request = req.id
             if req.op == "home":
                 self._home_seq = self.client.send("home")
                 self._pending = (self._home_seq, self.clock())
@@ -484,7 +497,8 @@ class Daemon:
             raise NanoalignError(f"travel limit reached (at_min={state.at_min}, at_max={state.at_max})")
         if self.mode == "homing":
             if state.homed:
-                self._set_mode("idle", f"homed at counts {state.counts}")
+                self._finish({"op": "home", "success": True, "counts": list(state.counts)},
+                             f"homed at counts {state.counts}")
             return None
         if self.mode == "characterizing":
             return self._characterize_step(state)
@@ -514,21 +528,20 @@ class Daemon:
                 save_characteristic_matrix(path, out.matrix, {"station": self.config.station,
                                                               "pulses": out.pulses})
             m = np.asarray(out.matrix.matrix)
-            self.last_result = {"op": "identify", "success": True, "pulses": out.pulses,
-                                "matrix": m.tolist(), "residual_rms_px": out.matrix.residual_rms_px,
-                                "condition_number": out.matrix.condition_number}
-            self._stepper = None
-            self._set_mode("idle", f"characteristic matrix identified in {out.pulses} pulses: {m.round(5).tolist()}")
+            self._finish({"op": "identify", "success": True, "pulses": out.pulses, "matrix": m.tolist(),
+                          "residual_rms_px": out.matrix.residual_rms_px,
+                          "condition_number": out.matrix.condition_number},
+                         f"characteristic matrix identified in {out.pulses} pulses: {m.round(5).tolist()}")
             return None
         if isinstance(out, AlignmentResult):
-            self._stepper = None
-            self.last_result = {"op": "align", "success": out.success, "reason": out.reason,
-                                "pulses": out.pulses, "iterations": out.iterations,
-                                "residual_um": list(out.residual_um), "residual_px": list(out.residual_px)}
+            result = {"op": "align", "success": out.success, "reason": out.reason, "pulses": out.pulses,
+                      "iterations": out.iterations, "residual_um": list(out.residual_um),
+                      "residual_px": list(out.residual_px)}
             if out.success:
-                self._set_mode("idle", f"aligned: residual {out.residual_um[0] * 1e3:+.1f}, "
-                                       f"{out.residual_um[1] * 1e3:+.1f} nm in {out.pulses} pulses")
+                self._finish(result, f"aligned: residual {out.residual_um[0] * 1e3:+.1f}, "
+                                     f"{out.residual_um[1] * 1e3:+.1f} nm in {out.pulses} pulses")
             else:
+                self.last_result = {**result, "request": self._procedure_request}
                 raise NanoalignError(f"alignment failed: {out.reason} after {out.pulses} pulses")
         return None
 
@@ -548,12 +561,11 @@ class Daemon:
         self._models = (result.to_step_model("x"), result.to_step_model("y"))
         self.models_source = str(path)
         self._build_align_factory()
-        self.last_result = {"op": "characterize", "success": True, "file": str(path),
-                            "pulses": planner.plan.recorded_pulses + planner.return_pulses_total,
-                            "table": {a: [[r.voltage, r.n, r.mean_um, r.sd_um, r.stall_fraction]
-                                          for r in result.stats[a]] for a in result.axes}}
-        self._stepper = None
-        self._set_mode("idle", f"characterised: saved {path}; its step models drive the controllers")
+        self._finish({"op": "characterize", "success": True, "file": str(path),
+                      "pulses": planner.plan.recorded_pulses + planner.return_pulses_total,
+                      "table": {a: [[r.voltage, r.n, r.mean_um, r.sd_um, r.stall_fraction]
+                                    for r in result.stats[a]] for a in result.axes}},
+                     f"characterised: saved {path}; its step models drive the controllers")
         return None
 
     def _build_align_factory(self) -> None:

@@ -74,6 +74,12 @@ class DaemonClient:
                     raise NanoalignError(f"timed out after {timeout_s} s waiting for {what}: mode {mode}{fault}")
                 self._cond.wait(left)
 
+    def wait_result(self, request_id: int, timeout_s: float) -> dict[str, Any]:
+        """Wait until the daemon reports the end of the procedure started by ``request_id``
+        (``last_result.request``, success or not)."""
+        return self.wait_status(lambda st: (st.get("last_result") or {}).get("request") == request_id, timeout_s,
+                                f"the end of request {request_id}")
+
     def wait_mode(self, modes: tuple[str, ...], timeout_s: float, after_tick: int = 0) -> dict[str, Any]:
         """Wait until the published mode is one of ``modes`` at a tick after ``after_tick``."""
         return self.wait_status(lambda st: st["mode"] in modes and st["tick"] > after_tick, timeout_s,

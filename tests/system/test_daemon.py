@@ -84,8 +84,8 @@ def test_align_to_targets_truly_within_20_nm(station: Station) -> None:
     st = ctl.request("status")
     assert st["mode"] == "idle" and st["matrix"] is not None and st["target_px"] == list(CENTRE)
     for target in ((400.25, 240.5), (371.0, 255.75)):
-        assert ctl.request("align", {"target_px": list(target)})["ok"]
-        st = ctl.wait_mode(("idle", "fault"), 60.0, after_tick=st["tick"] + 1)
+        req = ctl.request("align", {"target_px": list(target)})
+        st = ctl.wait_result(req["request"], 60.0)
         assert st["mode"] == "idle", st["fault"]
         r = st["last_result"]
         assert r["op"] == "align" and r["success"] and r["pulses"] > 0
@@ -99,15 +99,15 @@ def test_identify_then_align(station: Station) -> None:
     with pytest.raises(NanoalignError, match="no characteristic matrix"):
         ctl.request("align")
     st = ctl.request("status")
-    ctl.request("identify")
-    st = ctl.wait_mode(("idle", "fault"), 120.0, after_tick=st["tick"] + 1)
+    req = ctl.request("identify")
+    st = ctl.wait_result(req["request"], 120.0)
     assert st["mode"] == "idle", st["fault"]
     m = np.asarray(st["matrix"])
     assert np.max(np.abs(m - A)) / np.abs(A).max() < 1e-3  # within 0.1 % of the true matrix
     saved = json.loads((station.workdir / "nanoalign-matrix.json").read_text())
     assert saved["kind"] == "characteristic_matrix"
-    ctl.request("align", {"target_px": [390.0, 250.0]})
-    st = ctl.wait_mode(("idle", "fault"), 60.0, after_tick=st["tick"] + 1)
+    req = ctl.request("align", {"target_px": [390.0, 250.0]})
+    st = ctl.wait_result(req["request"], 60.0)
     assert st["mode"] == "idle" and st["last_result"]["success"], st
 
 
@@ -243,8 +243,8 @@ def test_characterize_over_zenoh_then_align_with_the_measured_steps(station: Sta
     with pytest.raises(NanoalignError, match="repetitions"):
         ctl.request("characterize", {"repetitions": 1})
     st = ctl.request("status")
-    ctl.request("characterize", {"repetitions": 12})
-    st = ctl.wait_mode(("idle", "fault"), 60.0, after_tick=st["tick"] + 1)
+    req = ctl.request("characterize", {"repetitions": 12})
+    st = ctl.wait_result(req["request"], 60.0)
     assert st["mode"] == "idle", st["fault"]
     r = st["last_result"]
     assert r["op"] == "characterize" and r["success"] and r["pulses"] >= 2 * 8 * 12
@@ -254,8 +254,8 @@ def test_characterize_over_zenoh_then_align_with_the_measured_steps(station: Sta
             mean, sd = paper.TABLE1[axis][round(row.voltage, 6)]
             assert row.n == 12
             assert abs(row.mean_um - mean) < 6 * sd / np.sqrt(12) + 0.02  # loose: 12 pulses a row
-    ctl.request("align", {"target_px": [395.0, 240.0]})
-    st = ctl.wait_mode(("idle", "fault"), 60.0, after_tick=st["tick"] + 1)
+    req = ctl.request("align", {"target_px": [395.0, 240.0]})
+    st = ctl.wait_result(req["request"], 60.0)
     assert st["mode"] == "idle" and st["last_result"]["success"], st
 
 

@@ -126,3 +126,18 @@ def test_stage_gone_faults(session, tmp_path) -> None:
     link.alive = False
     run_lockstep(d, link, 50, until=_idle)
     assert d.mode == "fault" and "stage gone" in d.fault_reason
+
+
+def test_each_procedure_reports_its_end_tagged_with_its_request(session, tmp_path) -> None:
+    d, link, _ = _daemon(session, tmp_path, 3)
+    run_lockstep(d, link, 3)
+    req = d.submit("home")
+    run_lockstep(d, link, 50, until=lambda d: d.last_result.get("request") == req.id)
+    assert d.last_result == {"op": "home", "success": True, "counts": [0, 0], "request": req.id}
+    req = d.submit("identify")
+    run_lockstep(d, link, 20)
+    d.submit("stop")
+    run_lockstep(d, link, 2)
+    assert d.mode == "idle"
+    assert d.last_result == {"op": "identifying", "success": False, "reason": "stopped by the operator",
+                             "request": req.id}
