@@ -340,11 +340,17 @@ What the figures say (100 frames per condition, the run above):
   "contrast 20" is 0.031 px, above 0.02 px — but its bound is 0.027 px: with the camera's
   default noise (read 2 + shot) no unbiased estimator reaches 0.02 px on a 20-grey-level edge.
   Read noise 10 (0.018 px, bound 0.015 px) is the other one above 0.01 px.
-- The covariance is slightly optimistic: e·Σ⁻¹·e averages 2.2-2.6 instead of 2 (3.0 with
-  dust), i.e. the reported SDs are ~5-15 % (dust ~20 %) too small.
-- Time: about 0.9 ms per circle frame on one thread (≤ 2 ms), 0.79-0.93x
+- The covariance: e·Σ⁻¹·e is 1.84-2.20 on the circle conditions without dust in
+  the run above except "bright" (2.43), and 2.86 with dust (dust the rejection keeps biases a few
+  frames more than the scatter shows). With 100 frames the mean of a chi-square with 2
+  degrees of freedom scatters by ±0.2 (±10 %) by itself; over 400 frames per condition on two
+  other seeds it is 1.9-2.2 (seed 11) and 1.65-1.9 (seed 23) on every circle condition, dust
+  2.1 and 2.0, clean 2.35-2.45 (before: 2.05-2.4 on seed 11, dust 2.25). Repeated frames at one
+  position put the reported variance within 0.8-1.08x of the measured one.
+- Time: about 0.95 ms per circle frame on one thread (≤ 2 ms), 0.85-0.98x
   HOUGH_GRADIENT's time in the same run (given the true radius ±30 % and a 5x5 Gaussian
-  pre-blur; 0.46x at read noise 10, where Hough itself slows down), which is ~100x less
+  pre-blur; 0.49x at read noise 10, where Hough itself slows down; 0.79-0.93x before the
+  noise-propagated covariance, ~0.03 ms per frame), which is ~100x less
   accurate and fails on low contrast and heavy noise. It was 1.1-1.3 ms and 1.0-1.2x Hough
   before the per-frame calls were cut from ~700 to ~500 (profile of 300 frames): the noise SD
   from a histogram of the shrunk 8-bit frame instead of a sort, the polarity and the mark's
@@ -359,14 +365,24 @@ What the figures say (100 frames per condition, the run above):
   is about ±0.05): what is left is still per-call overhead (~500 calls), spread over the
   background fit (~0.07 ms), the edge model (~0.09 ms), the two spoke samplings (~0.09 ms,
   mostly cv2.remap) and the robust circle fits (~0.08 ms).
-- Why the covariance is optimistic (not fixed yet): repeated frames at one position show
-  the reported centre variance close to the true one on average (within ~5 %), but it does not
-  follow the true variance from one sub-pixel position to the next (±15 %), and the per-frame
-  estimate (residual scatter times a correlation factor of about 1.15 from lags 1-3) is noisy;
-  the factor's lag 2-3 terms are pure noise (their true correlation is ~0), dropping them
-  changes e·Σ⁻¹·e by only a few per cent. The leak of the first pass's error into the final
-  centre is ~3 % of the variance. A model-based per-spoke variance (from each profile's misfit
-  and the interpolation's known pixel sharing) is the likely fix.
+- How the covariance is made (it was 2.2-2.6, dust 3.0, before): each spoke's edge radius is a
+  linear function of its samples (the edge model's shared least-squares solve), and each sample
+  a bilinear mixture of pixels, so two samples d apart covary by sigma^2 K(d), K the triangle
+  kernel's autocorrelation averaged over sub-pixel position and direction (K(0) = 4/9). That
+  gives each edge's variance, the correlation of neighbouring spokes (they share pixels on the
+  window's inner side) and, through tr((I - H) K), what the profiles' misfits say about the
+  pixel noise sigma^2: the samples' sharing of pixels makes the misfit-based noise per sample
+  ~2/3 of what the edge estimate sees, the factor that a per-spoke misfit variance was missing
+  (0.63x). sigma^2 is pooled over all inlier profiles (thousands of degrees of freedom instead
+  of a few hundred residuals, so it does not fluctuate from frame to frame), after removing the
+  misfit common to all spokes in proportion to their contrast (the logistic model's own shape
+  error, which otherwise makes "clean" and blur 3 pessimistic). The centre's covariance is the
+  circle fit's sandwich; it is scaled up only when the edge points scatter more than this
+  predicts (dust kept by the rejection). Still approximate: the kernel is averaged over
+  sub-pixel positions (the true variance varies with the position by a few per cent), shot
+  noise enters as one pooled level, the first pass's leak (~3 % of the variance) and the
+  sub-pixel systematic floor (~0.001 px, which adds ~0.1-0.2 to e·Σ⁻¹·e at read noise 2) are
+  not modelled. Cost: ~0.03 ms per frame more than the residual-based covariance.
 - Crosses: 0.012 px (noise 2) and 0.023 px (noise 5, blur 2), 2.3-3.5x their bound: the
   centroid of each cross-bar profile uses the data less efficiently than the circle's edge model;
   the cross's reported "radius" (half arm length, from the coarse outline) is only good to ~1.5 px.
