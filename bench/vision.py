@@ -20,7 +20,7 @@ centre's RMS error is sqrt(trace of the (cx, cy) block of I^-1), averaged over f
 the levels and the illumination as known, so it is optimistic; for "clean" the only noise is the
 rounding, which is not Gaussian, so the ratio there says little.
 
-    /work/venv/bin/python bench/vision.py [--n 100] [--reps 3] [--write-docs]
+    .venv/bin/python bench/vision.py [--n 100] [--reps 3] [--write-docs]
 """
 
 from __future__ import annotations
@@ -315,7 +315,7 @@ SECTION_HEAD = """## Vision
 ### Finding the fiducial's centre (Section 5) — `bench/vision.py`
 
 ```
-/work/venv/bin/python bench/vision.py --write-docs --reps 5   # 100 frames per condition, ~1.5 min
+.venv/bin/python bench/vision.py --write-docs --reps 5   # 100 frames per condition, ~1.5 min
 ```
 
 Frames from the simulated camera (768 × 494, 8 bit, mark radius 53.3 px, blur 1 px, read noise 2,
