@@ -55,6 +55,31 @@ def _check_variance(name: str, value: float) -> float:
     return value
 
 
+def _set_encoder(obj, um_per_count: float, encoder_noise_um: float, encoder_offset_counts: float,
+                 fuse_repeated_counts: bool) -> None:
+    """The encoder model both filters share: resolution, offset, measurement variance."""
+    if not um_per_count > 0:
+        raise ConfigError(f"um_per_count = {um_per_count!r}: expected a value > 0")
+    obj.um_per_count = float(um_per_count)
+    obj.encoder_offset_counts = float(encoder_offset_counts)
+    obj.fuse_repeated_counts = fuse_repeated_counts
+    obj.encoder_variance_um2 = quantisation_variance_um2(um_per_count) + float(encoder_noise_um) ** 2
+
+
+def _random_walk_filter(x0: np.ndarray, p0: np.ndarray, r_um2: float) -> KalmanFilter:
+    """x_k+1 = x_k + B u_k (+ process noise set per step); z = x + v, R = r I. x0 (n, 1), p0 (n, n)."""
+    n = x0.shape[0]
+    kf = KalmanFilter(dim_x=n, dim_z=n, dim_u=n)
+    kf.x = x0.copy()
+    kf.P = np.array(p0, dtype=float, copy=True)
+    kf.F = np.eye(n)
+    kf.B = np.eye(n)
+    kf.H = np.eye(n)
+    kf.Q = np.zeros((n, n))
+    kf.R = np.eye(n) * r_um2
+    return kf
+
+
 class AxisKalman:
     """One axis: position (µm) from encoder counts and/or vision positions.
 
@@ -76,22 +101,10 @@ class AxisKalman:
         encoder_offset_counts: float = 0.0,
         fuse_repeated_counts: bool = False,
     ):
-        if not um_per_count > 0:
-            raise ConfigError(f"um_per_count = {um_per_count!r}: expected a value > 0")
-        self.um_per_count = float(um_per_count)
-        self.encoder_offset_counts = float(encoder_offset_counts)
-        self.fuse_repeated_counts = fuse_repeated_counts
-        self.encoder_variance_um2 = quantisation_variance_um2(um_per_count) + float(encoder_noise_um) ** 2
+        _set_encoder(self, um_per_count, encoder_noise_um, encoder_offset_counts, fuse_repeated_counts)
         self._last_counts: int | None = None
-        kf = KalmanFilter(dim_x=1, dim_z=1, dim_u=1)
-        kf.x = np.array([[float(x0_um)]])
-        kf.P = np.array([[_check_variance("p0_um2", p0_um2)]])
-        kf.F = np.eye(1)
-        kf.B = np.eye(1)
-        kf.H = np.eye(1)
-        kf.Q = np.zeros((1, 1))
-        kf.R = np.array([[self.encoder_variance_um2]])
-        self.kf = kf
+        self.kf = _random_walk_filter(np.array([[float(x0_um)]]),
+                                      np.array([[_check_variance("p0_um2", p0_um2)]]), self.encoder_variance_um2)
 
     @property
     def x_um(self) -> float:
@@ -170,27 +183,13 @@ class StageKalman:
         encoder_offset_counts: float = 0.0,
         fuse_repeated_counts: bool = False,
     ):
-        if not um_per_count > 0:
-            raise ConfigError(f"um_per_count = {um_per_count!r}: expected a value > 0")
-        self.um_per_count = float(um_per_count)
-        self.encoder_offset_counts = float(encoder_offset_counts)
-        self.fuse_repeated_counts = fuse_repeated_counts
-        self.encoder_variance_um2 = quantisation_variance_um2(um_per_count) + float(encoder_noise_um) ** 2
+        _set_encoder(self, um_per_count, encoder_noise_um, encoder_offset_counts, fuse_repeated_counts)
         self._last_counts: list[int | None] = [None, None]
         p0 = np.asarray(p0_um2, dtype=float)
         p0 = np.eye(2) * _check_variance("p0_um2", float(p0)) if p0.ndim == 0 else p0
         if p0.shape != (2, 2) or not np.allclose(p0, p0.T) or np.any(np.linalg.eigvalsh(p0) <= 0):
             raise ConfigError(f"p0_um2 = {p0_um2!r}: expected a scalar > 0 or a symmetric positive-definite 2×2")
-        x0 = np.asarray(x0_um, dtype=float).reshape(2, 1)
-        kf = KalmanFilter(dim_x=2, dim_z=2, dim_u=2)
-        kf.x = x0.copy()
-        kf.P = p0.copy()
-        kf.F = np.eye(2)
-        kf.B = np.eye(2)
-        kf.H = np.eye(2)
-        kf.Q = np.zeros((2, 2))
-        kf.R = np.eye(2) * self.encoder_variance_um2
-        self.kf = kf
+        self.kf = _random_walk_filter(np.asarray(x0_um, dtype=float).reshape(2, 1), p0, self.encoder_variance_um2)
 
     @property
     def x_um(self) -> np.ndarray:
