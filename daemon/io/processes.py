@@ -79,10 +79,11 @@ def spawn_stage(config_path: Path | None, port: int, station: str = "sim1", seed
 
 def spawn_daemon(config_path: Path | None, stage_port: int, port: int, station: str = "sim1",
                  record: Path | None = None, cwd: Path | None = None,
-                 env: dict[str, str] | None = None) -> subprocess.Popen:
-    """Start ``nanoalign daemon`` connecting to the stage and listening on 127.0.0.1:port."""
+                 env: dict[str, str] | None = None, listen_scheme: str = "tcp") -> subprocess.Popen:
+    """Start ``nanoalign daemon`` connecting to the stage and listening on 127.0.0.1:port
+    (``listen_scheme`` "tls" with the certificates in its Zenoh config file)."""
     args = ["daemon", "--station", station, "--connect", f"tcp/127.0.0.1:{stage_port}",
-            "--listen", f"tcp/127.0.0.1:{port}"]
+            "--listen", f"{listen_scheme}/127.0.0.1:{port}"]
     if config_path is not None:
         args += ["--config", str(config_path)]
     if record is not None:

@@ -305,3 +305,40 @@ def test_corrupt_calibration_file_refused_at_start(tmp_path: Path) -> None:
         assert "nanoalign-matrix.json" in out and "error" in out
     finally:
         end_process(daemon)
+
+
+def test_operators_reach_the_daemon_over_mutual_tls(tmp_path: Path) -> None:
+    from daemon.errors import ConfigError
+    from tls_certs import make_certificates
+
+    make_certificates(tmp_path)
+    tls = {"root_ca_certificate": str(tmp_path / "ca.pem"), "enable_mtls": True}
+    (tmp_path / "daemon.json5").write_text(json.dumps({"transport": {"link": {"tls": {
+        **tls, "listen_certificate": str(tmp_path / "server.pem"), "listen_private_key": str(tmp_path / "server.key")}}}}))
+    (tmp_path / "operator.json5").write_text(json.dumps({"transport": {"link": {"tls": {
+        **tls, "connect_certificate": str(tmp_path / "client.pem"), "connect_private_key": str(tmp_path / "client.key")}}}}))
+    (tmp_path / "daemon.toml").write_text(f'[zenoh]\nconfig_file = "{tmp_path / "daemon.json5"}"\n')
+    sp, dp = free_port(), free_port()
+    stage = spawn_stage(None, sp)
+    # the daemon keeps plain TCP to its stage and listens for operators on TLS only
+    daemon = spawn_daemon(tmp_path / "daemon.toml", sp, dp, cwd=tmp_path, listen_scheme="tls")
+    try:
+        daemon.output.wait_line("nanoalign daemon: station", 60.0)
+        session = open_session(ZenohConfig(mode="client", connect=(f"tls/127.0.0.1:{dp}",),
+                                           config_file=str(tmp_path / "operator.json5")))
+        ctl = DaemonClient(session, "sim1")
+        try:
+            st = ctl.wait_status(lambda s: s["stage_alive"], 60.0, "the daemon to see the stage")
+            assert st["mode"] == "idle"
+        finally:
+            ctl.close()
+            session.close()
+        # without a client certificate (mutual TLS), or over plain TCP: refused at open
+        (tmp_path / "anon.json5").write_text(json.dumps({"transport": {"link": {"tls": {
+            "root_ca_certificate": str(tmp_path / "ca.pem")}}}}))
+        for endpoint, cfg in ((f"tls/127.0.0.1:{dp}", tmp_path / "anon.json5"), (f"tcp/127.0.0.1:{dp}", None)):
+            with pytest.raises(ConfigError, match="cannot open a Zenoh session"):
+                open_session(ZenohConfig(mode="client", connect=(endpoint,), config_file=str(cfg) if cfg else ""))
+    finally:
+        for p in (daemon, stage):
+            end_process(p)
