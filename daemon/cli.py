@@ -86,6 +86,7 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     if rec:
         over["recording"] = rec
     config, text = load_daemon_config(args.config, over)
+    sys.setswitchinterval(config.switch_interval_s)
     session = open_session(config.zenoh)
     recorder = None
     try:

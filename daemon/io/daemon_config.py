@@ -90,6 +90,9 @@ class DaemonConfig:
     period_s: float = rule(paper.PULSE_PERIOD_S, gt=0.005, max=10.0)
     #: status publications every n ticks
     status_every: int = rule(1, min=1, max=1000)
+    #: Python's thread switch interval (s): how long another thread (Zenoh callbacks, the
+    #: recorder) may hold the interpreter when the loop's deadline comes (Python's default 0.005)
+    switch_interval_s: float = rule(0.005, gt=0.0, max=0.1)
     #: connects to the stage (7447) and listens for operators (7448), loopback only by default
     zenoh: ZenohConfig = ZenohConfig(connect=("tcp/127.0.0.1:7447",), listen=("tcp/127.0.0.1:7448",))
     align: AlignConfig = AlignConfig()
