@@ -1,25 +1,28 @@
 """The centre of a cross-shaped mark: the intersection of its two bars' centre lines.
 
 A cross is two bars of width ``2 hw`` and length ``2 L`` crossing at their middles. Each bar is
-measured away from the crossing and its ends, on its two arms, from profiles sampled *across*
-the arm (one ``cv2.remap`` per bar and pass):
+measured on its two arms, away from the crossing (where the other bar's edges would enter the
+profiles) and from its ends, from profiles *across* the arm:
 
-1. first pass, from the coarse centre: each profile's centre as the centroid of its
-   background-subtracted intensity (exact for any profile symmetric about the bar's centre
-   line, needs no edge width), a robust line through them; the bar's half-width and edge width
-   from the same profiles;
-2. model pass, profiles centred on the first lines: every profile fitted with a two-edge bar
-   model (two logistic steps of shared width, linearised about the first line so that all
-   profiles share one design matrix and one matrix product solves them all); its odd part
-   gives the profile's centre offset from both edges at once. A weighted (by contrast
-   squared) robust line through the centres is the bar's centre line.
+1. first pass, from the coarse centre: profiles sampled by one ``cv2.remap`` per bar, each
+   profile's centre the centroid of its background-subtracted intensity (exact for any profile
+   symmetric about the bar's centre line, needs no edge width), a robust line through them;
+   the bar's half-width and edge width from the same profiles. This only places pass 2.
+2. model pass: the pixels themselves (no interpolation, so independent noise), one pixel column
+   or row per profile, each fitted by least squares with a two-edge bar model: the Gaussian-
+   blurred bar integrated over the pixel's box (exact for a bar along a pixel axis, as the
+   simulated camera renders it), a level, an illumination slope, the contrast, the offset,
+   the half-width and the edge width, the last two shared by the bar. Gauss-Newton, with the
+   profiles that share a sub-pixel shift sharing one design. Both edges of a profile give its
+   centre at once; a robust line through the centres, weighted by their variances, is the
+   bar's centre line.
 
 The midpoint of a chord across a strip lies on the strip's centre line whatever the chord's
 direction, so an orientation guess that is a few degrees off does not bias the centre points
-(the line's slope takes it up). The centre is where the two lines cross; its covariance is the
-pixel noise (measured from the profiles' misfits) propagated through each profile's linear
-estimator, the interpolation's sharing of pixels between samples and between neighbouring
-profiles, the line fits and the crossing.
+(the line's slope takes it up; a rotated bar's pixel box is then only approximately the
+model's). The centre is where the two lines cross; its covariance is the pixel noise
+(pooled from the profiles' misfits) propagated through each profile's fit, the line fits and
+the crossing, scaled up when the centres scatter about their line more than that predicts.
 
 Coordinates: (x = column, y = row) px, pixel centres at integers.
 """
@@ -27,17 +30,15 @@ Coordinates: (x = column, y = row) px, pixel centres at integers.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+from scipy.special import ndtr
 
-from daemon.vision._linalg import inv_spd
 from daemon.vision.config import VisionConfig
-from daemon.vision.edges import _K as _EDGE_K
 from daemon.vision.edges import _median
-from daemon.vision.fiducial import _SAMPLE_VARIANCE, _sample_noise_kernel
 from daemon.vision.pipeline import Region, region_outline, small_to_full_px
 
 if TYPE_CHECKING:
@@ -47,17 +48,15 @@ if TYPE_CHECKING:
 _ARM_MARGIN_PX = 2.0
 # Edge width assumed when placing the first pass's profiles (px); the centroid itself needs none.
 _PLACEMENT_SIGMA_PX = 3.0
-# Sample step across a bar in the model pass (px).
-_DT_PX = 0.5
 # Profile spacing along a bar in the first pass, in units of spoke_step_px (it only has to
 # place the model pass's profiles).
 _FIRST_PASS_STRIDE = 3
+# Sub-pixel shifts of the pixel profiles are rounded to 1 / this (px) to share designs.
+_SHIFT_BINS = 32
 # Widest edge width (px) the first pass's estimate is clipped to.
 _MAX_SIGMA_PX = 6.0
 # A profile whose misfit exceeds this multiple of the median misfit is not a clean bar.
 _MISFIT_FACTOR = 3.0
-# S(u) = (1 + tanh(K u)) / 2, the logistic step of ``edges`` (close to the Gaussian CDF).
-_K = _EDGE_K
 
 
 def cross_orientation(outline_px: np.ndarray) -> float:
@@ -130,83 +129,6 @@ def _centroid_bar(
     return a + da, b + db, _median(half[ok]), _median(width[ok])
 
 
-def _bar_rows(across: np.ndarray, h: float, s: float, k: float) -> np.ndarray:
-    """The two-edge bar model's design columns as rows (6, m): 1, t (1 + k B), B, D_c, D_h, D_s.
-
-    B(t) = S((t + h) / s) - S((t - h) / s) is the bar (1 inside, S the logistic step of width
-    s); D_c = S'(u-) - S'(u+), D_h = S'(u+) + S'(u-), D_s = S'(u+) u+ - S'(u-) u- with
-    u+- = (t +- h) / s are s times its derivatives in the centre (-), the half-width and
-    (-) the width. The columns 1, B, D_h, D_s are even in t, t (1 + k B) and D_c odd.
-    """
-    up = (across + h) / s
-    um = (across - h) / s
-    tp, tm = np.tanh(_K * up), np.tanh(_K * um)
-    bar = 0.5 * (tp - tm)
-    dp, dm = (0.5 * _K) * (1.0 - tp * tp), (0.5 * _K) * (1.0 - tm * tm)
-    rows = np.empty((6, len(across)))
-    rows[0] = 1.0
-    rows[1] = across * (1.0 + k * bar)
-    rows[2] = bar
-    rows[3] = dm - dp
-    rows[4] = dp + dm
-    rows[5] = dp * up - dm * um
-    return rows
-
-
-def _model_bar(
-    prof: np.ndarray, across: np.ndarray, h: float, s: float, k: float, iterations: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float]:
-    """Two-edge model of every profile by linear least squares (one design for all profiles).
-
-    y(t) = alpha + beta t (1 + k B) + gamma B + eps D_c + eta D_h + zeta D_s, linearised about a
-    bar centred at t = 0 of half-width h and edge width s (``_bar_rows``). The centre offset
-    is c = eps s / gamma; the half-width and width are first corrected ``iterations`` times by
-    the medians of eta s / gamma and -zeta s / gamma over the profiles. Because the profile of
-    a bar is even about its centre line (any symmetric blur), the odd columns alone give c, and
-    a slightly wrong h or s only scales the (small: the profiles are centred on the previous
-    line) offset c. Returns c, gamma, misfit (RMS grey levels) per profile, the P D' product,
-    the rows and the inverse normal matrix, and the final h and s.
-    """
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for it in range(iterations + 1):
-            rows = _bar_rows(across, h, s, k)
-            inv = inv_spd(rows @ rows.T)
-            pd = prof @ rows.T
-            coef = pd @ inv
-            if it == iterations:
-                break
-            gam = coef[:, 2]
-            good = np.isfinite(gam) & (np.abs(gam) > 0)
-            if not good.any():
-                break
-            dh = _median(coef[good, 4] / gam[good]) * s
-            ds = -_median(coef[good, 5] / gam[good]) * s
-            h = h + min(max(dh, -0.5 * s), 0.5 * s)
-            s = min(max(s + ds, 0.7 * s), 1.5 * s)
-        c = coef[:, 3] * s / coef[:, 2]
-    rss = np.einsum("ij,ij->i", prof, prof) - np.einsum("ij,ij->i", coef, pd)
-    misfit = np.sqrt(np.maximum(rss, 0.0) / prof.shape[1])
-    return c, coef[:, 2], misfit, pd, rows, inv, h, s
-
-
-@lru_cache(maxsize=64)
-def _bar_kernels(n_half: int, dt_px: float, ds_px: float) -> np.ndarray:
-    """(L + 1, m, m) covariances, per unit pixel noise variance, of the bilinear samples of one
-    profile (L = 0) and of profiles L = 1, 2, .. steps ``ds_px`` apart (as long as they share
-    pixels), for profiles sampled at offsets ``dt_px`` * (-n_half .. n_half). Read-only."""
-    dk, kk = _sample_noise_kernel()
-    across = dt_px * np.arange(-n_half, n_half + 1)
-    dt2 = np.square(np.subtract.outer(across, across))
-    mats = []
-    lag = 0
-    while lag * ds_px < dk[-1]:
-        mats.append(np.interp(np.sqrt(dt2 + (lag * ds_px) ** 2), dk, kk))
-        lag += 1
-    out = np.stack(mats)
-    out.setflags(write=False)
-    return out
-
-
 def _weighted_line_fit(
     s: np.ndarray, t: np.ndarray, w: np.ndarray | None, outlier_sd: float, iterations: int = 6
 ) -> tuple[float, float, np.ndarray, np.ndarray]:
@@ -238,6 +160,145 @@ def _weighted_line_fit(
             break
         keep, n_keep = new, n_new
     return a, b, keep, z
+
+
+@dataclass(frozen=True, eq=False)
+class _PixelProfiles:
+    """Pixels across one bar: ``pixels`` (n, m) grey levels, one profile per pixel column (or
+    row, whichever runs across the bar). Pixel i of profile j lies at the signed distance
+    ``grid_px[i] + phase_px[j]`` from the guess line along its unit ``normal``; ``line_px``
+    (n, 2) is the guess line's point on each profile (roi coordinates)."""
+
+    pixels: np.ndarray
+    grid_px: np.ndarray
+    phase_px: np.ndarray
+    line_px: np.ndarray
+    normal: np.ndarray
+
+
+def _pixel_profiles(
+    roi: np.ndarray, cr: np.ndarray, u: np.ndarray, v: np.ndarray, a: float, b: float,
+    near: float, far: float, half_t: float,
+) -> _PixelProfiles | None:
+    """The pixel columns (for a bar closer to horizontal; rows otherwise) that cross the guess
+    line c + s u + (a + b s) v at near <= |s| <= far, each ``half_t`` px (along the normal)
+    either side of it. No interpolation: the pixels' own values, independent noise. None when
+    a profile would leave ``roi``."""
+    d = u + b * v
+    nrm = math.hypot(float(d[0]), float(d[1]))
+    normal = np.array([-d[1], d[0]]) / nrm
+    if float(normal @ v) < 0:
+        normal = -normal
+    ax = 0 if abs(d[0]) >= abs(d[1]) else 1  # the pixel axis along the bar
+    cx = 1 - ax
+    l0 = cr + a * v
+    ends = sorted((l0[ax] + near * d[ax], l0[ax] + far * d[ax]))
+    pos = np.arange(math.ceil(ends[0]), math.floor(ends[1]) + 1, dtype=np.float64)
+    ends = sorted((l0[ax] - far * d[ax], l0[ax] - near * d[ax]))
+    neg = np.arange(math.ceil(ends[0]), math.floor(ends[1]) + 1, dtype=np.float64)
+    along = np.concatenate([neg, pos])
+    s = (along - l0[ax]) / d[ax]
+    across = l0[cx] + s * d[cx]
+    m_half = int(math.ceil(half_t / max(abs(float(normal[cx])), 1e-3)))
+    k = np.rint(across)[:, None] + np.arange(-m_half, m_half + 1, dtype=np.float64)[None, :]
+    shape = roi.shape  # (rows, cols): index 0 is y
+    if along.size == 0 or along[0] < 0 or along[-1] > shape[1 - ax] - 1:
+        return None
+    if k[:, 0].min() < 0 or k[:, -1].max() > shape[1 - cx] - 1:
+        return None
+    ia = along.astype(np.intp)[:, None]
+    ik = k.astype(np.intp)
+    pixels = (roi[ik, ia] if ax == 0 else roi[ia, ik]).astype(np.float64)
+    nc = float(normal[cx])
+    line = np.empty((len(along), 2))
+    line[:, ax], line[:, cx] = along, across
+    grid = nc * np.arange(-m_half, m_half + 1, dtype=np.float64)
+    return _PixelProfiles(pixels, grid, nc * (k[:, 0] + m_half - across), line, normal)
+
+
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+
+
+def _bar_design(dist: np.ndarray, h: float, s: float, k: float) -> np.ndarray:
+    """(n, m, 6) design of the pixel-level two-edge bar model at distances ``dist`` (n, m).
+
+    A pixel's value is its unit box integrated over the Gaussian-blurred bar (exact for a bar
+    along a pixel axis): B(x) = S(x + h) - S(x - h), S(x) = G(x + 1/2) - G(x - 1/2), G the
+    antiderivative s (z Phi(z) + phi(z)), z = x / s, of the blurred step. Columns: 1,
+    x (1 + k B), B, -dB/dx, dB/dh, dB/ds, whose coefficients are alpha, beta, gamma, gamma c,
+    gamma dh and gamma ds for a bar at offset c of half-width h + dh and edge width s + ds.
+    """
+    z = np.stack([dist + (h + 0.5), dist + (h - 0.5), dist - (h - 0.5), dist - (h + 0.5)])
+    z *= 1.0 / s
+    cdf = ndtr(z)
+    pdf = np.exp(-0.5 * z * z) * _INV_SQRT_2PI
+    g = (z * cdf + pdf) * s
+    out = np.empty(dist.shape + (6,))
+    bar = (g[0] - g[1]) - (g[2] - g[3])
+    out[..., 0] = 1.0
+    out[..., 1] = dist * (1.0 + k * bar)
+    out[..., 2] = bar
+    out[..., 3] = (cdf[2] - cdf[3]) - (cdf[0] - cdf[1])
+    out[..., 4] = (cdf[0] - cdf[1]) + (cdf[2] - cdf[3])
+    out[..., 5] = (pdf[0] - pdf[1]) - (pdf[2] - pdf[3])
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _BarFit:
+    """Per profile (n,): ``offset_px`` of the bar's centre from the guess line along the
+    normal, ``gamma`` the bar's contrast (grey levels), ``misfit`` RMS residual (grey levels),
+    ``rss`` residual sum of squares, ``var_unit`` the offset's variance per unit pixel noise
+    variance; the bar's ``half_width_px`` and edge ``sigma_px`` (shared)."""
+
+    offset_px: np.ndarray
+    gamma: np.ndarray
+    misfit: np.ndarray
+    rss: np.ndarray
+    var_unit: np.ndarray
+    half_width_px: float
+    sigma_px: float
+
+
+def _fit_bar(prof: _PixelProfiles, h: float, s: float, k: float, iterations: int = 3) -> _BarFit:
+    """Least squares of the two-edge model (``_bar_design``) to every profile, Gauss-Newton:
+    each profile's offset is updated on its own, the half-width and edge width (shared by the
+    bar) by the medians of their profiles' updates.
+
+    A profile's pixels sit on a unit grid shifted by its own sub-pixel amount from the bar's
+    centre, so each profile needs the design at its shift; the shifts are rounded to
+    1/``_SHIFT_BINS`` px and one design per distinct shift serves all the profiles that share it
+    (few for a bar along a pixel axis); the offset is measured from the rounded shift, so the
+    rounding only sets where the last step is linearised.
+    """
+    p = prof.pixels
+    phase = prof.phase_px
+    c = np.zeros(len(p))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for it in range(iterations + 1):
+            shift_bin, which = np.unique(np.rint((phase - c) * _SHIFT_BINS), return_inverse=True)
+            shift = shift_bin / _SHIFT_BINS
+            dmat = _bar_design(prof.grid_px[None, :] + shift[:, None], h, s, k)  # (u, m, 6)
+            dt = dmat.transpose(0, 2, 1)
+            normal_inv = np.linalg.inv(dt @ dmat)
+            rhs = (dt[which] @ p[:, :, None])[:, :, 0]
+            coef = (normal_inv[which] @ rhs[:, :, None])[:, :, 0]
+            gam = coef[:, 2]
+            # the model's bar sits at -e from the rounded shift: centre = phase - shift + e
+            c_new = phase - shift[which] + coef[:, 3] / gam
+            if it == iterations:
+                break
+            good = np.isfinite(c_new) & (np.abs(c_new - c) < 2.0 * s + 1.0)
+            c = np.where(good, c_new, c)
+            if good.sum() >= 3:
+                dh = _median(coef[good, 4] / gam[good])
+                ds = _median(coef[good, 5] / gam[good])
+                h = h + min(max(dh, -0.5 * s), 0.5 * s)
+                s = min(max(s + ds, 0.7 * s), 1.5 * s)
+        var_unit = normal_inv[which, 3, 3] / (gam * gam)
+    rss = np.maximum(np.einsum("jm,jm->j", p, p) - np.einsum("jk,jk->j", coef, rhs), 0.0)
+    misfit = np.sqrt(rss / p.shape[1])
+    return _BarFit(c_new, gam, misfit, rss, var_unit, h, s)
 
 
 def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool = False) -> "FiducialResult":
@@ -304,16 +365,15 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
     # the bar level relative to the background, for the illumination gradient's term
     k_rel = 1.0 / (1.0 + _relative_step(coarse)) - 1.0
 
-    # -- model pass: profiles centred on the first lines, two-edge model, weighted line fits
+    # -- model pass: pixel profiles across each bar about the first lines, two-edge model,
+    # weighted line fits
     fits = []
-    pooled_rss = pooled_expected = 0.0
+    pooled_rss = pooled_dof = 0.0
     slope = max(abs(first[0][1]), abs(first[1][1]))
     for bar in (0, 1):
         a1, b1, h1, _ = first[bar]
         h1 = min(max(h1, 1.0), 0.5 * half_len)
         half_t = h1 + cfg.edge_window_px + cfg.edge_window_sigmas * sigma
-        n_half = int(math.ceil(half_t / _DT_PX))
-        across2 = _DT_PX * np.arange(-n_half, n_half + 1, dtype=np.float64)
         other_h = min(max(first[1 - bar][2], 1.0), 0.5 * half_len)
         # clear of the crossing (the other bar's blurred edge, tilted by the slope across the
         # window) and of the bar's ends
@@ -321,56 +381,42 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
         far = half_len - 3.0 - 3.0 * sigma
         if far - near < 4.0:
             return miss("the cross's arms are too short to measure")
-        along2 = np.arange(near, far + 1e-9, step)
-        s2 = np.concatenate([-along2[::-1], along2])
-        prof, inside = _sample_bar(roi, cr, axes[bar], normals[bar], s2, across2, a1, b1)
-        c, gam, misfit, pd, rows, inv, h_fit, s_fit = _model_bar(prof, across2, h1, sigma, k_rel, 2)
-        ok = inside & np.isfinite(c) & (gam * coarse.contrast > 0) & (np.abs(c) < 0.5 * h_fit)
+        prof = _pixel_profiles(roi, cr, axes[bar], normals[bar], a1, b1, near, far, half_t)
+        if prof is None:
+            return miss(f"bar {bar}: its profiles leave the frame")
+        fit = _fit_bar(prof, h1, sigma, k_rel)
+        ok = np.isfinite(fit.offset_px) & (fit.gamma * coarse.contrast > 0) & (np.abs(fit.offset_px) < 0.5 * fit.half_width_px)
         if ok.sum() < 8:
             return miss(f"bar {bar}: only {int(ok.sum())} usable profiles across it")
         # dust and scratches bend the profile even where they barely move the centre
-        ok &= misfit <= _MISFIT_FACTOR * max(_median(misfit[ok]), 1e-3)
+        ok &= fit.misfit <= _MISFIT_FACTOR * max(_median(fit.misfit[ok]), 1e-3)
         if ok.sum() < 8:
             return miss(f"bar {bar}: only {int(ok.sum())} clean profiles across it")
         idx = np.flatnonzero(ok)
-        da, db, keep, z = _weighted_line_fit(s2[idx], c[idx], gam[idx] ** 2, cfg.outlier_sd)
+        # each profile's centre point, in the bar's (s along, t across) coordinates from c0
+        pts = prof.line_px[idx] + fit.offset_px[idx, None] * prof.normal[None, :] - cr
+        s_pt, t_pt = pts @ axes[bar], pts @ normals[bar]
+        # variance of t per unit pixel variance: c_j's along the normal, projected on v
+        var_unit = fit.var_unit[idx] * float(prof.normal @ normals[bar]) ** 2
+        a_, b_, keep, z = _weighted_line_fit(s_pt, t_pt, 1.0 / var_unit, cfg.outlier_sd)
         used = idx[keep]
-        # the noise: each c_j = (s / gamma_j) g . p_j, g the solve's row for eps
-        mats = _bar_kernels(n_half, _DT_PX, step)
-        g = rows.T @ inv[:, 3]
-        q = (mats @ g) @ g
-        w0 = rows @ mats[0] @ rows.T
-        e_rss = len(across2) * _SAMPLE_VARIANCE - float(np.sum(inv * w0))
-        # the misfits' part common to all profiles in proportion to their contrast is the
-        # model's shape error, not noise
-        gu = np.zeros(len(s2))
-        gu[used] = gam[used]
-        v = prof.T @ gu
-        common = v - rows.T @ (inv @ (rows @ v))
-        rss = len(across2) * float(misfit[used] @ misfit[used]) - float(common @ common) / max(float(gu @ gu), 1e-300)
-        pooled_rss += max(rss, 0.0)
-        pooled_expected += max(len(used) - 1, 1) * e_rss
-        fits.append((a1 + da, b1 + db, s2, used, gam, s_fit, q, z[keep], len(s2), float(np.sqrt(np.mean(np.square((c[used] - da - db * s2[used])))))))
-    sigma2 = pooled_rss / max(pooled_expected, 1e-12)
+        pooled_rss += float(fit.rss[used].sum())
+        pooled_dof += float(len(used) * (prof.pixels.shape[1] - 6))
+        res = t_pt[keep] - a_ - b_ * s_pt[keep]
+        fits.append((a_, b_, s_pt[keep], var_unit[keep], z[keep], len(used), prof.pixels.shape[0], float(np.sqrt(np.mean(res * res))), fit.sigma_px))
+    sigma2 = pooled_rss / max(pooled_dof, 1.0)
     cov_lines = []
-    for a_, b_, s2, used, gam, s_fit, q, z_used, _, _ in fits:
-        su = s2[used]
+    for _, _, su, vu, z_used, n_used, _, _, _ in fits:
+        wts = 1.0 / vu
         x = np.column_stack([np.ones_like(su), su])
-        wts = gam[used] ** 2
-        sd = s_fit / np.abs(gam[used])  # per unit sqrt(q0 sigma2)
-        lag = np.rint(np.abs(np.subtract.outer(su, su)) / step).astype(int)
-        rho = np.where(lag < len(q), q[np.minimum(lag, len(q) - 1)], 0.0) / q[0]
-        cmat = sigma2 * q[0] * rho * np.outer(sd, sd)
-        xw = x * wts[:, None]
-        a_inv = np.linalg.inv(xw.T @ x)
-        cov_ab = a_inv @ (xw.T @ cmat @ xw) @ a_inv
+        # neighbouring profiles use different pixels: independent
+        cov_ab = sigma2 * np.linalg.inv((x * wts[:, None]).T @ x)
         # excess scatter about the line over the noise model: a model violation, inflate
-        expected = sigma2 * q[0] * s_fit**2 * max(len(su) - 2, 1)
-        excess = float(z_used @ z_used) / max(expected, 1e-300)
+        excess = float(z_used @ z_used) / max(sigma2 * max(n_used - 2, 1), 1e-300)
         cov_lines.append(cov_ab * max(excess, 1.0))
-    n_points = sum(len(f[3]) for f in fits)
-    n_profiles = sum(f[8] for f in fits)
-    rms = [f[9] for f in fits]
+    n_points = sum(f[5] for f in fits)
+    n_profiles = sum(f[6] for f in fits)
+    rms = [f[7] for f in fits]
     coverage = n_points / max(n_profiles, 1)
     if max(rms) > cfg.max_rms_residual_px:
         return miss(f"bar centres scatter {max(rms):.3f} px RMS about a line; not a clean cross", coverage)
@@ -411,6 +457,6 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
         mark="cross",
         polarity=coarse.polarity,
         contrast=coarse.contrast,
-        blur_sigma_px=0.5 * (fits[0][5] + fits[1][5]),
+        blur_sigma_px=0.5 * (fits[0][8] + fits[1][8]),
         intermediates=Intermediates(coarse) if keep_intermediates else None,
     )
