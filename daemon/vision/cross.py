@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import cv2
@@ -39,6 +40,7 @@ from scipy.special import ndtr
 
 from daemon.vision.config import VisionConfig
 from daemon.vision.edges import _median
+from daemon.vision.fiducial import _sample_noise_kernel
 from daemon.vision.pipeline import Region, region_outline, small_to_full_px
 
 if TYPE_CHECKING:
@@ -53,6 +55,9 @@ _PLACEMENT_SIGMA_PX = 3.0
 _FIRST_PASS_STRIDE = 3
 # Sub-pixel shifts of the pixel profiles are rounded to 1 / this (px) to share designs.
 _SHIFT_BINS = 32
+# Pixel columns (rows) serve as profiles while they cross a bar within this tan(angle) of
+# its normal; beyond, profiles are interpolated along the normal.
+_PIXEL_TAN_MAX = 0.2
 # Widest edge width (px) the first pass's estimate is clipped to.
 _MAX_SIGMA_PX = 6.0
 # A profile whose misfit exceeds this multiple of the median misfit is not a clean bar.
@@ -216,6 +221,52 @@ def _pixel_profiles(
     return _PixelProfiles(pixels, grid, nc * (k[:, 0] + m_half - across), line, normal)
 
 
+def _interp_profiles(
+    roi: np.ndarray, cr: np.ndarray, u: np.ndarray, v: np.ndarray, a: float, b: float,
+    near: float, far: float, half_t: float, step: float,
+) -> _PixelProfiles | None:
+    """Profiles along the normal of the guess line c + s u + (a + b s) v at near <= |s| <= far
+    (``step`` px apart along it), sampled ``step`` px apart to ``half_t`` either side, by
+    bilinear interpolation (one ``cv2.remap``): for a bar far from the pixel axes, where a pixel
+    column would cut it obliquely. None when a profile would leave ``roi``."""
+    d = u + b * v
+    normal = np.array([-d[1], d[0]]) / math.hypot(float(d[0]), float(d[1]))
+    if float(normal @ v) < 0:
+        normal = -normal
+    along = np.arange(near, far + 1e-9, step)
+    s = np.concatenate([-along[::-1], along])
+    m_half = int(math.ceil(half_t / step))
+    grid = step * np.arange(-m_half, m_half + 1, dtype=np.float64)
+    line = (cr + a * v)[None, :] + s[:, None] * d[None, :]
+    xs = line[:, 0:1] + grid[None, :] * normal[0]
+    ys = line[:, 1:2] + grid[None, :] * normal[1]
+    h, w = roi.shape
+    if min(xs[:, 0].min(), xs[:, -1].min()) < 0 or max(xs[:, 0].max(), xs[:, -1].max()) > w - 1:
+        return None
+    if min(ys[:, 0].min(), ys[:, -1].min()) < 0 or max(ys[:, 0].max(), ys[:, -1].max()) > h - 1:
+        return None
+    pixels = cv2.remap(roi, xs.astype(np.float32), ys.astype(np.float32), cv2.INTER_LINEAR).astype(np.float64)
+    return _PixelProfiles(pixels, grid, np.zeros(len(s)), line, normal)
+
+
+@lru_cache(maxsize=64)
+def _sample_kernels(m_half: int, step_px: float) -> np.ndarray:
+    """(L + 1, m, m) covariances, per unit pixel noise variance, of the bilinear samples of one
+    profile (L = 0) and of profiles L = 1, 2, .. ``step_px`` apart (as long as they share
+    pixels), for samples ``step_px`` * (-m_half .. m_half) along each. Read-only."""
+    dk, kk = _sample_noise_kernel()
+    across = step_px * np.arange(-m_half, m_half + 1)
+    dt2 = np.square(np.subtract.outer(across, across))
+    mats = []
+    lag = 0
+    while lag * step_px < dk[-1]:
+        mats.append(np.interp(np.sqrt(dt2 + (lag * step_px) ** 2), dk, kk))
+        lag += 1
+    out = np.stack(mats)
+    out.setflags(write=False)
+    return out
+
+
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
@@ -248,19 +299,25 @@ def _bar_design(dist: np.ndarray, h: float, s: float, k: float) -> np.ndarray:
 class _BarFit:
     """Per profile (n,): ``offset_px`` of the bar's centre from the guess line along the
     normal, ``gamma`` the bar's contrast (grey levels), ``misfit`` RMS residual (grey levels),
-    ``rss`` residual sum of squares, ``var_unit`` the offset's variance per unit pixel noise
-    variance; the bar's ``half_width_px`` and edge ``sigma_px`` (shared)."""
+    ``rss`` residual sum of squares, ``var_unit`` the offset's variance and ``rss_unit`` the
+    expected rss, both per unit pixel noise variance; ``rho`` (L + 1,) the correlation of
+    offsets L profiles apart (1 and nothing else for independent pixels); the bar's
+    ``half_width_px`` and edge ``sigma_px`` (shared)."""
 
     offset_px: np.ndarray
     gamma: np.ndarray
     misfit: np.ndarray
     rss: np.ndarray
     var_unit: np.ndarray
+    rss_unit: np.ndarray
+    rho: np.ndarray
     half_width_px: float
     sigma_px: float
 
 
-def _fit_bar(prof: _PixelProfiles, h: float, s: float, k: float, iterations: int = 3) -> _BarFit:
+def _fit_bar(
+    prof: _PixelProfiles, h: float, s: float, k: float, kernels: np.ndarray | None = None, iterations: int = 3
+) -> _BarFit:
     """Least squares of the two-edge model (``_bar_design``) to every profile, Gauss-Newton:
     each profile's offset is updated on its own, the half-width and edge width (shared by the
     bar) by the medians of their profiles' updates.
@@ -269,7 +326,8 @@ def _fit_bar(prof: _PixelProfiles, h: float, s: float, k: float, iterations: int
     centre, so each profile needs the design at its shift; the shifts are rounded to
     1/``_SHIFT_BINS`` px and one design per distinct shift serves all the profiles that share it
     (few for a bar along a pixel axis); the offset is measured from the rounded shift, so the
-    rounding only sets where the last step is linearised.
+    rounding only sets where the last step is linearised. ``kernels`` (``_sample_kernels``)
+    for interpolated samples, None for pixels (independent noise).
     """
     p = prof.pixels
     phase = prof.phase_px
@@ -295,10 +353,24 @@ def _fit_bar(prof: _PixelProfiles, h: float, s: float, k: float, iterations: int
                 ds = _median(coef[good, 5] / gam[good])
                 h = h + min(max(dh, -0.5 * s), 0.5 * s)
                 s = min(max(s + ds, 0.7 * s), 1.5 * s)
-        var_unit = normal_inv[which, 3, 3] / (gam * gam)
+        m = p.shape[1]
+        if kernels is None:
+            q0 = normal_inv[:, 3, 3]
+            rss_unit = np.full(len(shift), m - 6.0)
+            rho = np.ones(1)
+        else:
+            # offset = g . p / gamma with g = D N^-1 e_3: var g' M_0 g, covariance g' M_L g
+            g = (dmat @ normal_inv[:, :, 3:])[:, :, 0]  # (u, m)
+            q = np.einsum("um,lmn,un->ul", g, kernels, g)
+            q0 = q[:, 0]
+            rho = np.mean(q / q0[:, None], axis=0)
+            # E[rss] = tr(M_0) - tr(N^-1 D' M_0 D)
+            w0 = dt @ kernels[0] @ dmat
+            rss_unit = np.trace(kernels[0]) - np.einsum("ukl,ulk->u", normal_inv, w0)
+        var_unit = q0[which] / (gam * gam)
     rss = np.maximum(np.einsum("jm,jm->j", p, p) - np.einsum("jk,jk->j", coef, rhs), 0.0)
-    misfit = np.sqrt(rss / p.shape[1])
-    return _BarFit(c_new, gam, misfit, rss, var_unit, h, s)
+    misfit = np.sqrt(rss / m)
+    return _BarFit(c_new, gam, misfit, rss, var_unit, rss_unit[which], rho, h, s)
 
 
 def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool = False) -> "FiducialResult":
@@ -379,12 +451,22 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
         # window) and of the bar's ends
         near = other_h + 2.0 + 3.0 * sigma + half_t * slope
         far = half_len - 3.0 - 3.0 * sigma
+        # a pixel column (row) crosses the bar at the angle theta to its normal, so its pixels
+        # reach half_t tan(theta) further along the bar than its centre
+        tan_theta = abs(math.tan(psi + math.atan(b1)))
+        kernels = None
+        if tan_theta <= _PIXEL_TAN_MAX:
+            near, far = near + half_t * tan_theta, far - half_t * tan_theta
         if far - near < 4.0:
             return miss("the cross's arms are too short to measure")
-        prof = _pixel_profiles(roi, cr, axes[bar], normals[bar], a1, b1, near, far, half_t)
+        if tan_theta <= _PIXEL_TAN_MAX:
+            prof = _pixel_profiles(roi, cr, axes[bar], normals[bar], a1, b1, near, far, half_t)
+        else:
+            prof = _interp_profiles(roi, cr, axes[bar], normals[bar], a1, b1, near, far, half_t, step)
+            kernels = _sample_kernels(int(math.ceil(half_t / step)), step)
         if prof is None:
             return miss(f"bar {bar}: its profiles leave the frame")
-        fit = _fit_bar(prof, h1, sigma, k_rel)
+        fit = _fit_bar(prof, h1, sigma, k_rel, kernels)
         ok = np.isfinite(fit.offset_px) & (fit.gamma * coarse.contrast > 0) & (np.abs(fit.offset_px) < 0.5 * fit.half_width_px)
         if ok.sum() < 8:
             return miss(f"bar {bar}: only {int(ok.sum())} usable profiles across it")
@@ -401,16 +483,23 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
         a_, b_, keep, z = _weighted_line_fit(s_pt, t_pt, 1.0 / var_unit, cfg.outlier_sd)
         used = idx[keep]
         pooled_rss += float(fit.rss[used].sum())
-        pooled_dof += float(len(used) * (prof.pixels.shape[1] - 6))
+        pooled_dof += float(fit.rss_unit[used].sum())
         res = t_pt[keep] - a_ - b_ * s_pt[keep]
-        fits.append((a_, b_, s_pt[keep], var_unit[keep], z[keep], len(used), prof.pixels.shape[0], float(np.sqrt(np.mean(res * res))), fit.sigma_px))
-    sigma2 = pooled_rss / max(pooled_dof, 1.0)
+        fits.append((a_, b_, s_pt[keep], var_unit[keep], z[keep], len(used), prof.pixels.shape[0], float(np.sqrt(np.mean(res * res))), fit.sigma_px, fit.rho))
+    sigma2 = pooled_rss / max(pooled_dof, 1e-12)
     cov_lines = []
-    for _, _, su, vu, z_used, n_used, _, _, _ in fits:
+    for _, _, su, vu, z_used, n_used, _, _, _, rho in fits:
         wts = 1.0 / vu
         x = np.column_stack([np.ones_like(su), su])
-        # neighbouring profiles use different pixels: independent
-        cov_ab = sigma2 * np.linalg.inv((x * wts[:, None]).T @ x)
+        a_inv = np.linalg.inv((x * wts[:, None]).T @ x)
+        if len(rho) == 1:  # independent pixels: neighbouring profiles share none
+            cov_ab = sigma2 * a_inv
+        else:  # interpolated samples: neighbours L apart share pixels
+            lag = np.rint(np.abs(np.subtract.outer(su, su)) / step).astype(int)
+            corr = np.where(lag < len(rho), rho[np.minimum(lag, len(rho) - 1)], 0.0)
+            sd = np.sqrt(vu)
+            xw = x * wts[:, None]
+            cov_ab = sigma2 * a_inv @ (xw.T @ (corr * np.outer(sd, sd)) @ xw) @ a_inv
         # excess scatter about the line over the noise model: a model violation, inflate
         excess = float(z_used @ z_used) / max(sigma2 * max(n_used - 2, 1), 1e-300)
         cov_lines.append(cov_ab * max(excess, 1.0))

@@ -89,6 +89,52 @@ def test_cross() -> None:
         assert np.all(np.linalg.eigvalsh(r.covariance) > 0)
 
 
+def rotated_cross(centre: tuple[float, float], angle_rad: float, rng: np.random.Generator, blur_px: float = 1.0) -> np.ndarray:
+    """A dark cross (bars 17.2 x 103.4 px) rotated by ``angle_rad``: the Gaussian-blurred union of
+    the bars, integrated over each pixel by 4 x 4 sub-samples, read noise 2, 8 bit."""
+    from scipy.special import ndtr
+
+    cx, cy = centre
+    x0, y0 = int(cx) - 70, int(cy) - 70
+    ys, xs = np.mgrid[y0 : y0 + 140, x0 : x0 + 140].astype(float)
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+
+    def band(t: np.ndarray, half: float) -> np.ndarray:
+        return ndtr((t + half) / blur_px) - ndtr((t - half) / blur_px)
+
+    cover = np.zeros_like(xs)
+    for dy in (np.arange(4) + 0.5) / 4 - 0.5:
+        for dx in (np.arange(4) + 0.5) / 4 - 0.5:
+            x, y = xs + dx - cx, ys + dy - cy
+            along, across = x * c + y * s, -x * s + y * c
+            cover += band(across, 8.6) * band(along, 51.7) + band(along, 8.6) * band(across, 51.7)
+            cover -= band(across, 8.6) * band(along, 8.6)
+    img = np.full((494, 768), 190.0)
+    img[y0 : y0 + 140, x0 : x0 + 140] -= 150.0 * cover / 16.0
+    img += rng.normal(0.0, 2.0, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("degrees", [0.0, 2.0, 10.0, 30.0, 44.0, -25.0])
+def test_rotated_cross(degrees: float) -> None:
+    rng = np.random.default_rng(int(degrees) + 50)
+    for _ in range(2):
+        centre = (rng.uniform(150, 600), rng.uniform(150, 340))
+        r = find_fiducial(rotated_cross(centre, np.radians(degrees), rng), VisionConfig(mark="cross"))
+        assert r.found, r.reason
+        assert np.hypot(*np.subtract(r.center_px, centre)) < BOUND_PX
+        assert np.all(np.linalg.eigvalsh(r.covariance) > 0)
+
+
+def test_sharp_cross() -> None:
+    # edges sharper than a pixel: the model integrates each pixel's box
+    for img, truth in frames(3, seed=6, mark="cross", blur_sigma_px=0.2):
+        r = find_fiducial(img, VisionConfig(mark="cross"))
+        assert r.found, r.reason
+        assert np.hypot(*np.subtract(r.center_px, truth.center_px)) < 0.02
+        assert 0.1 < r.blur_sigma_px < 0.4
+
+
 def test_intermediates_are_kept_on_request() -> None:
     img, _ = frames(1, seed=2)[0]
     plain = find_fiducial(img)
