@@ -79,28 +79,13 @@ def cross_orientation(outline_px: np.ndarray) -> float:
     return float(np.angle(z) / 4.0)
 
 
-def _sample_bar(
-    roi: np.ndarray, c0: np.ndarray, u: np.ndarray, v: np.ndarray, s_all: np.ndarray, across: np.ndarray, a: float, b: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Profiles (n, m) float64 across one bar at positions ``s_all`` along ``u`` from ``c0``,
-    each centred on the line t = a + b s (t along ``v``) and sampled at offsets ``across``
-    (bilinear, one ``cv2.remap``); and the (n,) mask of profiles wholly inside ``roi``."""
-    h, w = roi.shape
-    t_shift = a + b * s_all
-    base = c0[None, :] + s_all[:, None] * u[None, :] + t_shift[:, None] * v[None, :]
-    xs = base[:, 0:1] + across[None, :] * v[0]
-    ys = base[:, 1:2] + across[None, :] * v[1]
-    inside = (np.minimum(xs[:, 0], xs[:, -1]) >= 0) & (np.maximum(xs[:, 0], xs[:, -1]) <= w - 1)
-    inside &= (np.minimum(ys[:, 0], ys[:, -1]) >= 0) & (np.maximum(ys[:, 0], ys[:, -1]) <= h - 1)
-    prof = cv2.remap(roi, xs.astype(np.float32), ys.astype(np.float32), cv2.INTER_LINEAR).astype(np.float64)
-    return prof, inside
-
-
-def _centroid_bar(
-    prof: np.ndarray, inside: np.ndarray, s_all: np.ndarray, across: np.ndarray, a: float, b: float,
-    sign: float, hw: float, outlier_sd: float,
-) -> str | tuple[float, float, float, float]:
-    """First estimate of one bar's centre line from profiles centred on the guess (a, b).
+def _first_lines(
+    roi: np.ndarray, cr: np.ndarray, axes: np.ndarray, normals: np.ndarray, s_all: np.ndarray,
+    across: np.ndarray, sign: float, hw: float, outlier_sd: float,
+) -> str | list[tuple[float, float, float, float]]:
+    """First estimate of both bars' centre lines t = a + b s (s along ``axes[i]``, t along
+    ``normals[i]`` from ``cr``) from profiles across them at ``s_all``, sampled at ``across``
+    (bilinear, one ``cv2.remap`` for both bars).
 
     Each profile is divided by a straight line through its two ends (the illumination there:
     it multiplies the bar's level too, so dividing keeps the profile symmetric); the centroid
@@ -108,8 +93,16 @@ def _centroid_bar(
     unbiased for any symmetric profile, but weighs the noise of the whole window. Also the
     bar's half-width (area over the central level) and its edge width (the length of the
     profile between 16 % and 84 % of the central level, over the two edges).
-    Returns (a, b, half-width, edge width) or a reason.
+    Returns per bar (a, b, half-width, edge width), or a reason.
     """
+    n = len(s_all)
+    base = cr[None, None, :] + s_all[None, :, None] * axes[:, None, :]  # (2, n, 2)
+    xs = (base[:, :, 0:1] + across[None, None, :] * normals[:, None, 0:1]).reshape(2 * n, -1)
+    ys = (base[:, :, 1:2] + across[None, None, :] * normals[:, None, 1:2]).reshape(2 * n, -1)
+    h, w = roi.shape
+    inside = (np.minimum(xs[:, 0], xs[:, -1]) >= 0) & (np.maximum(xs[:, 0], xs[:, -1]) <= w - 1)
+    inside &= (np.minimum(ys[:, 0], ys[:, -1]) >= 0) & (np.maximum(ys[:, 0], ys[:, -1]) <= h - 1)
+    prof = cv2.remap(roi, xs.astype(np.float32), ys.astype(np.float32), cv2.INTER_LINEAR).astype(np.float64)
     k = max(3, len(across) // 6)
     ends_t = np.concatenate([across[:k], across[-k:]])
     t_mean = float(ends_t.mean())
@@ -119,19 +112,25 @@ def _centroid_bar(
     slope = (ends_y - level[:, None]) @ et / float(et @ et)
     background = level[:, None] + slope[:, None] * (across[None, :] - t_mean)
     dt = float(across[1] - across[0])
+    centre = np.abs(across) < 0.5 * hw
     with np.errstate(divide="ignore", invalid="ignore"):
         q = sign * (prof / background - 1.0)
         mass = q.sum(axis=1)
         t_c = (q @ across) / mass
-        centre = np.abs(across) < 0.5 * hw
-        q0 = np.median(q[:, centre], axis=1)
+        q0 = q[:, centre].mean(axis=1)
         half = 0.5 * mass * dt / q0
         width = 0.25 * dt * np.count_nonzero(np.abs(q / q0[:, None] - 0.5) < 0.34, axis=1)
-    ok = inside & np.isfinite(t_c) & (mass > 0) & (np.abs(t_c) < hw) & (q0 > 0)
-    if ok.sum() < 8:
-        return f"only {int(ok.sum())} usable profiles across it"
-    da, db, _, _ = _weighted_line_fit(s_all[ok], t_c[ok], None, outlier_sd, 3)
-    return a + da, b + db, _median(half[ok]), _median(width[ok])
+    ok = inside & np.isfinite(t_c) & (mass > 0) & (q0 > 0)
+    ok &= np.abs(t_c) < hw
+    out = []
+    for bar in (0, 1):
+        sl = slice(bar * n, (bar + 1) * n)
+        okb = ok[sl]
+        if okb.sum() < 8:
+            return f"bar {bar}: only {int(okb.sum())} usable profiles across it"
+        a, b, _, _ = _weighted_line_fit(s_all[okb], t_c[sl][okb], None, outlier_sd, 3)
+        out.append((a, b, _median(half[sl][okb]), _median(width[sl][okb])))
+    return out
 
 
 def _weighted_line_fit(
@@ -183,11 +182,11 @@ class _PixelProfiles:
 
 def _pixel_profiles(
     roi: np.ndarray, cr: np.ndarray, u: np.ndarray, v: np.ndarray, a: float, b: float,
-    near: float, far: float, half_t: float,
+    near: float, far: float, m_half: int,
 ) -> _PixelProfiles | None:
     """The pixel columns (for a bar closer to horizontal; rows otherwise) that cross the guess
-    line c + s u + (a + b s) v at near <= |s| <= far, each ``half_t`` px (along the normal)
-    either side of it. No interpolation: the pixels' own values, independent noise. None when
+    line c + s u + (a + b s) v at near <= |s| <= far, each ``m_half`` pixels either side of
+    it. No interpolation: the pixels' own values, independent noise. None when
     a profile would leave ``roi``."""
     d = u + b * v
     nrm = math.hypot(float(d[0]), float(d[1]))
@@ -204,7 +203,6 @@ def _pixel_profiles(
     along = np.concatenate([neg, pos])
     s = (along - l0[ax]) / d[ax]
     across = l0[cx] + s * d[cx]
-    m_half = int(math.ceil(half_t / max(abs(float(normal[cx])), 1e-3)))
     k = np.rint(across)[:, None] + np.arange(-m_half, m_half + 1, dtype=np.float64)[None, :]
     shape = roi.shape  # (rows, cols): index 0 is y
     if along.size == 0 or along[0] < 0 or along[-1] > shape[1 - ax] - 1:
@@ -223,10 +221,10 @@ def _pixel_profiles(
 
 def _interp_profiles(
     roi: np.ndarray, cr: np.ndarray, u: np.ndarray, v: np.ndarray, a: float, b: float,
-    near: float, far: float, half_t: float, step: float,
+    near: float, far: float, m_half: int, step: float,
 ) -> _PixelProfiles | None:
     """Profiles along the normal of the guess line c + s u + (a + b s) v at near <= |s| <= far
-    (``step`` px apart along it), sampled ``step`` px apart to ``half_t`` either side, by
+    (``step`` px apart along it), sampled ``step`` px apart, ``m_half`` samples either side, by
     bilinear interpolation (one ``cv2.remap``): for a bar far from the pixel axes, where a pixel
     column would cut it obliquely. None when a profile would leave ``roi``."""
     d = u + b * v
@@ -235,7 +233,6 @@ def _interp_profiles(
         normal = -normal
     along = np.arange(near, far + 1e-9, step)
     s = np.concatenate([-along[::-1], along])
-    m_half = int(math.ceil(half_t / step))
     grid = step * np.arange(-m_half, m_half + 1, dtype=np.float64)
     line = (cr + a * v)[None, :] + s[:, None] * d[None, :]
     xs = line[:, 0:1] + grid[None, :] * normal[0]
@@ -270,8 +267,9 @@ def _sample_kernels(m_half: int, step_px: float) -> np.ndarray:
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
-def _bar_design(dist: np.ndarray, h: float, s: float, k: float) -> np.ndarray:
-    """(n, m, 6) design of the pixel-level two-edge bar model at distances ``dist`` (n, m).
+def _bar_design(dist: np.ndarray, h: float | np.ndarray, s: float | np.ndarray, k: float) -> np.ndarray:
+    """(n, m, 6) design of the pixel-level two-edge bar model at distances ``dist`` (n, m), for
+    half-width ``h`` and edge width ``s`` (scalars, or (n, 1) per row).
 
     A pixel's value is its unit box integrated over the Gaussian-blurred bar (exact for a bar
     along a pixel axis): B(x) = S(x + h) - S(x - h), S(x) = G(x + 1/2) - G(x - 1/2), G the
@@ -297,12 +295,12 @@ def _bar_design(dist: np.ndarray, h: float, s: float, k: float) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class _BarFit:
-    """Per profile (n,): ``offset_px`` of the bar's centre from the guess line along the
-    normal, ``gamma`` the bar's contrast (grey levels), ``misfit`` RMS residual (grey levels),
-    ``rss`` residual sum of squares, ``var_unit`` the offset's variance and ``rss_unit`` the
-    expected rss, both per unit pixel noise variance; ``rho`` (L + 1,) the correlation of
-    offsets L profiles apart (1 and nothing else for independent pixels); the bar's
-    ``half_width_px`` and edge ``sigma_px`` (shared)."""
+    """Per profile (n,), both bars' profiles in order: ``offset_px`` of the bar's centre from
+    the guess line along the normal, ``gamma`` the bar's contrast (grey levels), ``misfit`` RMS
+    residual (grey levels), ``rss`` residual sum of squares, ``var_unit`` the offset's variance
+    and ``rss_unit`` the expected rss, both per unit pixel noise variance; ``rho`` (L + 1,) the
+    correlation of offsets L profiles apart (1 and nothing else for independent pixels); per
+    bar (2,): ``half_width_px`` and the edge width ``sigma_px``."""
 
     offset_px: np.ndarray
     gamma: np.ndarray
@@ -311,52 +309,73 @@ class _BarFit:
     var_unit: np.ndarray
     rss_unit: np.ndarray
     rho: np.ndarray
-    half_width_px: float
-    sigma_px: float
+    half_width_px: np.ndarray
+    sigma_px: np.ndarray
 
 
-def _fit_bar(
-    prof: _PixelProfiles, h: float, s: float, k: float, kernels: np.ndarray | None = None, iterations: int = 3
+def _fit_bars(
+    profs: list[_PixelProfiles], h0: list[float], s0: float, k: float, kernels: np.ndarray | None = None,
+    iterations: int = 2,
 ) -> _BarFit:
-    """Least squares of the two-edge model (``_bar_design``) to every profile, Gauss-Newton:
-    each profile's offset is updated on its own, the half-width and edge width (shared by the
-    bar) by the medians of their profiles' updates.
+    """Least squares of the two-edge model (``_bar_design``) to every profile of both bars
+    (profiles of equal length), Gauss-Newton: each profile's offset is updated on its own,
+    each bar's half-width and edge width by the medians of its profiles' updates.
 
     A profile's pixels sit on a unit grid shifted by its own sub-pixel amount from the bar's
     centre, so each profile needs the design at its shift; the shifts are rounded to
-    1/``_SHIFT_BINS`` px and one design per distinct shift serves all the profiles that share it
-    (few for a bar along a pixel axis); the offset is measured from the rounded shift, so the
-    rounding only sets where the last step is linearised. ``kernels`` (``_sample_kernels``)
-    for interpolated samples, None for pixels (independent noise).
+    1/``_SHIFT_BINS`` px and one design per bar and distinct shift serves all the profiles that
+    share it (few for a bar along a pixel axis); the offset is measured from the rounded shift,
+    so the rounding only sets where the last step is linearised. ``kernels``
+    (``_sample_kernels``) for interpolated samples, None for pixels (independent noise).
     """
-    p = prof.pixels
-    phase = prof.phase_px
+    p = np.concatenate([pr.pixels for pr in profs])
+    phase = np.concatenate([pr.phase_px for pr in profs])
+    n0 = len(profs[0].pixels)
+    bar = np.zeros(len(p), np.intp)
+    bar[n0:] = 1
+    grids = np.stack([pr.grid_px for pr in profs])
+    h = np.array(h0, dtype=np.float64)
+    s = np.array([s0, s0], dtype=np.float64)
+    m = p.shape[1]
     c = np.zeros(len(p))
+    rows = np.arange(len(p))
+    n_bins = 4 * _SHIFT_BINS  # shifts stay within +-2 px
     with np.errstate(divide="ignore", invalid="ignore"):
         for it in range(iterations + 1):
-            shift_bin, which = np.unique(np.rint((phase - c) * _SHIFT_BINS), return_inverse=True)
-            shift = shift_bin / _SHIFT_BINS
-            dmat = _bar_design(prof.grid_px[None, :] + shift[:, None], h, s, k)  # (u, m, 6)
+            bins = np.clip(np.rint((phase - c) * _SHIFT_BINS).astype(np.intp) + n_bins // 2, 0, n_bins - 1)
+            key = bins + n_bins * bar
+            present = np.flatnonzero(np.bincount(key, minlength=2 * n_bins))
+            lookup = np.empty(2 * n_bins, np.intp)
+            lookup[present] = np.arange(len(present))
+            which = lookup[key]
+            bar_u = present // n_bins
+            shift = (present % n_bins - n_bins // 2) * (1.0 / _SHIFT_BINS)
+            nu = len(shift)
+            dmat = _bar_design(grids[bar_u] + shift[:, None], h[bar_u, None], s[bar_u, None], k)  # (u, m, 6)
             dt = dmat.transpose(0, 2, 1)
             normal_inv = np.linalg.inv(dt @ dmat)
-            rhs = (dt[which] @ p[:, :, None])[:, :, 0]
-            coef = (normal_inv[which] @ rhs[:, :, None])[:, :, 0]
+            # every profile against every design in one product, then its own
+            rhs = (p @ dmat.transpose(1, 0, 2).reshape(m, 6 * nu)).reshape(-1, nu, 6)[rows, which]
+            coef = np.einsum("jk,jkl->jl", rhs, normal_inv[which])
             gam = coef[:, 2]
             # the model's bar sits at -e from the rounded shift: centre = phase - shift + e
             c_new = phase - shift[which] + coef[:, 3] / gam
             if it == iterations:
                 break
-            good = np.isfinite(c_new) & (np.abs(c_new - c) < 2.0 * s + 1.0)
+            sj = s[bar]
+            good = np.isfinite(c_new) & (np.abs(c_new - c) < 2.0 * sj + 1.0)
             c = np.where(good, c_new, c)
-            if good.sum() >= 3:
-                dh = _median(coef[good, 4] / gam[good])
-                ds = _median(coef[good, 5] / gam[good])
-                h = h + min(max(dh, -0.5 * s), 0.5 * s)
-                s = min(max(s + ds, 0.7 * s), 1.5 * s)
-        m = p.shape[1]
+            for i, sl in enumerate((slice(0, n0), slice(n0, None))):
+                g_i = good[sl]
+                if np.count_nonzero(g_i) < 3:
+                    continue
+                dh = _median(coef[sl, 4][g_i] / gam[sl][g_i])
+                ds = _median(coef[sl, 5][g_i] / gam[sl][g_i])
+                h[i] += min(max(dh, -0.5 * s[i]), 0.5 * s[i])
+                s[i] = min(max(s[i] + ds, 0.7 * s[i]), 1.5 * s[i])
         if kernels is None:
             q0 = normal_inv[:, 3, 3]
-            rss_unit = np.full(len(shift), m - 6.0)
+            rss_unit = np.full(nu, m - 6.0)
             rho = np.ones(1)
         else:
             # offset = g . p / gamma with g = D N^-1 e_3: var g' M_0 g, covariance g' M_L g
@@ -414,7 +433,7 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
     step = cfg.spoke_step_px
     along = np.arange(s_near, s_far + 1e-9, step * _FIRST_PASS_STRIDE)
     s_all = np.concatenate([-along[::-1], along])
-    across = np.arange(-(hw + margin + 2.0), hw + margin + 2.0 + 1e-9, 0.5)
+    across = np.arange(-(hw + margin + 2.0), hw + margin + 2.0 + 1e-9, 1.0)
     # one float copy of the cross's neighbourhood serves both bars and both passes
     reach = half_len + hw + cfg.edge_window_px + cfg.edge_window_sigmas * _MAX_SIGMA_PX + 4.0
     h, w = image.shape
@@ -426,66 +445,76 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
     sign = -1.0 if coarse.polarity == "dark" else 1.0
 
     # -- first pass: profile centroids from the coarse guess (no edge width needed)
-    first = []
-    for bar in (0, 1):
-        prof, inside = _sample_bar(roi, cr, axes[bar], normals[bar], s_all, across, 0.0, 0.0)
-        out = _centroid_bar(prof, inside, s_all, across, 0.0, 0.0, sign, hw, cfg.outlier_sd)
-        if isinstance(out, str):
-            return miss(f"bar {bar}: {out}")
-        first.append(out)
-    sigma = min(max(0.5 * (first[0][3] + first[1][3]), 0.3), _MAX_SIGMA_PX)
+    first = _first_lines(roi, cr, axes, normals, s_all, across, sign, hw, cfg.outlier_sd)
+    if isinstance(first, str):
+        return miss(first)
+    # the profiles' width includes the pixel box and the interpolation (~0.3 px^2 together)
+    width = 0.5 * (first[0][3] + first[1][3])
+    sigma = min(max(math.sqrt(max(width * width - 0.3, 0.0)), 0.15), _MAX_SIGMA_PX)
     # the bar level relative to the background, for the illumination gradient's term
     k_rel = 1.0 / (1.0 + _relative_step(coarse)) - 1.0
 
-    # -- model pass: pixel profiles across each bar about the first lines, two-edge model,
-    # weighted line fits
-    fits = []
-    pooled_rss = pooled_dof = 0.0
+    # -- model pass: profiles across each bar about the first lines (pixel columns or rows, or
+    # interpolated along the normal for a bar far from the pixel axes), the two-edge model
+    # fitted to both bars' profiles at once, weighted line fits
     slope = max(abs(first[0][1]), abs(first[1][1]))
+    hws = [min(max(f[2], 1.0), 0.5 * half_len) for f in first]
+    half_t = max(hws) + cfg.edge_window_px + cfg.edge_window_sigmas * sigma
+    # a pixel column (row) crosses a bar at the angle theta to its normal, so its pixels reach
+    # half_t tan(theta) further along the bar than its centre
+    tan_theta = max(abs(math.tan(psi + math.atan(f[1]))) for f in first)
+    use_pixels = tan_theta <= _PIXEL_TAN_MAX
+    if use_pixels:
+        m_half = int(math.ceil(half_t * math.sqrt(1.0 + tan_theta * tan_theta)))
+        kernels = None
+    else:
+        m_half = int(math.ceil(half_t / step))
+        kernels = _sample_kernels(m_half, step)
+    profs = []
     for bar in (0, 1):
-        a1, b1, h1, _ = first[bar]
-        h1 = min(max(h1, 1.0), 0.5 * half_len)
-        half_t = h1 + cfg.edge_window_px + cfg.edge_window_sigmas * sigma
-        other_h = min(max(first[1 - bar][2], 1.0), 0.5 * half_len)
+        a1, b1 = first[bar][:2]
         # clear of the crossing (the other bar's blurred edge, tilted by the slope across the
         # window) and of the bar's ends
-        near = other_h + 2.0 + 3.0 * sigma + half_t * slope
+        near = hws[1 - bar] + 2.0 + 3.0 * sigma + half_t * slope
         far = half_len - 3.0 - 3.0 * sigma
-        # a pixel column (row) crosses the bar at the angle theta to its normal, so its pixels
-        # reach half_t tan(theta) further along the bar than its centre
-        tan_theta = abs(math.tan(psi + math.atan(b1)))
-        kernels = None
-        if tan_theta <= _PIXEL_TAN_MAX:
+        if use_pixels:
             near, far = near + half_t * tan_theta, far - half_t * tan_theta
         if far - near < 4.0:
             return miss("the cross's arms are too short to measure")
-        if tan_theta <= _PIXEL_TAN_MAX:
-            prof = _pixel_profiles(roi, cr, axes[bar], normals[bar], a1, b1, near, far, half_t)
+        if use_pixels:
+            prof = _pixel_profiles(roi, cr, axes[bar], normals[bar], a1, b1, near, far, m_half)
         else:
-            prof = _interp_profiles(roi, cr, axes[bar], normals[bar], a1, b1, near, far, half_t, step)
-            kernels = _sample_kernels(int(math.ceil(half_t / step)), step)
+            prof = _interp_profiles(roi, cr, axes[bar], normals[bar], a1, b1, near, far, m_half, step)
         if prof is None:
             return miss(f"bar {bar}: its profiles leave the frame")
-        fit = _fit_bar(prof, h1, sigma, k_rel, kernels)
-        ok = np.isfinite(fit.offset_px) & (fit.gamma * coarse.contrast > 0) & (np.abs(fit.offset_px) < 0.5 * fit.half_width_px)
+        profs.append(prof)
+    n0 = len(profs[0].pixels)
+    fit = _fit_bars(profs, hws, sigma, k_rel, kernels)
+    fits = []
+    pooled_rss = pooled_dof = 0.0
+    for bar in (0, 1):
+        prof = profs[bar]
+        sl = slice(0, n0) if bar == 0 else slice(n0, None)
+        off, gam, misfit = fit.offset_px[sl], fit.gamma[sl], fit.misfit[sl]
+        ok = np.isfinite(off) & (gam * coarse.contrast > 0) & (np.abs(off) < 0.5 * fit.half_width_px[bar])
         if ok.sum() < 8:
             return miss(f"bar {bar}: only {int(ok.sum())} usable profiles across it")
         # dust and scratches bend the profile even where they barely move the centre
-        ok &= fit.misfit <= _MISFIT_FACTOR * max(_median(fit.misfit[ok]), 1e-3)
+        ok &= misfit <= _MISFIT_FACTOR * max(_median(misfit[ok]), 1e-3)
         if ok.sum() < 8:
             return miss(f"bar {bar}: only {int(ok.sum())} clean profiles across it")
         idx = np.flatnonzero(ok)
         # each profile's centre point, in the bar's (s along, t across) coordinates from c0
-        pts = prof.line_px[idx] + fit.offset_px[idx, None] * prof.normal[None, :] - cr
+        pts = prof.line_px[idx] + off[idx, None] * prof.normal[None, :] - cr
         s_pt, t_pt = pts @ axes[bar], pts @ normals[bar]
-        # variance of t per unit pixel variance: c_j's along the normal, projected on v
-        var_unit = fit.var_unit[idx] * float(prof.normal @ normals[bar]) ** 2
+        # variance of t per unit pixel variance: the offsets are along the normal, t along v
+        var_unit = fit.var_unit[sl][idx] * float(prof.normal @ normals[bar]) ** 2
         a_, b_, keep, z = _weighted_line_fit(s_pt, t_pt, 1.0 / var_unit, cfg.outlier_sd)
         used = idx[keep]
-        pooled_rss += float(fit.rss[used].sum())
-        pooled_dof += float(fit.rss_unit[used].sum())
+        pooled_rss += float(fit.rss[sl][used].sum())
+        pooled_dof += float(fit.rss_unit[sl][used].sum())
         res = t_pt[keep] - a_ - b_ * s_pt[keep]
-        fits.append((a_, b_, s_pt[keep], var_unit[keep], z[keep], len(used), prof.pixels.shape[0], float(np.sqrt(np.mean(res * res))), fit.sigma_px, fit.rho))
+        fits.append((a_, b_, s_pt[keep], var_unit[keep], z[keep], len(used), len(prof.pixels), float(np.sqrt(np.mean(res * res))), fit.sigma_px[bar], fit.rho))
     sigma2 = pooled_rss / max(pooled_dof, 1e-12)
     cov_lines = []
     for _, _, su, vu, z_used, n_used, _, _, _, rho in fits:
