@@ -246,7 +246,8 @@ def tables(results: list[dict], n: int, reps: int) -> str:
             f"{o['time_s'] / hough_t:.2f} |"
         )
     all_sq = np.concatenate([r["nanoalign"]["sq_errors"] for r in results])
-    circ_sq = np.concatenate([r["nanoalign"]["sq_errors"] for r in results if "cross" not in r["name"]])
+    circ = [r["nanoalign"]["sq_errors"] for r in results if "cross" not in r["name"]]
+    circ_sq = np.concatenate(circ) if circ else np.array([math.nan])
     times = [r["nanoalign"]["time_s"] for r in results]
     lines.append("")
     lines.append(

@@ -364,11 +364,13 @@ def _fit_bars(
                 break
             sj = s[bar]
             good = np.isfinite(c_new) & (np.abs(c_new - c) < 2.0 * sj + 1.0)
-            c = np.where(good, c_new, c)
             for i, sl in enumerate((slice(0, n0), slice(n0, None))):
                 g_i = good[sl]
                 if np.count_nonzero(g_i) < 3:
                     continue
+                # linearise about the bar's centre line, not each profile's noisy offset (the
+                # noise is far below the edge width): fewer distinct shifts, the same answer
+                c[sl] = _median(c_new[sl][g_i])
                 dh = _median(coef[sl, 4][g_i] / gam[sl][g_i])
                 ds = _median(coef[sl, 5][g_i] / gam[sl][g_i])
                 h[i] += min(max(dh, -0.5 * s[i]), 0.5 * s[i])
