@@ -477,8 +477,8 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
         a1, b1 = first[bar][:2]
         # clear of the crossing (the other bar's blurred edge, tilted by the slope across the
         # window) and of the bar's ends
-        near = hws[1 - bar] + 2.0 + 3.0 * sigma + half_t * slope
-        far = half_len - 3.0 - 3.0 * sigma
+        near = hws[1 - bar] + 1.0 + 2.0 * sigma + half_t * slope
+        far = half_len - 2.0 - 2.0 * sigma
         if use_pixels:
             near, far = near + half_t * tan_theta, far - half_t * tan_theta
         if far - near < 4.0:
