@@ -384,9 +384,35 @@ What the figures say (100 frames per condition, the run above):
   noise enters as one pooled level, the first pass's leak (~3 % of the variance) and the
   sub-pixel systematic floor (~0.001 px, which adds ~0.1-0.2 to e·Σ⁻¹·e at read noise 2) are
   not modelled. Cost: ~0.03 ms per frame more than the residual-based covariance.
-- Crosses: 0.012 px (noise 2) and 0.023 px (noise 5, blur 2), 2.3-3.5x their bound: the
-  centroid of each cross-bar profile uses the data less efficiently than the circle's edge model;
-  the cross's reported "radius" (half arm length, from the coarse outline) is only good to ~1.5 px.
+- Crosses: 0.0040 px (default camera) and 0.0129 px (noise 5, blur 2), 1.2-1.3x their bound
+  (before: 0.0117 and 0.0231 px, 2.4-3.5x, with the centroid of each profile across a bar,
+  which weighs the noise of the whole window). Each bar is now measured from the pixels
+  themselves: one pixel column (row) per profile across an arm, away from the crossing and the
+  bar's end by 1 px + 2 edge widths, fitted by least squares with a two-edge model (the
+  Gaussian-blurred bar integrated over the pixel's box, exact for a bar along a pixel axis;
+  level, illumination slope, contrast and offset per profile, half-width and edge width per
+  bar), Gauss-Newton with one design per distinct sub-pixel shift; a robust line through the
+  profiles' centres weighted by their variances; the centre where the two lines cross. The
+  centroid pass remains only to place the profiles. Fitting interpolated samples with the
+  circle's logistic step instead left a pixel-locking bias that does not average out along a
+  bar parallel to the pixels (0.002 px at blur 1, 0.018 px at blur 0.3); with the pixel model
+  the noise-free floor is 0.0013-0.002 px for blur 0.2-1.5 (at blur 0.3 with the default
+  noise, 30 frames: 0.0026 px, the centroid 0.012 px). Bars more than ~11 degrees off the pixel axes are profiled along their normal by
+  interpolation instead (the sub-pixel phase then varies along the bar and the bias averages
+  out), with the samples' shared pixels in the covariance. On rotated crosses (0-44 degrees,
+  read noise 2, 8 frames per angle, rendered by 4 x 4 sub-sampling; not in the table) the
+  error is 0.0024-0.0041 px (before 0.0066-0.0103 px), but e·Σ⁻¹·e reaches ~3 at 3 and at 30
+  degrees (8 frames each; a rotated pixel's box is only nearly the model's, and the
+  interpolated profiles' covariance is approximate).
+  The covariance is the pixel noise pooled from the profiles' misfits, propagated through each
+  profile's fit, the line fits and the crossing (neighbouring pixel profiles share no pixels),
+  scaled up when the centres scatter about their line more than predicted: e·Σ⁻¹·e 1.86 and
+  2.08 here (2.54 and 2.72 before), 1.9 and 2.1 over 150 frames on another seed. Time
+  1.72-1.79 ms, 2.05-2.23x HOUGH_GRADIENT (1.47 ms and 1.85x before): the coarse search
+  (~0.45 ms) and some 30 numpy calls per Gauss-Newton iteration, not the arithmetic.
+  Not reached: 1.2-1.3x is where the circles are, not the bound: the crossing, the bar ends
+  (whose edges the bound counts too) and the profiles' far tails are left out; and the cross's
+  reported "radius" (half arm length, from the coarse outline) is still only good to ~1.5 px.
 - The Otsu baselines are 4-20x less accurate and fail outright under uneven light, low
   contrast and partial marks; HOUGH_GRADIENT_ALT is both slower and less accurate than HOUGH_GRADIENT.
 """
