@@ -401,9 +401,9 @@ What the figures say (100 frames per condition, the run above):
   interpolation instead (the sub-pixel phase then varies along the bar and the bias averages
   out), with the samples' shared pixels in the covariance. On rotated crosses (0-44 degrees,
   read noise 2, 8 frames per angle, rendered by 4 x 4 sub-sampling; not in the table) the
-  error is 0.0024-0.0041 px (before 0.0066-0.0103 px), but e·Σ⁻¹·e reaches ~3 at 3 and at 30
-  degrees (8 frames each; a rotated pixel's box is only nearly the model's, and the
-  interpolated profiles' covariance is approximate).
+  error is 0.0024-0.0041 px (before 0.0066-0.0103 px), 0.001 px without noise; over 25
+  frames at 3 and at 30 degrees e·Σ⁻¹·e is 1.7 and 1.1 (the interpolated profiles' covariance
+  errs on the safe side; 8 frames per angle scatter too much to say more).
   The covariance is the pixel noise pooled from the profiles' misfits, propagated through each
   profile's fit, the line fits and the crossing (neighbouring pixel profiles share no pixels),
   scaled up when the centres scatter about their line more than predicted: e·Σ⁻¹·e 1.86 and
