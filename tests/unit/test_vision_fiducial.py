@@ -135,6 +135,22 @@ def test_sharp_cross() -> None:
         assert 0.1 < r.blur_sigma_px < 0.4
 
 
+def test_cross_with_dust_on_its_edges() -> None:
+    import cv2
+
+    rng = np.random.default_rng(9)
+    for img, truth in frames(3, seed=8, mark="cross"):
+        img = img.copy()
+        cx, cy = truth.center_px
+        for _ in range(4):  # dark and bright specks on the arms' long edges
+            s, side = rng.uniform(14, 48) * rng.choice([-1, 1]), rng.choice([-1, 1]) * 8.6
+            x, y = (cx + s, cy + side) if rng.random() < 0.5 else (cx + side, cy + s)
+            cv2.circle(img, (int(round(x)), int(round(y))), 2, int(rng.choice([40, 190])), -1)
+        r = find_fiducial(img, VisionConfig(mark="cross"))
+        assert r.found, r.reason
+        assert np.hypot(*np.subtract(r.center_px, truth.center_px)) < BOUND_PX
+
+
 def test_intermediates_are_kept_on_request() -> None:
     img, _ = frames(1, seed=2)[0]
     plain = find_fiducial(img)
