@@ -154,6 +154,7 @@ class Daemon:
         self._home_seq = -1
         self._procedure_request = 0  # id of the request whose procedure runs (or ran last)
         self._stalled_pulses = 0  # consecutive non-zero pulses that moved no axis
+        self._stage_was_alive = False
         self._pulse_counts: tuple[int, int] | None = None  # counts when the last pulse was sent
         self._pulse_nonzero = False
         self._events: list[str] = []
@@ -345,6 +346,11 @@ class Daemon:
         self.lateness_ms.append(lateness_s * 1e3)
         # read
         state, frame = self.client.state, self.client.frame
+        alive = bool(self.client.alive)
+        if alive != self._stage_was_alive:
+            # said once per change, in any mode: an idle station should know its stage is gone
+            self._event("info" if alive else "warn", "stage up" if alive else "stage gone (liveliness token withdrawn)")
+            self._stage_was_alive = alive
         # sense
         vision, vrec, image = None, None, None
         if frame is not None and frame.seq != self._last_frame_seq:

@@ -141,3 +141,15 @@ def test_each_procedure_reports_its_end_tagged_with_its_request(session, tmp_pat
     assert d.mode == "idle"
     assert d.last_result == {"op": "identifying", "success": False, "reason": "stopped by the operator",
                              "request": req.id}
+
+
+def test_stage_coming_and_going_is_said_once_each_time(session, tmp_path) -> None:
+    d, link, rec = _daemon(session, tmp_path, 4)
+    run_lockstep(d, link, 3)
+    link.alive = False
+    run_lockstep(d, link, 3)
+    link.alive = True
+    run_lockstep(d, link, 3)
+    events = [e for r in rec.ticks for e in r.events if "stage" in e and ("up" in e or "gone" in e)]
+    assert events == ["info: stage up", "warn: stage gone (liveliness token withdrawn)", "info: stage up"]
+    assert d.mode == "idle"  # idle: nothing to stop, no fault latched
