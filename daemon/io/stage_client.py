@@ -21,7 +21,32 @@ from daemon.io import messages as msg
 from daemon.io.keys import StationKeys
 
 
-class StageClient:
+#: stage events saying a command was not executed
+DROPPED_KINDS = ("expired", "rejected", "stale")
+
+
+class StageCommands:
+    """The command shortcuts every stage link offers on top of its ``send`` and ``events``."""
+
+    events: collections.deque[msg.StageEvent]
+
+    def send(self, op: str, vx: float = 0.0, vy: float = 0.0, on_s: float = 0.010, ttl_s: float = 0.1) -> int:
+        raise NotImplementedError
+
+    def pulse(self, vx: float, vy: float, on_s: float = 0.010, ttl_s: float = 0.1) -> int:
+        return self.send("pulse", vx, vy, on_s, ttl_s)
+
+    def stop(self) -> int:
+        return self.send("stop")
+
+    def dropped(self, cmd_seq: int) -> msg.StageEvent | None:
+        """The stage's event saying it did not execute command ``cmd_seq``, if any."""
+        # list() copies the deque in one step, safe against a callback appending meanwhile
+        return next((e for e in reversed(list(self.events))
+                     if e.cmd_seq == cmd_seq and e.kind in DROPPED_KINDS), None)
+
+
+class StageClient(StageCommands):
     """Command a stage (simulated or hardware) and observe it over a Zenoh session."""
 
     def __init__(self, session: zenoh.Session, station: str, src: str | None = None,
@@ -111,20 +136,6 @@ class StageClient:
         self._seq += 1
         self._pub.put(msg.encode_command(cmd))
         return cmd.seq
-
-    def pulse(self, vx: float, vy: float, on_s: float = 0.010, ttl_s: float = 0.1) -> int:
-        return self.send("pulse", vx, vy, on_s, ttl_s)
-
-    def stop(self) -> int:
-        return self.send("stop")
-
-    def dropped(self, cmd_seq: int) -> msg.StageEvent | None:
-        """The stage's event saying it did not execute command ``cmd_seq``, if any."""
-        with self._cond:
-            for e in reversed(self.events):
-                if e.cmd_seq == cmd_seq and e.kind in ("expired", "rejected", "stale"):
-                    return e
-        return None
 
     # ------------------------------------------------------------------ waiting
     def wait_for(self, predicate: Callable[["StageClient"], Any], timeout_s: float, what: str = "condition") -> Any:

@@ -18,6 +18,7 @@ import collections
 from dataclasses import dataclass
 
 from daemon.io import messages as msg
+from daemon.io.stage_client import StageCommands
 from daemon.sim.stage import SimConfig, SimulatedStage
 
 
@@ -35,7 +36,7 @@ class SimClock:
         return self.epoch_ns + int(round(self.t_s * 1e9))
 
 
-class LockstepLink:
+class LockstepLink(StageCommands):
     def __init__(self, config: SimConfig, seed: int | None = None, clock: SimClock | None = None):
         self.stage = SimulatedStage(config, seed=seed)
         self.clock = clock or SimClock()
@@ -67,16 +68,6 @@ class LockstepLink:
         else:
             self._queue.append(cmd)
         return cmd.seq
-
-    def pulse(self, vx: float, vy: float, on_s: float = 0.010, ttl_s: float = 0.1) -> int:
-        return self.send("pulse", vx, vy, on_s, ttl_s)
-
-    def stop(self) -> int:
-        return self.send("stop")
-
-    def dropped(self, cmd_seq: int) -> msg.StageEvent | None:
-        return next((e for e in reversed(self.events) if e.cmd_seq == cmd_seq
-                     and e.kind in ("expired", "rejected", "stale")), None)
 
     def close(self) -> None:
         pass
