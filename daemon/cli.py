@@ -23,7 +23,7 @@ from daemon.errors import NanoalignError
 
 
 def _sim_config(args: argparse.Namespace):
-    from daemon.io.config import merge
+    from daemon.schema import merge
     from daemon.io.config import read_toml
     from daemon.sim.stage import load_sim_config
 

@@ -9,7 +9,8 @@ from typing import Any
 
 from daemon import paper
 from daemon.errors import ConfigError
-from daemon.io.config import ZenohConfig, check_rules, load_section, merge, read_toml, rule
+from daemon.io.config import ZenohConfig, read_toml
+from daemon.schema import check_rules, load_section, merge, rule
 from daemon.io.keys import check_station
 from daemon.io.recording import RerunConfig
 from daemon.vision.config import VisionConfig

@@ -68,7 +68,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from daemon.errors import ConfigError
-from daemon.io.config import load_section, rule
+from daemon.schema import load_section, rule
 from daemon.records import StaticRecord, TickRecord, VisionRecord
 
 _log = logging.getLogger(__name__)

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from daemon import paper
-from daemon.io.config import check_rules, rule
+from daemon.schema import check_rules, rule
 
 _SQRT2 = math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)

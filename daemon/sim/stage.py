@@ -33,7 +33,8 @@ import numpy as np
 
 from daemon import paper
 from daemon.errors import ConfigError, StageError
-from daemon.io.config import ZenohConfig, check_rules, load_section, merge, read_toml, rule
+from daemon.io.config import ZenohConfig, read_toml
+from daemon.schema import check_rules, load_section, merge, rule
 from daemon.sim.camera import Camera, CameraConfig, FrameTruth
 
 AXES = ("x", "y")

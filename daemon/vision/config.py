@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from daemon.errors import ConfigError
-from daemon.io.config import check_rules, rule
+from daemon.schema import check_rules, rule
 
 
 @dataclass(frozen=True)
