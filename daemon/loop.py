@@ -62,6 +62,7 @@ from daemon.io.stage_client import StageClient
 from daemon.io.systemd import Notifier
 from daemon.records import CommandRecord, StaticRecord, TickRecord, VisionRecord
 from daemon.vision import FiducialResult, find_fiducial
+from daemon.vision.overlay import display_overlay
 
 MODES = ("idle", "homing", "characterizing", "identifying", "aligning", "fault")
 REQUESTS = ("align", "identify", "characterize", "home", "stop", "reset", "target")
@@ -626,31 +627,12 @@ class Daemon:
 
 
 def _vision_record(frame_seq: int, v: FiducialResult, elapsed_ms: float) -> VisionRecord:
-    points, inliers, binary, factor = _vision_intermediates(v)
+    o = display_overlay(v)
     return VisionRecord(frame_seq=frame_seq, found=v.found, reason=v.reason, center_px=tuple(v.center_px),
                         radius_px=v.radius_px, covariance_px2=v.covariance_px2, rms_residual_px=v.rms_residual_px,
                         coverage=v.coverage, n_edge_points=v.n_edge_points, elapsed_ms=elapsed_ms,
-                        edge_points_px=points, edge_inliers=inliers, binary=binary, binary_factor=factor)
-
-
-def _vision_intermediates(v: FiducialResult):
-    """(edge points (N, 2) px, inlier mask (N,), shrunk binary image, its factor) for display."""
-    inter = v.intermediates
-    if inter is None:
-        return None, None, None, 1
-    coarse = inter.coarse
-    binary = coarse.cleaned if coarse.cleaned is not None else coarse.binary
-    points = inliers = None
-    if inter.passes:
-        last = inter.passes[-1]
-        radius = np.asarray(last.edges.radius_px, dtype=float)
-        cos, sin = last.spokes.cos_sin()
-        cx, cy = last.spokes.center_px
-        points = np.stack([cx + radius * cos, cy + radius * sin], axis=1)
-        inliers = np.asarray(last.inliers, dtype=bool)
-        keep = np.isfinite(points).all(axis=1)
-        points, inliers = points[keep], inliers[keep]
-    return points, inliers, binary, int(coarse.factor)
+                        edge_points_px=o.edge_points_px, edge_inliers=o.edge_inliers, binary=o.binary,
+                        binary_factor=o.binary_factor)
 
 
 __all__ = ["Daemon", "MODES", "REQUESTS", "Request", "parse_request"]
