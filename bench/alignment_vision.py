@@ -7,9 +7,9 @@ The end-to-end counterpart of ``bench/alignment.py`` (which simulates the camera
 2 nm of Gaussian noise). Here every measurement is a rendered 768 x 494 frame of the simulated
 camera (``SimulatedStage.frame()``) passed through ``daemon.vision.find_fiducial``; the
 characteristic matrix is IDENTIFIED once per seed and camera condition
-(``IdentificationStepper`` + ``run_identification``, the daemon's settings: Table 2 positioning
+(``IdentifyProcedure`` + ``run_procedure``, the daemon's settings: Table 2 positioning
 to 50 nm, 2 frames per point, the default 24-move pattern), never the true one; the alignment is
-``AlignmentStepper`` + ``run_alignment`` with positioners from
+``AlignProcedure`` + ``run_procedure`` with positioners from
 ``daemon.control.factory.make_positioner_factory`` built exactly as the daemon builds them
 (tolerance − margin, stop source, confidence, vision SD, online gain).
 
@@ -43,12 +43,10 @@ from daemon.control import (  # noqa: E402
     AlignmentConfig,
     AlignmentStepper,
     IdentificationStepper,
-    PulseCommand,
     StepModel,
     paper_positioner_factory,
-    run_alignment,
-    run_identification,
 )
+from daemon.procedures import AlignProcedure, IdentifyProcedure, Pulse, run_procedure  # noqa: E402
 from daemon.control.factory import make_positioner_factory  # noqa: E402
 from daemon.sim import SimulatedStage  # noqa: E402
 from daemon.vision import find_fiducial  # noqa: E402
@@ -152,11 +150,11 @@ def align_once(stage: Timed, matrix, a_true: np.ndarray, offset_um: np.ndarray, 
     counts = {"driven": 0, "holds": 0}
 
     def on_tick(_reading, _mark, out):
-        if isinstance(out, PulseCommand):
-            counts["holds" if out.voltages_v == (0.0, 0.0) else "driven"] += 1
+        if isinstance(out, Pulse):
+            counts["holds" if (out.vx, out.vy) == (0.0, 0.0) else "driven"] += 1
 
     f0 = stage.frames
-    r = run_alignment(stage, stepper, stage.locate, on_tick)
+    r = run_procedure(stage, AlignProcedure(stepper), stage.locate, on_tick).artifact
     true_e = np.linalg.solve(a_true, target_px - np.asarray(stage.stage.truth().mark_center_px))
     # what the loop believed at its last measurement, and how far that was from the truth,
     # normalised by the covariance the vision reported (carried through the identified matrix)
@@ -193,17 +191,20 @@ def run_block(cond: str, cond_index: int, block: int, n_narrow: int, n_wide: int
     q = stage.um_per_count
     timed = Timed(stage)
     t0 = time.perf_counter()
-    ident = run_identification(
+    ident = run_procedure(
         timed,
-        IdentificationStepper(paper_positioner_factory(0.05), frames_per_point=settings.identify_frames, um_per_count=q),
+        IdentifyProcedure(IdentificationStepper(paper_positioner_factory(0.05), frames_per_point=settings.identify_frames,
+                                                um_per_count=q)),
         timed.locate,
     )
+    if ident.artifact is None:
+        raise SystemExit(ident.reason)
     ident_s = time.perf_counter() - t0
-    matrix = ident.matrix
+    matrix = ident.artifact
     out: dict = {
         "cond": cond, "block": block, "seed": stage_seed,
         "ident_err": np.asarray(matrix.matrix) - a_true,
-        "ident_pulses": ident.pulses, "ident_frames": timed.frames, "ident_s": ident_s,
+        "ident_pulses": ident.result["pulses"], "ident_frames": timed.frames, "ident_s": ident_s,
         "ident_resid_px": matrix.residual_rms_px,
         "arms": {}, "table5": {},
     }

@@ -23,7 +23,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from daemon.control.characterize import CharacterizationPlan, run_characterization  # noqa: E402
+from daemon.control.characterize import CharacterizationPlan, CharacterizationPlanner  # noqa: E402
+from daemon.procedures import CharacterizeProcedure, run_procedure  # noqa: E402
 from daemon.paper import TABLE1  # noqa: E402
 from daemon.sim import SimulatedStage  # noqa: E402
 
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     for seed in range(args.seeds):
         stage = SimulatedStage.from_config(config, seed=seed)
         t0 = time.perf_counter()
-        results.append(run_characterization(stage, plan))
+        results.append(run_procedure(stage, CharacterizeProcedure(CharacterizationPlanner(plan, stage.um_per_count))).artifact)
         times.append(time.perf_counter() - t0)
         stages.append(stage)
 

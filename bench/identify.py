@@ -24,7 +24,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from daemon.control.alignment import IdentificationStepper, paper_positioner_factory, run_identification  # noqa: E402
+from daemon.control.alignment import IdentificationStepper, paper_positioner_factory  # noqa: E402
+from daemon.procedures import IdentifyProcedure, run_procedure  # noqa: E402
 from daemon.control.characteristic import default_move_pattern  # noqa: E402
 from daemon.paper import TABLE4_CASE_I, TABLE4_CASE_II  # noqa: E402
 from daemon.sim import SimulatedStage  # noqa: E402
@@ -61,10 +62,12 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 stepper = IdentificationStepper(paper_positioner_factory(0.05), moves, frames_per_point=args.frames)
                 t0 = time.perf_counter()
-                r = run_identification(stage, stepper, find_fiducial)
+                r = run_procedure(stage, IdentifyProcedure(stepper), find_fiducial)
+                if r.artifact is None:
+                    raise SystemExit(r.reason)
                 times.append(time.perf_counter() - t0)
-                errs.append((r.matrix.matrix - a_true) / np.abs(a_true).max())
-                conds.append(r.matrix.condition_number)
+                errs.append((r.artifact.matrix - a_true) / np.abs(a_true).max())
+                conds.append(r.artifact.condition_number)
                 mconds.append(r.matrix.moves_condition_number)
                 resid.append(r.matrix.residual_rms_px)
                 pulses.append(r.pulses)

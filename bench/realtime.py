@@ -24,7 +24,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from daemon import paper  # noqa: E402
-from daemon.control import AlignmentConfig, AlignmentStepper, StepModel, run_alignment  # noqa: E402
+from daemon.control import AlignmentConfig, AlignmentStepper, StepModel  # noqa: E402
+from daemon.procedures import AlignProcedure, run_procedure  # noqa: E402
 from daemon.control import identify_characteristic_matrix  # noqa: E402
 from daemon.control.factory import make_positioner_factory  # noqa: E402
 from daemon.io.processes import end_process, spawn_daemon, spawn_stage  # noqa: E402
@@ -65,7 +66,7 @@ def lockstep(targets, config) -> dict[str, list[float]]:
             tolerance_um=a.tolerance_um, margin_um=a.margin_um, frames_per_measurement=a.frames_per_measurement,
             max_missed_frames=a.max_missed_frames), um_per_count=stage.um_per_count)
         t0 = time.perf_counter()
-        r = run_alignment(stage, st, find_fiducial)
+        r = run_procedure(stage, AlignProcedure(st), find_fiducial).artifact
         out["s"].append(time.perf_counter() - t0)
         e = np.linalg.solve(A, np.asarray(t) - np.asarray(stage.truth().mark_center_px)) * 1e3
         out["pulses"].append(r.pulses)

@@ -15,10 +15,12 @@ import argparse
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
+from typing import Any
 
 from daemon import __version__
-from daemon.errors import NanoalignError
+from daemon.errors import CalibrationError, NanoalignError
 
 
 
@@ -206,7 +208,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_characterize(args: argparse.Namespace) -> int:
-    from daemon.io.calibration import run_characterize
 
     result = run_characterize(args.config, args.out, repetitions=args.repetitions, seed=args.seed,
                               plots_dir=args.plots)
@@ -223,6 +224,75 @@ def cmd_characterize(args: argparse.Namespace) -> int:
                   f"{lo:+8.3f} … {hi:+7.3f} {r.stall_fraction:6.2f}   {ref_s}")
     print(f"nanoalign characterize: saved {args.out}" + (f", plots in {args.plots}" if args.plots else ""))
     return 0
+
+
+# -- the `nanoalign characterize` command ----------------------------------------------------------
+def run_characterize(
+    config_path: str | Path | None,
+    out_path: str | Path,
+    repetitions: int = 50,
+    seed: int | None = None,
+    plots_dir: str | Path | None = None,
+    *,
+    stage: Any = None,
+    plan: Any = None,
+) -> Any:
+    """Characterise a stage (Section 3.1), save the result, optionally draw the plots.
+
+    Args:
+        config_path: the simulated stage's TOML config (None: defaults, the paper's profile).
+            Ignored when ``stage`` is given.
+        out_path: where to save the characterisation (JSON calibration file).
+        repetitions: recorded pulses per voltage and axis (the paper used 50 and 200).
+        seed: simulator seed (None: the config's).
+        plots_dir: if given, write ``characterization_histograms.png`` and
+            ``characterization_voltage.png`` there.
+        stage: a stage object with ``read()``/``pulse(vx, vy)``/``um_per_count`` to use instead
+            of building a simulated one.
+        plan: the full plan (overrides ``repetitions``).
+    Returns:
+        The :class:`CharacterizationResult` that was saved.
+    Raises:
+        CalibrationError, ConfigError, StageError (all NanoalignError): a bad config, a stage
+        fault, or a result that cannot be saved. Nothing is written on failure.
+    """
+    if stage is None:
+        from daemon.sim import SimulatedStage  # only the command needs the simulator
+
+        stage = SimulatedStage.from_config(None if config_path is None else Path(config_path), seed=seed)
+    from daemon.control.characterize import CharacterizationPlan
+    from daemon.io.calibration import save_characterization
+
+    plan = plan or CharacterizationPlan(repetitions=int(repetitions))
+    t0 = time.perf_counter()
+    from daemon.control.characterize import CharacterizationPlanner
+    from daemon.procedures import CharacterizeProcedure, run_procedure
+
+    result = run_procedure(stage, CharacterizeProcedure(CharacterizationPlanner(plan, stage.um_per_count))).artifact
+    elapsed_s = time.perf_counter() - t0
+    meta: dict[str, Any] = {
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "repetitions": plan.repetitions,
+        "block": plan.block,
+        "run_time_s": round(elapsed_s, 6),
+        "source": "simulated stage" if type(stage).__name__ == "SimulatedStage" else type(stage).__name__,
+    }
+    if config_path is not None:
+        meta["config"] = str(config_path)
+    stage_seed = getattr(stage, "seed", seed)
+    if isinstance(stage_seed, int):
+        meta["seed"] = stage_seed
+    if plots_dir is not None:
+        from daemon.io.characterize_plots import plot_characterization  # matplotlib is heavy
+
+        try:
+            plot_characterization(result, plots_dir)
+        except NanoalignError:
+            raise
+        except (OSError, ValueError) as exc:
+            raise CalibrationError(f"plots_dir = {str(plots_dir)!r}: cannot write plots: {exc}") from exc
+    save_characterization(out_path, result, meta)
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -37,7 +37,6 @@ from daemon.control.characterize import (
     CharacterizationResult,
     VoltageStats,
     estimate_voltage_stats,
-    run_characterization,
 )
 from daemon.control.alignment import (
     AlignmentConfig,
@@ -49,6 +48,4 @@ from daemon.control.alignment import (
     IdentificationStepper,
     MarkMeasurement,
     paper_positioner_factory,
-    run_alignment,
-    run_identification,
 )

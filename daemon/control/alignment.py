@@ -27,8 +27,8 @@ error is shared by every move.
 
 Both are pure steppers: ``next(counts, mark)`` takes the newest encoder counts and the newest
 vision result (or None) and answers with a pulse, an :class:`AwaitFrame` (take another frame,
-do not pulse) or the final result. ``run_alignment`` / ``run_identification`` are the thin
-lock-step runners that call only the stage's ``read``, ``pulse`` and ``frame``.
+do not pulse) or the final result. ``daemon.procedures`` gives them the daemon's procedure
+shape and runs them in lock-step (``run_procedure``).
 """
 
 from __future__ import annotations
@@ -64,8 +64,7 @@ __all__ = [
     "MarkMeasurement",
     "PositionerFactory",
     "paper_positioner_factory",
-    "run_alignment",
-    "run_identification",
+    "Locate",
 ]
 
 
@@ -495,48 +494,7 @@ class _Found:
     reason: str = ""
 
 
-class _Stage(Protocol):
-    def read(self) -> Any: ...
-
-    def pulse(self, vx: float, vy: float) -> Any: ...
-
-    def frame(self) -> tuple[np.ndarray, Any]: ...
-
-
 Locate = Callable[[np.ndarray], MarkResult]
-
-
-def _limit(reading: Any) -> bool:
-    return any(reading.at_min) or any(reading.at_max)
-
-
-def run_alignment(
-    stage: _Stage,
-    stepper: AlignmentStepper,
-    locate: Locate,
-    on_tick: Callable[[Any, Any, Any], None] | None = None,
-) -> AlignmentResult:
-    """Drive ``stage`` with ``stepper`` in lock-step until it finishes.
-
-    Args:
-        stage: ``read()``, ``pulse(vx, vy)``, ``frame()`` → (image, …).
-        stepper: a fresh :class:`AlignmentStepper`.
-        locate: image → vision result (``daemon.vision.find_fiducial``).
-        on_tick: called with (reading, vision result or None, stepper output) every tick.
-    """
-    reading = stage.read()
-    while True:
-        mark = locate(stage.frame()[0]) if stepper.wants_frame else None
-        out = stepper.next(reading.counts, mark)
-        if on_tick is not None:
-            on_tick(reading, mark, out)
-        if isinstance(out, AlignmentResult):
-            return out
-        if isinstance(out, AwaitFrame):
-            continue
-        reading = stage.pulse(*out.voltages_v)
-        if _limit(reading):
-            return stepper.abort("travel limit")
 
 
 # -- characteristic-matrix search ----------------------------------------------------------------
@@ -677,22 +635,3 @@ class IdentificationStepper:
             pulses=self.pulses,
         )
         return self.result
-
-
-def run_identification(stage: _Stage, stepper: IdentificationStepper, locate: Locate) -> IdentificationResult:
-    """Drive ``stage`` with ``stepper`` in lock-step until the matrix is identified.
-
-    Raises:
-        CalibrationError: the mark was lost, the matrix was refused, or a travel limit was hit.
-    """
-    reading = stage.read()
-    while True:
-        mark = locate(stage.frame()[0]) if stepper.wants_frame else None
-        out = stepper.next(reading.counts, mark)
-        if isinstance(out, IdentificationResult):
-            return out
-        if isinstance(out, AwaitFrame):
-            continue
-        reading = stage.pulse(*out.voltages_v)
-        if _limit(reading):
-            raise CalibrationError("characteristic-matrix search: the stage hit a travel limit; start nearer the middle")

@@ -3,8 +3,8 @@
 The paper pulsed each drive voltage many times in step mode (10 ms on, 20 ms off) and
 summarised the displacement per pulse by its mean μ and SD σ, with μ ± 1.96σ as the 95 % range
 (Table 1). Here that procedure is a pure planner (:class:`CharacterizationPlanner`: readings in,
-the next pulse out) plus a thin lock-step runner (:func:`run_characterization`) that only calls
-a stage's ``read()`` and ``pulse(vx, vy)``; the daemon can drive the same planner over the wire.
+the next pulse out); ``daemon.procedures.CharacterizeProcedure`` drives it, in the daemon over the
+wire or in lock-step with ``run_procedure``.
 
 Plan. Per axis, the voltages are taken in (−v, +v) pairs. Pulses go in blocks of ``block`` in
 one direction; before each block the direction is chosen *toward the starting position* (while
@@ -60,11 +60,10 @@ __all__ = [
     "CharacterizationPlan",
     "CharacterizationPlanner",
     "CharacterizationResult",
-    "PulseCommand",
+    "PlannedPulse",
     "VoltageStats",
     "estimate_voltage_stats",
     "paper_plan",
-    "run_characterization",
 ]
 
 AXES = ("x", "y")
@@ -137,7 +136,7 @@ def paper_plan(repetitions: int = 50, **kwargs: Any) -> CharacterizationPlan:
 
 
 @dataclass(frozen=True)
-class PulseCommand:
+class PlannedPulse:
     """One pulse to apply: drive voltages (paper units) and whether its displacement counts."""
 
     vx: float
@@ -165,7 +164,7 @@ def _pairs(voltages: Sequence[float]) -> list[tuple[float, ...]]:
 class CharacterizationPlanner:
     """The Section 3.1 procedure as a deterministic stepper: readings in, pulses out.
 
-    Usage (what :func:`run_characterization` does)::
+    Usage (what ``daemon.procedures.CharacterizeProcedure`` does, step by step)::
 
         planner = CharacterizationPlanner(plan, um_per_count)
         planner.start(stage.read())
@@ -195,7 +194,7 @@ class CharacterizationPlanner:
         self._recover_v = 0.0
         self._start_counts: tuple[int, int] | None = None
         self._last: _Reading | None = None
-        self._pending: PulseCommand | None = None
+        self._pending: PlannedPulse | None = None
         self.return_pulses_total = 0
 
     # -- stepping -------------------------------------------------------------------------
@@ -213,11 +212,11 @@ class CharacterizationPlanner:
         assert self._last is not None and self._start_counts is not None
         return int(self._last.counts[i]) - int(self._start_counts[i])
 
-    def _command(self, axis: str, v: float, record: bool) -> PulseCommand:
+    def _command(self, axis: str, v: float, record: bool) -> PlannedPulse:
         vx, vy = (v, 0.0) if axis == "x" else (0.0, v)
-        return PulseCommand(vx=vx, vy=vy, record=(axis, v) if record else None)
+        return PlannedPulse(vx=vx, vy=vy, record=(axis, v) if record else None)
 
-    def next_command(self) -> PulseCommand | None:
+    def next_command(self) -> PlannedPulse | None:
         """The next pulse to apply, or None when the plan is complete."""
         if self._start_counts is None:
             raise CalibrationError("characterisation: start(reading) must be called first")
@@ -312,26 +311,6 @@ class CharacterizationPlanner:
             limited={k: n for k, n in self._limited.items()},
             return_pulses=self.return_pulses_total,
         )
-
-
-class _Stage(Protocol):
-    def read(self) -> Any: ...
-
-    def pulse(self, vx: float, vy: float) -> Any: ...
-
-
-def run_characterization(stage: _Stage, plan: CharacterizationPlan | None = None) -> CharacterizationResult:
-    """Run ``plan`` on ``stage`` in lock-step (one ``pulse`` per step) and return the result.
-
-    ``stage`` needs ``read()``, ``pulse(vx, vy)`` returning a reading with ``counts``,
-    ``at_min``, ``at_max``, and ``um_per_count``.
-    """
-    plan = plan or CharacterizationPlan()
-    planner = CharacterizationPlanner(plan, float(getattr(stage, "um_per_count", paper.ENCODER_UM_PER_COUNT)))
-    planner.start(stage.read())
-    while (cmd := planner.next_command()) is not None:
-        planner.observe(stage.pulse(cmd.vx, cmd.vy))
-    return planner.result()
 
 
 # -- estimation --------------------------------------------------------------------------------

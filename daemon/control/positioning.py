@@ -34,6 +34,7 @@ __all__ = [
     "PositioningResult",
     "Positioner",
     "VisionMeasurement",
+    "LockstepStage",
     "run_positioning",
 ]
 
@@ -272,14 +273,21 @@ class _Reading(Protocol):
     at_max: tuple[bool, bool]
 
 
-class _Stage(Protocol):
+class LockstepStage(Protocol):
+    """A stage driven in lock-step (the simulated stage, a benchmark's model): each call returns
+    the reading after it. ``home`` and ``frame`` only for procedures that need them."""
+
     def read(self) -> Any: ...
 
     def pulse(self, vx: float, vy: float) -> Any: ...
 
+    def home(self) -> Any: ...
+
+    def frame(self) -> tuple[np.ndarray, Any]: ...
+
 
 def run_positioning(
-    stage: _Stage,
+    stage: LockstepStage,
     positioner: Positioner,
     vision: Callable[[], VisionMeasurement | None] | None = None,
     on_pulse: Callable[[PulseCommand, Any], None] | None = None,

@@ -23,8 +23,6 @@ state the caller holds. Saving validates and serialises first, then writes a tem
 the same directory, flushes it to disk and renames it over the target, so a failed save leaves
 any existing file exactly as it was.
 
-``run_characterize`` is the ``nanoalign characterize`` command: characterise a stage, save the
-result, optionally draw the plots.
 """
 
 from __future__ import annotations
@@ -49,9 +47,7 @@ from daemon.control.characteristic import (
 )
 from daemon.control.characterize import (
     AXES,
-    CharacterizationPlan,
     CharacterizationResult,
-    run_characterization,
 )
 from daemon.errors import CalibrationError, NanoalignError
 
@@ -65,7 +61,6 @@ __all__ = [
     "save_characterization",
     "load_characterization",
     "read_calibration_kind",
-    "run_characterize",
 ]
 
 FORMAT = "nanoalign-calibration"
@@ -432,66 +427,3 @@ def read_calibration_kind(path: str | Path) -> tuple[str, dict[str, Any]]:
     """(kind, meta) of a verified calibration file, without building the object."""
     kind, meta, _ = _load(path, None)
     return kind, meta
-
-
-# -- the `nanoalign characterize` command ----------------------------------------------------------
-def run_characterize(
-    config_path: str | Path | None,
-    out_path: str | Path,
-    repetitions: int = 50,
-    seed: int | None = None,
-    plots_dir: str | Path | None = None,
-    *,
-    stage: Any = None,
-    plan: CharacterizationPlan | None = None,
-) -> CharacterizationResult:
-    """Characterise a stage (Section 3.1), save the result, optionally draw the plots.
-
-    Args:
-        config_path: the simulated stage's TOML config (None: defaults, the paper's profile).
-            Ignored when ``stage`` is given.
-        out_path: where to save the characterisation (JSON calibration file).
-        repetitions: recorded pulses per voltage and axis (the paper used 50 and 200).
-        seed: simulator seed (None: the config's).
-        plots_dir: if given, write ``characterization_histograms.png`` and
-            ``characterization_voltage.png`` there.
-        stage: a stage object with ``read()``/``pulse(vx, vy)``/``um_per_count`` to use instead
-            of building a simulated one.
-        plan: the full plan (overrides ``repetitions``).
-    Returns:
-        The :class:`CharacterizationResult` that was saved.
-    Raises:
-        CalibrationError, ConfigError, StageError (all NanoalignError): a bad config, a stage
-        fault, or a result that cannot be saved. Nothing is written on failure.
-    """
-    if stage is None:
-        from daemon.sim import SimulatedStage  # only the command needs the simulator
-
-        stage = SimulatedStage.from_config(None if config_path is None else Path(config_path), seed=seed)
-    plan = plan or CharacterizationPlan(repetitions=int(repetitions))
-    t0 = time.perf_counter()
-    result = run_characterization(stage, plan)
-    elapsed_s = time.perf_counter() - t0
-    meta: dict[str, Any] = {
-        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "repetitions": plan.repetitions,
-        "block": plan.block,
-        "run_time_s": round(elapsed_s, 6),
-        "source": "simulated stage" if type(stage).__name__ == "SimulatedStage" else type(stage).__name__,
-    }
-    if config_path is not None:
-        meta["config"] = str(config_path)
-    stage_seed = getattr(stage, "seed", seed)
-    if isinstance(stage_seed, int):
-        meta["seed"] = stage_seed
-    if plots_dir is not None:
-        from daemon.io.characterize_plots import plot_characterization  # matplotlib is heavy
-
-        try:
-            plot_characterization(result, plots_dir)
-        except NanoalignError:
-            raise
-        except (OSError, ValueError) as exc:
-            raise CalibrationError(f"plots_dir = {str(plots_dir)!r}: cannot write plots: {exc}") from exc
-    save_characterization(out_path, result, meta)
-    return result

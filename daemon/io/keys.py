@@ -62,6 +62,22 @@ class StationKeys:
     def camera_frame(self) -> str:  # camera -> all: raw frames with a binary header
         return f"{self.root}/camera/frame"
 
+    # daemon (operators' side)
+    @property
+    def daemon_status(self) -> str:  # daemon -> all: the status (JSON), every tick or every n
+        return f"{self.root}/daemon/status"
+
+    @property
+    def daemon_event(self) -> str:  # daemon -> all: mode changes, faults, warnings (JSON)
+        return f"{self.root}/daemon/event"
+
+    @property
+    def daemon_alive(self) -> str:  # liveliness token of the daemon
+        return f"{self.root}/daemon/alive"
+
+    def api(self, op: str = "*") -> str:  # queryable on the daemon: requests (``*`` = every op)
+        return f"{self.root}/api/{op}"
+
     # simulator ground truth: benchmarks and tests only, never read by anything that controls
     @property
     def sim_truth(self) -> str:

@@ -325,3 +325,177 @@ def decode_frame(payload: bytes | memoryview) -> Frame:
     rows = np.frombuffer(buf, dtype=np.uint8, count=stride * h, offset=FRAME_HEADER_SIZE).reshape(h, stride)
     image = rows[:, : w * size].copy().view(dtype).reshape(h, w)
     return Frame(seq=seq, stamp_ns=stamp_ns, image=image)
+
+
+# ===================================================================== the daemon's operator API
+# (docs/api.md) requests in, replies, status and events out; every message encodes to valid JSON
+# by construction: a non-finite number becomes null (a failed measurement has no value).
+REQUEST_OPS = ("align", "identify", "characterize", "home", "stop", "reset", "target")
+API_OPS = ("status", *REQUEST_OPS)  # what a client may ask: the requests and the status query
+START_OPS = ("home", "characterize", "identify", "align")  # the requests that start a procedure
+_MAX_BODY_BYTES = 4096
+
+
+def short(value: Any, limit: int = 40) -> str:
+    """``repr(value)`` cut to ``limit`` characters: error replies never echo a huge input."""
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long to print
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _finite_float(v: Any) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
+@dataclass(frozen=True)
+class Request:
+    """An accepted operator request: its verb, its id (the accepting reply gives it), its body."""
+
+    op: str
+    id: int
+    target_px: tuple[float, float] | None = None
+    repetitions: int | None = None  # characterize: recorded pulses per voltage and axis
+    who: str = ""  # the sender as Zenoh knows it (session id), for the record
+
+
+def parse_request(op: str, payload: bytes, request_id: int, who: str = "") -> Request:
+    """Validate an API request; ProtocolError names the bad field (quoting at most a short prefix
+    of a bad value) and nothing changes."""
+    if op not in REQUEST_OPS:
+        raise ProtocolError(f"unknown request {short(op)}: expected one of {', '.join(REQUEST_OPS)}")
+    body: dict[str, Any] = {}
+    if payload:
+        if len(payload) > _MAX_BODY_BYTES:
+            raise ProtocolError(f"request body of {len(payload)} bytes: at most {_MAX_BODY_BYTES}")
+        try:
+            body = json.loads(payload)
+        except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+            # ValueError: not JSON, or an integer of more digits than Python converts
+            raise ProtocolError(f"request body is not JSON: {short(str(exc), 80)}") from exc
+        if not isinstance(body, dict):
+            raise ProtocolError("request body: expected a JSON object")
+    allowed = {"target_px"} if op in ("align", "target") else {"repetitions"} if op == "characterize" else set()
+    extra = sorted(set(body) - allowed)
+    if extra:
+        raise ProtocolError(f"unknown field {short(extra[0])} for {op!r}")
+    target = None
+    if "target_px" in body:
+        t = body["target_px"]
+        xy = [_finite_float(v) for v in t] if isinstance(t, list) and len(t) == 2 else [None]
+        if any(v is None for v in xy):
+            raise ProtocolError(f"target_px = {short(t)}: expected [x, y], two finite numbers (px)")
+        target = (xy[0], xy[1])
+    elif op == "target":
+        raise ProtocolError("target: expected a body {\"target_px\": [x, y]}")
+    reps = None
+    if "repetitions" in body:
+        reps = body["repetitions"]
+        if isinstance(reps, bool) or not isinstance(reps, int) or not 2 <= reps <= 10000:
+            raise ProtocolError(f"repetitions = {short(reps)}: expected an integer in [2, 10000]")
+    return Request(op=op, id=request_id, target_px=target, repetitions=reps, who=who)  # type: ignore[arg-type]
+
+
+def jsonable(value: Any) -> Any:
+    """``value`` as plain JSON types, with non-finite floats as null (tuples/arrays as lists)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, (bool, int, str)) or value is None:
+        return value
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return jsonable(value.item())
+    raise TypeError(f"not JSON-encodable: {type(value).__name__}")
+
+
+def encode_reply(ok: bool, **fields: Any) -> bytes:
+    """An API reply: ``{"ok": true, "request": N, "op": ...}`` or ``{"ok": false, "error": ...}``."""
+    return _dump(jsonable({"ok": ok, **fields}))
+
+
+@dataclass(frozen=True)
+class Status:
+    """daemon -> all (``daemon/status``, and the reply of ``api/status``); see docs/api.md."""
+
+    software: str
+    station: str
+    mode: str
+    fault: str
+    tick: int
+    stage_alive: bool
+    counts: tuple[int, int] | None
+    homed: bool
+    target_px: tuple[float, float] | None
+    matrix: tuple[tuple[float, float], tuple[float, float]] | None
+    step_models: str
+    mark: dict[str, Any] | None  # {"found", "reason", "center_px"}
+    last_result: dict[str, Any]
+    lateness_ms: dict[str, float] | None  # {"p50", "p99"}
+    overruns: int
+    counters: dict[str, int] = field(default_factory=dict)  # vision errors, refused frames, ...
+
+
+def encode_status(s: Status) -> bytes:
+    return _dump({"v": PROTOCOL_VERSION, "type": "status", **jsonable(asdict(s))})
+
+
+def decode_status(payload: bytes | str) -> Status:
+    o = _obj(payload, "status")
+    names = {f for f in Status.__dataclass_fields__}
+    missing = sorted(names - set(o) - {"counters"})
+    if missing:
+        raise ProtocolError(f"status is missing {missing[0]!r}")
+    vals = {k: o[k] for k in names if k in o}
+    for k in ("counts", "target_px"):
+        if vals[k] is not None:
+            vals[k] = tuple(vals[k])
+    if vals["matrix"] is not None:
+        vals["matrix"] = tuple(tuple(r) for r in vals["matrix"])
+    return Status(**vals)
+
+
+EVENT_LEVELS = ("info", "warn", "error")
+
+
+@dataclass(frozen=True)
+class Event:
+    """daemon -> all (``daemon/event``): mode changes and results (info), refusals and dropped
+    pulses (warn), faults (error)."""
+
+    level: str
+    message: str
+    mode: str
+    tick: int
+    stamp_ns: int
+
+    def __post_init__(self) -> None:
+        if self.level not in EVENT_LEVELS:
+            raise ProtocolError(f"level = {self.level!r}: expected one of {', '.join(EVENT_LEVELS)}")
+
+    def __str__(self) -> str:
+        return f"{self.level}: {self.message}"
+
+
+def encode_daemon_event(e: Event) -> bytes:
+    return _dump({"v": PROTOCOL_VERSION, "type": "event", **jsonable(asdict(e))})
+
+
+def decode_daemon_event(payload: bytes | str) -> Event:
+    o = _obj(payload, "event")
+    msg = o.get("message")
+    if not isinstance(msg, str) or not isinstance(o.get("mode"), str):
+        raise ProtocolError("event: expected string message and mode")
+    return Event(level=o.get("level"), message=msg, mode=o["mode"], tick=_int(o, "tick"),
+                 stamp_ns=_int(o, "stamp_ns"))

@@ -14,9 +14,8 @@ from daemon.control.alignment import (
     AwaitFrame,
     IdentificationStepper,
     paper_positioner_factory,
-    run_alignment,
-    run_identification,
 )
+from daemon.procedures import AlignProcedure, Failed, IdentifyProcedure, run_procedure
 from daemon.control.characteristic import CharacteristicMatrix, default_move_pattern
 from daemon.control.policy import make_controller
 from daemon.control.positioning import Positioner
@@ -38,7 +37,10 @@ def _stage(seed: int, matrix=TABLE4_CASE_I, **stage: object) -> SimulatedStage:
 
 def _identify(stage: SimulatedStage, **kwargs: object) -> CharacteristicMatrix:
     stepper = IdentificationStepper(paper_positioner_factory(0.05), **kwargs)
-    return run_identification(stage, stepper, find_fiducial).matrix
+    out = run_procedure(stage, IdentifyProcedure(stepper), find_fiducial)
+    if isinstance(out, Failed):
+        raise CalibrationError(out.reason)
+    return out.artifact
 
 
 @pytest.mark.parametrize(("seed", "a_true"), [(1, TABLE4_CASE_I), (2, TABLE4_CASE_II)], ids=["case I", "case II"])
@@ -72,7 +74,7 @@ def test_alignment_converges_from_the_papers_worked_cases(case: str) -> None:
     stage.set_true_position(x0_um, y0_um)
     config = AlignmentConfig(tolerance_um=0.020, margin_um=0.003)
     stepper = AlignmentStepper(matrix, target_px, paper_positioner_factory(0.020, stop_on="estimate"), config)
-    result = run_alignment(stage, stepper, find_fiducial)
+    result = run_procedure(stage, AlignProcedure(stepper), find_fiducial).artifact
     assert result.success, result
     assert result.reason == "within tolerance"
     assert all(abs(e) <= 0.017 for e in result.residual_um)
@@ -99,7 +101,7 @@ def test_identified_matrix_then_seeded_alignments_converge() -> None:
     for _ in range(4):
         stage.set_true_position(*rng.uniform(-0.5, 0.5, 2))
         stepper = AlignmentStepper(matrix, target_px, factory, AlignmentConfig(margin_um=0.003))
-        result = run_alignment(stage, stepper, find_fiducial)
+        result = run_procedure(stage, AlignProcedure(stepper), find_fiducial).artifact
         assert result.success, result
         assert np.all(np.abs(stage.truth().position_um) <= 0.020)
         assert result.pulses <= 40
@@ -127,7 +129,7 @@ def _truth_locate(stage: SimulatedStage, found: bool = True):
 def test_alignment_reports_a_lost_mark() -> None:
     stage = _stage(6)
     stepper = AlignmentStepper(CharacteristicMatrix.from_matrix(A_I), (383.5, 246.5), paper_positioner_factory())
-    result = run_alignment(stage, stepper, _truth_locate(stage, found=False))
+    result = run_procedure(stage, AlignProcedure(stepper), _truth_locate(stage, found=False)).artifact
     assert not result.success
     assert result.reason == "mark not found: no circle"
     assert result.pulses == 0 and result.iterations == 0
@@ -139,7 +141,7 @@ def test_alignment_stops_after_bounded_pulses() -> None:
     stage.set_true_position(20.0, -15.0)  # far: needs many more pulses than allowed
     config = AlignmentConfig(max_pulses=5, positioning_max_pulses=5)
     stepper = AlignmentStepper(CharacteristicMatrix.from_matrix(A_I), stage.camera.center_px_for((0, 0)), paper_positioner_factory(), config)
-    result = run_alignment(stage, stepper, _truth_locate(stage))
+    result = run_procedure(stage, AlignProcedure(stepper), _truth_locate(stage)).artifact
     assert not result.success
     assert result.reason == "max pulses"
     assert result.pulses == 5
@@ -156,7 +158,7 @@ def test_alignment_stops_after_bounded_iterations() -> None:
         paper_positioner_factory(),
         AlignmentConfig(max_iterations=1),
     )
-    result = run_alignment(stage, stepper, _truth_locate(stage))
+    result = run_procedure(stage, AlignProcedure(stepper), _truth_locate(stage)).artifact
     assert not result.success and result.reason == "max iterations"
     assert result.iterations == 2
 

@@ -12,8 +12,8 @@ from daemon.control.characterize import (
     CharacterizationPlanner,
     CharacterizationResult,
     estimate_voltage_stats,
-    run_characterization,
 )
+from daemon.procedures import CharacterizeProcedure, run_procedure
 from daemon.errors import CalibrationError
 from daemon.paper import TABLE1
 from daemon.sim import SimulatedStage
@@ -40,6 +40,11 @@ def test_estimator_corrects_quantisation(mean_um: float, sd_um: float) -> None:
     assert s.stall_fraction < 0.01
     # Without the correction the SD of the 40 nm steps would read ~18 % high.
     assert s.raw_sd_um == pytest.approx(s.sd_um, rel=0.05)
+
+
+def _characterize(stage, plan) -> CharacterizationResult:
+    planner = CharacterizationPlanner(plan, getattr(stage, "um_per_count", 0.02))
+    return run_procedure(stage, CharacterizeProcedure(planner)).artifact
 
 
 def test_estimator_separates_stalls() -> None:
@@ -99,7 +104,7 @@ class _RecordingStage:
 def test_planner_pulses_one_axis_at_a_time_and_stays_near_start() -> None:
     stage = _RecordingStage(SimulatedStage.from_config(None, seed=5))
     plan = CharacterizationPlan(repetitions=30, block=5)
-    result = run_characterization(stage, plan)
+    result = _characterize(stage, plan)
     assert all(vx == 0.0 or vy == 0.0 for vx, vy in stage.pulses)
     for axis in ("x", "y"):
         assert [r.voltage for r in result.stats[axis]] == sorted(TABLE1[axis])
@@ -131,7 +136,7 @@ def test_pulses_ending_on_a_limit_are_not_recorded() -> None:
     plan = CharacterizationPlan(
         voltages={"x": (-1.0, 1.0), "y": (-1.0, 1.0)}, repetitions=40, block=10, return_voltage=0.0
     )
-    result = run_characterization(stage, plan)
+    result = _characterize(stage, plan)
     assert sum(result.limited.values()) > 0
     assert all(r.n == 40 for rows in result.stats.values() for r in rows)
 
@@ -141,7 +146,7 @@ def test_simulator_reproduces_table1_within_sampling_error(stall_probability: fl
     config = {"stage": {a: {"stall_probability": stall_probability} for a in ("x", "y")}}
     stage = SimulatedStage.from_config(config, seed=11)
     n = 60
-    result = run_characterization(stage, CharacterizationPlan(repetitions=n))
+    result = _characterize(stage, CharacterizationPlan(repetitions=n))
     for axis in ("x", "y"):
         for row in result.stats[axis]:
             mean_um, sd_um = TABLE1[axis][row.voltage]
@@ -155,7 +160,7 @@ def test_simulator_reproduces_table1_within_sampling_error(stall_probability: fl
 
 def test_to_step_model() -> None:
     stage = SimulatedStage.from_config(None, seed=3)
-    result = run_characterization(stage, CharacterizationPlan(repetitions=20))
+    result = _characterize(stage, CharacterizationPlan(repetitions=20))
     model = result.to_step_model("y")
     assert model.voltages_v == tuple(sorted(TABLE1["y"]))
     assert model.axis == "y"

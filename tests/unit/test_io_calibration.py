@@ -17,6 +17,7 @@ from daemon.control.characteristic import (
 )
 from daemon.control.characterize import CharacterizationResult
 from daemon.errors import CalibrationError
+from daemon.cli import run_characterize
 from daemon.io import calibration as cal
 from daemon.paper import TABLE4_CASE_I
 
@@ -198,7 +199,7 @@ def test_load_applies_configured_limits(tmp_path: Path) -> None:
 def test_run_characterize_on_simulator(tmp_path: Path) -> None:
     out = tmp_path / "char.json"
     plots = tmp_path / "plots"
-    result = cal.run_characterize(None, out, repetitions=20, seed=4, plots_dir=plots)
+    result = run_characterize(None, out, repetitions=20, seed=4, plots_dir=plots)
     assert cal.load_characterization(out) == result
     kind, meta = cal.read_calibration_kind(out)
     assert kind == cal.KIND_CHARACTERIZATION and meta["seed"] == 4 and meta["repetitions"] == 20

@@ -1,0 +1,350 @@
+"""What the daemon does, without any socket: the mode machine and the four procedures.
+
+**The mode machine.** ``Mode`` is the daemon's state; ``TRANSITIONS`` is the one table keyed by
+(mode, event) that says what each event does in each mode: go to another mode, stay, or be
+refused with a reason (the reason an operator reads). Events are the operator requests
+(``home``, ``characterize``, ``identify``, ``align``, ``target``, ``stop``, ``reset``) and the
+loop's own ``done`` (a procedure finished) and ``fault`` (anything that must put the stage at
+0 V). ``ModeMachine`` holds the mode and the fault reason and changes them only through the table.
+
+**Procedures.** Home, characterise, identify and align share one shape::
+
+    procedure.next(observation) -> Pulse | Home | Wait | Done | Failed
+
+``Observation`` is the stage state that confirmed the last command and, when the procedure
+wants the camera, the newest vision result exposed after it. ``Pulse`` and ``Home`` are commands
+for the stage; ``Wait`` asks for another tick; ``Done`` and ``Failed`` end it with a result whose
+``op`` is always the request's verb. The control steppers do the work (``daemon.control``); this
+module only gives them one face, so the daemon, the lock-step runner and a replay drive them alike.
+
+``run_procedure`` is the lock-step runner: any procedure on any stage with ``read()``,
+``pulse(vx, vy)``, ``home()`` and ``frame()`` (the simulated stage, a benchmark's model).
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from daemon import paper
+from daemon.control.alignment import (
+    AlignmentResult,
+    AlignmentStepper,
+    AwaitFrame,
+    IdentificationResult,
+    IdentificationStepper,
+    MarkResult,
+)
+from daemon.control.characterize import CharacterizationPlanner, CharacterizationResult, paper_plan
+from daemon.control.positioning import LockstepStage, PulseCommand
+from daemon.errors import CalibrationError, NanoalignError
+
+
+# ============================================================================ the mode machine
+class Mode(str, enum.Enum):
+    IDLE = "idle"
+    HOMING = "homing"
+    CHARACTERIZING = "characterizing"
+    IDENTIFYING = "identifying"
+    ALIGNING = "aligning"
+    FAULT = "fault"
+
+    @property
+    def busy(self) -> bool:
+        """A procedure runs: the stage may move."""
+        return self in _BUSY
+
+    def __str__(self) -> str:
+        return self.value
+
+
+_BUSY = frozenset({Mode.HOMING, Mode.CHARACTERIZING, Mode.IDENTIFYING, Mode.ALIGNING})
+#: the mode each starting request enters
+PROCEDURE_MODE = {"home": Mode.HOMING, "characterize": Mode.CHARACTERIZING,
+                  "identify": Mode.IDENTIFYING, "align": Mode.ALIGNING}
+EVENTS = (*PROCEDURE_MODE, "target", "stop", "reset", "done", "fault")
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A refused event; ``reason`` may name ``{mode}`` and ``{fault}``."""
+
+    reason: str
+
+
+def _table() -> dict[tuple[Mode, str], Mode | Refusal]:
+    t: dict[tuple[Mode, str], Mode | Refusal] = {}
+    for m in Mode:
+        for verb, target in PROCEDURE_MODE.items():
+            t[(m, verb)] = (target if m is Mode.IDLE
+                            else Refusal("in fault ({fault}): send reset first") if m is Mode.FAULT
+                            else Refusal("busy {mode}: send stop first"))
+        # a new target during an alignment would not be used by it: refused, not silently kept
+        t[(m, "target")] = (Refusal("aligning: a target cannot change during an alignment; send stop, "
+                                    "or give target_px with the next align") if m is Mode.ALIGNING else m)
+        t[(m, "stop")] = Mode.IDLE if m.busy else m  # a latched fault stays latched
+        t[(m, "reset")] = Mode.IDLE if m is Mode.FAULT else m
+        t[(m, "done")] = Mode.IDLE if m.busy else Refusal("no procedure runs in mode {mode}")
+        t[(m, "fault")] = Mode.FAULT
+    return t
+
+
+TRANSITIONS: Mapping[tuple[Mode, str], Mode | Refusal] = _table()
+
+
+class Refused(NanoalignError):
+    """An event the current mode does not allow; the message says why."""
+
+
+class ModeMachine:
+    """The daemon's mode and fault reason, changed only through ``TRANSITIONS``."""
+
+    def __init__(self) -> None:
+        self.mode = Mode.IDLE
+        self.fault_reason = ""
+
+    def refusal(self, event: str) -> str | None:
+        """Why ``event`` is refused now, or None when it is allowed."""
+        out = TRANSITIONS[(self.mode, event)]
+        if isinstance(out, Refusal):
+            return out.reason.format(mode=self.mode.value, fault=self.fault_reason)
+        return None
+
+    def fire(self, event: str, reason: str = "") -> tuple[Mode, Mode]:
+        """Apply ``event`` (``reason``: the fault's cause); returns (old, new); Refused if not allowed."""
+        why = self.refusal(event)
+        if why is not None:
+            raise Refused(why)
+        old, self.mode = self.mode, TRANSITIONS[(self.mode, event)]  # type: ignore[assignment]
+        if event == "fault":
+            self.fault_reason = reason
+        elif self.mode is not Mode.FAULT:
+            self.fault_reason = ""
+        return old, self.mode
+
+
+# ============================================================================== procedures
+class Reading(Protocol):
+    """What a procedure reads of a stage state (``daemon.io.messages.StageState``, a sim reading)."""
+
+    counts: tuple[int, int]
+    at_min: tuple[bool, bool]
+    at_max: tuple[bool, bool]
+    homed: bool
+
+
+@dataclass(frozen=True)
+class Observation:
+    state: Reading  # the state that confirmed the last command
+    mark: MarkResult | None = None  # a vision result exposed after it (None: no new frame)
+
+
+@dataclass(frozen=True)
+class Pulse:
+    """Drive (vx, vy) (±1.0 drive units) for one on-time, then 0 V."""
+
+    vx: float
+    vy: float
+    on_s: float = paper.PULSE_ON_S
+
+
+@dataclass(frozen=True)
+class Home:
+    """Find the scales' reference mark."""
+
+
+@dataclass(frozen=True)
+class Wait:
+    why: str
+
+
+@dataclass(frozen=True)
+class Done:
+    result: dict[str, Any]  # for last_result: "op" is the request's verb, "success" True
+    artifact: Any = None  # what the daemon keeps (a matrix, a characterisation), or None
+    message: str = ""  # one line for the event
+
+
+@dataclass(frozen=True)
+class Failed:
+    reason: str
+    result: dict[str, Any] = field(default_factory=dict)  # for last_result
+    artifact: Any = None  # e.g. the failed AlignmentResult
+
+
+Step = Pulse | Home | Wait | Done | Failed
+
+
+class Procedure(Protocol):
+    verb: str  # the request that started it: home, characterize, identify, align
+
+    @property
+    def wants_frame(self) -> bool: ...
+
+    def next(self, obs: Observation) -> Step: ...
+
+
+def _pulse(cmd: PulseCommand) -> Pulse:
+    return Pulse(*cmd.voltages_v)
+
+
+class HomeProcedure:
+    verb = "home"
+    wants_frame = False
+
+    def __init__(self) -> None:
+        self._sent = False
+
+    def next(self, obs: Observation) -> Step:
+        if not self._sent:
+            self._sent = True
+            return Home()
+        if obs.state.homed:
+            return Done({"op": "home", "success": True, "counts": list(obs.state.counts)},
+                        message=f"homed at counts {tuple(obs.state.counts)}")
+        return Wait("finding the reference mark")
+
+
+class CharacterizeProcedure:
+    """The paper's Section 3.1 on whatever stage this is (no camera): ``Done.artifact`` is the
+    ``CharacterizationResult``."""
+
+    verb = "characterize"
+    wants_frame = False
+
+    def __init__(self, planner: CharacterizationPlanner):
+        self._planner = planner
+        self.plan = planner.plan
+
+    @classmethod
+    def paper(cls, repetitions: int = 50, um_per_count: float = paper.ENCODER_UM_PER_COUNT) -> "CharacterizeProcedure":
+        """Table 1's voltages on both axes, ``repetitions`` recorded pulses each."""
+        return cls(CharacterizationPlanner(paper_plan(repetitions), um_per_count))
+
+    def next(self, obs: Observation) -> Step:
+        p = self._planner
+        try:
+            if not p.started:
+                p.start(obs.state)
+            else:
+                p.observe(obs.state)  # the state that confirmed the last pulse
+            cmd = p.next_command()
+            if cmd is not None:
+                return Pulse(cmd.vx, cmd.vy)
+            result: CharacterizationResult = p.result()
+        except CalibrationError as exc:
+            return Failed(f"characterisation failed: {exc}", {"op": self.verb, "success": False})
+        table = {a: [[r.voltage, r.n, r.mean_um, r.sd_um, r.stall_fraction] for r in result.stats[a]]
+                 for a in result.axes}
+        return Done({"op": self.verb, "success": True,
+                     "pulses": self.plan.recorded_pulses + p.return_pulses_total, "table": table},
+                    artifact=result, message=f"characterised in {self.plan.recorded_pulses} recorded pulses")
+
+
+class IdentifyProcedure:
+    """The characteristic-matrix search: ``Done.artifact`` is the ``CharacteristicMatrix``."""
+
+    verb = "identify"
+
+    def __init__(self, stepper: IdentificationStepper):
+        self._stepper = stepper
+
+    @property
+    def wants_frame(self) -> bool:
+        return self._stepper.wants_frame
+
+    def next(self, obs: Observation) -> Step:
+        if any(obs.state.at_min) or any(obs.state.at_max):
+            return Failed("identification failed: the stage hit a travel limit; start nearer the middle",
+                          {"op": self.verb, "success": False})
+        try:
+            out = self._stepper.next(obs.state.counts, obs.mark)
+        except CalibrationError as exc:
+            return Failed(f"identification failed: {exc}", {"op": self.verb, "success": False})
+        if isinstance(out, PulseCommand):
+            return _pulse(out)
+        if isinstance(out, AwaitFrame):
+            return Wait(out.reason)
+        assert isinstance(out, IdentificationResult)
+        m = np.asarray(out.matrix.matrix)
+        return Done({"op": self.verb, "success": True, "pulses": out.pulses, "matrix": m.tolist(),
+                     "residual_rms_px": out.matrix.residual_rms_px,
+                     "condition_number": out.matrix.condition_number},
+                    artifact=out.matrix,
+                    message=f"characteristic matrix identified in {out.pulses} pulses: {m.round(5).tolist()}")
+
+
+class AlignProcedure:
+    """Measure → move → re-measure until the camera says the mark is within tolerance."""
+
+    verb = "align"
+
+    def __init__(self, stepper: AlignmentStepper):
+        self._stepper = stepper
+
+    @property
+    def wants_frame(self) -> bool:
+        return self._stepper.wants_frame
+
+    @property
+    def estimate(self):
+        """The Kalman estimate ((x, y) µm, (sd x, sd y) µm) of the positioning under way, or None."""
+        return self._stepper.estimate
+
+    @property
+    def stepper(self) -> AlignmentStepper:
+        return self._stepper
+
+    def next(self, obs: Observation) -> Step:
+        if any(obs.state.at_min) or any(obs.state.at_max):
+            out = self._stepper.abort("travel limit")
+        else:
+            out = self._stepper.next(obs.state.counts, obs.mark)
+        if isinstance(out, PulseCommand):
+            return _pulse(out)
+        if isinstance(out, AwaitFrame):
+            return Wait(out.reason)
+        assert isinstance(out, AlignmentResult)
+        result = {"op": self.verb, "success": out.success, "reason": out.reason, "pulses": out.pulses,
+                  "iterations": out.iterations,
+                  "residual_nm": [out.residual_um[0] * 1e3, out.residual_um[1] * 1e3],
+                  "residual_px": list(out.residual_px)}
+        if out.success:
+            return Done(result, artifact=out, message=f"aligned: residual {out.residual_um[0] * 1e3:+.1f}, "
+                                                       f"{out.residual_um[1] * 1e3:+.1f} nm in {out.pulses} pulses")
+        return Failed(f"alignment failed: {out.reason} after {out.pulses} pulses", result, artifact=out)
+
+
+# ============================================================================ lock-step runner
+def run_procedure(stage: LockstepStage, procedure: Procedure, locate: Callable[[np.ndarray], MarkResult] | None = None,
+                  on_step: Callable[[Any, Any, Step], None] | None = None, max_steps: int = 1_000_000) -> Done | Failed:
+    """Drive ``procedure`` on ``stage`` in lock-step (one command per step) until it ends.
+
+    ``stage``: ``read()``, ``pulse(vx, vy)`` and ``home()`` returning readings, ``frame()`` ->
+    (image, ...) when the procedure wants the camera; ``locate``: image -> vision result
+    (``daemon.vision.find_fiducial``); ``on_step(reading, mark, step)`` after every step.
+    """
+    reading = stage.read()
+    for _ in range(max_steps):
+        mark = locate(stage.frame()[0]) if (procedure.wants_frame and locate is not None) else None
+        step = procedure.next(Observation(reading, mark))
+        if on_step is not None:
+            on_step(reading, mark, step)
+        if isinstance(step, (Done, Failed)):
+            return step
+        if isinstance(step, Pulse):
+            reading = stage.pulse(step.vx, step.vy)
+        elif isinstance(step, Home):
+            reading = stage.home()
+    return Failed(f"{procedure.verb}: no end after {max_steps} steps", {"op": procedure.verb, "success": False})
+
+
+__all__ = [
+    "AlignProcedure", "CharacterizeProcedure", "Done", "EVENTS", "Failed", "Home", "HomeProcedure",
+    "IdentifyProcedure", "Mode", "ModeMachine", "Observation", "PROCEDURE_MODE", "Procedure", "Pulse",
+    "Refusal", "Refused", "Step", "TRANSITIONS", "Wait", "run_procedure",
+]
