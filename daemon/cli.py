@@ -72,7 +72,7 @@ def cmd_stage(args: argparse.Namespace) -> int:
 def cmd_daemon(args: argparse.Namespace) -> int:
     from daemon.io.daemon_config import load_daemon_config
     from daemon.io.zenoh_session import open_session
-    from daemon.loop import Daemon
+    from daemon.loop import open_daemon
 
     over: dict = {}
     if args.station:
@@ -93,7 +93,7 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     recorder = None
     try:
         recorder = _make_recorder(config)
-        d = Daemon(config, session, recorder=recorder, config_text=text)
+        d = open_daemon(config, session, recorder=recorder, config_text=text)
     except BaseException:
         # a refused calibration file or config: nothing may keep the process alive
         if recorder is not None:

@@ -99,7 +99,7 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
             e = _true_error_nm(truth, tgt, a_true)
             inside = bool(np.all(np.abs(e) <= 20.0))
             ok &= inside
-            meas = np.asarray(r["residual_um"]) * 1e3
+            meas = np.asarray(r["residual_nm"])
             print(f"  {label:>18} {r['pulses']:6d} {r['iterations']:5d} "
                   f"{meas[0]:+7.1f} {meas[1]:+7.1f} {e[0]:+7.1f} {e[1]:+7.1f}  {'yes' if inside else 'NO'}")
         lat = st.get("lateness_ms") or {}

@@ -36,6 +36,7 @@ import tempfile
 import time
 from collections.abc import Mapping
 from pathlib import Path
+from concurrent.futures import Future
 from typing import Any
 
 import numpy as np
@@ -52,6 +53,7 @@ from daemon.control.characterize import (
 from daemon.errors import CalibrationError, NanoalignError
 
 __all__ = [
+    "CalibrationStore",
     "FORMAT",
     "VERSION",
     "KIND_MATRIX",
@@ -427,3 +429,52 @@ def read_calibration_kind(path: str | Path) -> tuple[str, dict[str, Any]]:
     """(kind, meta) of a verified calibration file, without building the object."""
     kind, meta, _ = _load(path, None)
     return kind, meta
+
+
+# -- the daemon's calibration store ----------------------------------------------------------------
+class CalibrationStore:
+    """The daemon's calibration files: read at start, written off the control loop's thread.
+
+    ``load_matrix()`` / ``load_characterization()`` refuse a corrupt file loudly (better no
+    matrix than a wrong one) and return None when there is no file. ``save_*`` validate, then
+    hand the atomic write (and its fsync, which would otherwise sit in a tick) to a worker thread
+    and return a ``Future`` of the path written: the loop polls it without blocking and reports
+    the result only once the file is on disk.
+    """
+
+    def __init__(self, matrix_file: str | Path = "", characterization_file: str | Path = "", station: str = ""):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.matrix_file = Path(matrix_file) if matrix_file else None
+        self.characterization_file = Path(characterization_file) if characterization_file else None
+        self.station = station
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibration-save")
+
+    def load_matrix(self) -> CharacteristicMatrix | None:
+        if self.matrix_file is None or not self.matrix_file.exists():
+            return None
+        return load_characteristic_matrix(self.matrix_file)
+
+    def load_characterization(self) -> CharacterizationResult | None:
+        if self.characterization_file is None or not self.characterization_file.exists():
+            return None
+        return load_characterization(self.characterization_file)
+
+    def save_matrix(self, matrix: CharacteristicMatrix, meta: Mapping[str, Any] | None = None) -> "Future[Path | None]":
+        """Save the matrix (a Future of None when no matrix file is configured: nothing is written)."""
+        check_characteristic_matrix(matrix)
+        if self.matrix_file is None:
+            return self._worker.submit(lambda: None)
+        return self._worker.submit(save_characteristic_matrix, self.matrix_file, matrix, self._meta(meta))
+
+    def save_characterization(self, result: CharacterizationResult,
+                              meta: Mapping[str, Any] | None = None) -> "Future[Path | None]":
+        path = self.characterization_file or Path("nanoalign-characterization.json")
+        return self._worker.submit(save_characterization, path, result, self._meta(meta))
+
+    def _meta(self, meta: Mapping[str, Any] | None) -> dict[str, Any]:
+        return {"station": self.station, **(meta or {})}
+
+    def close(self) -> None:
+        """Write what is queued, then end the worker."""
+        self._worker.shutdown(wait=True)

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from daemon import paper
+from daemon.control.alignment import AlignmentConfig
 from daemon.errors import ConfigError
 from daemon.io.config import ZenohConfig, read_toml
 from daemon.schema import check_rules, load_section, merge, rule
@@ -53,6 +55,11 @@ class AlignConfig:
                               f"below half a count; use stop_on = 'estimate'")
         if self.margin_um >= self.tolerance_um:
             raise ConfigError(f"align.margin_um = {self.margin_um!r}: expected below tolerance_um = {self.tolerance_um!r}")
+
+    def alignment(self) -> AlignmentConfig:
+        """The control core's ``AlignmentConfig``: every field the two share, taken from here."""
+        shared = {f.name for f in dataclasses.fields(AlignmentConfig)} & {f.name for f in dataclasses.fields(self)}
+        return AlignmentConfig(**{name: getattr(self, name) for name in shared})
 
 
 @dataclass(frozen=True)

@@ -89,7 +89,7 @@ def test_align_to_targets_truly_within_20_nm(station: Station) -> None:
         assert st["mode"] == "idle", st["fault"]
         r = st["last_result"]
         assert r["op"] == "align" and r["success"] and r["pulses"] > 0
-        assert np.all(np.abs(r["residual_um"]) <= 0.020)
+        assert np.all(np.abs(r["residual_nm"]) <= 20.0)
         assert np.all(np.abs(_true_error_nm(station.observer, target)) <= 20.0)
 
 

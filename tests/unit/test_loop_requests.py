@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from daemon.errors import ProtocolError
-from daemon.loop import _vision_record, parse_request
+from daemon.io.messages import parse_request
+from daemon.loop import vision_record
 from daemon.sim import SimulatedStage
 from daemon.vision import find_fiducial
 
@@ -51,12 +52,12 @@ def test_vision_record_carries_edges_and_the_thresholded_image() -> None:
     stage = SimulatedStage.from_config({"camera": {"dust_count": 2}}, seed=3)
     image, truth = stage.frame()
     v = find_fiducial(image, keep_intermediates=True)
-    r = _vision_record(5, v, 1.0)
+    r = vision_record(5, v, 1.0)
     assert r.found and r.frame_seq == 5
     d = np.hypot(*(r.edge_points_px - np.asarray(truth.center_px)).T)
     assert np.median(np.abs(d[r.edge_inliers] - truth.radius_px)) < 0.1  # points on the edge
     assert r.binary is not None and r.binary_factor >= 1
-    bare = _vision_record(6, find_fiducial(image), 1.0)
+    bare = vision_record(6, find_fiducial(image), 1.0)
     assert bare.edge_points_px is None and bare.binary is None
 
 

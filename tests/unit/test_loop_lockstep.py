@@ -1,7 +1,7 @@
 """The daemon's own loop on the in-process simulated stage, stepped on a simulated clock.
 
-Deterministic: the same seed gives the same ticks bit for bit. A real Zenoh session (loopback,
-no peers) carries the daemon's status and events; the stage link is the in-process one.
+Deterministic: the same seed gives the same ticks bit for bit. No network: the stage link is the
+in-process one and the operator endpoint the in-memory one.
 """
 
 from __future__ import annotations
@@ -12,14 +12,11 @@ import numpy as np
 import pytest
 
 from daemon import paper
-from daemon.io.config import ZenohConfig
 from daemon.io.daemon_config import load_daemon_config
-from daemon.io.zenoh_session import open_session
-from daemon.loop import Daemon
+from daemon.loop import open_daemon
 from daemon.sim.link import LockstepLink, run_lockstep
 from daemon.sim.stage import load_sim_config
 
-pytestmark = pytest.mark.system
 A = np.asarray(paper.TABLE4_CASE_I)
 
 
@@ -44,9 +41,7 @@ class Ticks:
 
 @pytest.fixture()
 def session() -> Iterator:
-    s = open_session(ZenohConfig())  # loopback only, no peers
-    yield s
-    s.close()
+    yield None  # no network: the daemon runs on its in-process ports
 
 
 def _daemon(session, tmp_path, seed: int, sim: dict | None = None, **daemon_over):
@@ -54,7 +49,7 @@ def _daemon(session, tmp_path, seed: int, sim: dict | None = None, **daemon_over
     cfg, _ = load_daemon_config(None, {"calibration": {"matrix_file": str(tmp_path / "m.json"),
                                                        "characterization_file": ""}, **daemon_over})
     rec = Ticks()
-    d = Daemon(cfg, session, recorder=rec, clock=link.clock.now, stage=link, wall_ns=link.clock.wall_ns)
+    d = open_daemon(cfg, session, stage=link, recorder=rec, clock=link.clock.now, wall_ns=link.clock.wall_ns)
     return d, link, rec
 
 
@@ -74,7 +69,7 @@ def _procedure(session, tmp_path, seed: int):
         run_lockstep(d, link, 2)
         n = run_lockstep(d, link, budget, until=_idle)
         assert n < budget and d.mode == "idle", (op, d.mode, d.fault_reason)
-        results.append(dict(d.last_result))
+        results.append({k: v for k, v in d.last_result.items() if k != "file"})  # the run's own folder
     d.shutdown()
     trace = [(r.tick, r.mode, r.counts, r.command and (r.command.vx, r.command.vy),
               r.vision and r.vision.center_px) for r in rec.ticks]
@@ -90,7 +85,7 @@ def test_same_seed_same_ticks_bit_for_bit(session, tmp_path) -> None:
     ident, align2 = res_a[1], res_a[3]
     assert res_a[2]["success"]
     assert np.max(np.abs(np.asarray(ident["matrix"]) - A)) / np.abs(A).max() < 1e-3
-    assert align2["success"] and np.all(np.abs(align2["residual_um"]) <= 0.020)
+    assert align2["success"] and np.all(np.abs(align2["residual_nm"]) <= 20.0)
     # the TRUE final error of the last alignment, from the simulator's ground truth
     truth = link.stage.truth().mark_center_px
     e_nm = np.linalg.solve(A, np.array([377.0, 250.75]) - np.asarray(truth)) * 1e3
@@ -110,11 +105,11 @@ def test_camera_lost_mid_alignment_faults_after_the_frame_timeout(session, tmp_p
     run_lockstep(d, link, 10)
     assert d.mode == "aligning"
     link.frames_enabled = False
-    lost_at = d._tick
+    lost_at = d.status().tick
     run_lockstep(d, link, 100, until=_idle)
     assert d.mode == "fault" and "camera frames lost" in d.fault_reason
     # the fault comes at the configured timeout (0.5 s = 17 ticks of 30 ms), not before
-    assert 0.5 / 0.03 - 2 <= d._tick - lost_at <= 0.5 / 0.03 + 3
+    assert 0.5 / 0.03 - 2 <= d.status().tick - lost_at <= 0.5 / 0.03 + 3
     assert link.events[-1].kind == "stopped"  # 0 V commanded
     assert any("error: fault: camera frames lost" in e for r in rec.ticks for e in r.events)
 
@@ -139,7 +134,7 @@ def test_each_procedure_reports_its_end_tagged_with_its_request(session, tmp_pat
     d.submit("stop")
     run_lockstep(d, link, 2)
     assert d.mode == "idle"
-    assert d.last_result == {"op": "identifying", "success": False, "reason": "stopped by the operator",
+    assert d.last_result == {"op": "identify", "success": False, "reason": "stopped by the operator",
                              "request": req.id}
 
 

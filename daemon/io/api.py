@@ -1,0 +1,99 @@
+"""The daemon's operator endpoint: requests in (``api/<op>`` queries), status and events out.
+
+``OperatorEndpoint`` is the Zenoh face: one queryable on ``nanoalign/<station>/api/*``, the
+status and event publishers and the daemon's liveliness token, all declared once at start. Its
+query callback only hands the request to ``handle(op, payload)`` and sends the reply: it never
+raises, so every request gets a reply (an unexpected error becomes an error reply).
+
+``LocalEndpoint`` is the same port without a network, for lock-step runs, replays and tests: it
+keeps the newest status and the recent events in memory.
+"""
+
+from __future__ import annotations
+
+import collections
+from collections.abc import Callable
+from typing import Protocol
+
+import zenoh
+
+from daemon.io.keys import StationKeys
+from daemon.io.messages import encode_reply, short
+
+#: (ok, reply body) for (op, payload, sender)
+Handler = Callable[[str, bytes, str], tuple[bool, bytes]]
+
+
+class Endpoint(Protocol):
+    """What the loop needs of its operator endpoint."""
+
+    def publish_status(self, payload: bytes) -> None: ...
+
+    def publish_event(self, payload: bytes) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class OperatorEndpoint:
+    """The daemon on a Zenoh session: ``handle`` answers each query on ``api/<op>``."""
+
+    def __init__(self, session: zenoh.Session, station: str, handle: Handler):
+        self._handle = handle
+        keys = StationKeys(station)
+        self._pub_status = session.declare_publisher(keys.daemon_status)
+        self._pub_event = session.declare_publisher(keys.daemon_event)
+        self._queryable = session.declare_queryable(keys.api("*"), self._on_query)
+        self._token = session.liveliness().declare_token(keys.daemon_alive)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        op = str(query.key_expr).rsplit("/", 1)[-1]
+        with query:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                ok, body = self._handle(op, payload, _sender(query))
+            except Exception as exc:  # never leave a query without a reply
+                ok, body = False, encode_reply(False, error=f"internal error: {short(str(exc), 120)}")
+            if ok:
+                query.reply(query.key_expr, body)
+            else:
+                query.reply_err(body)
+
+    def publish_status(self, payload: bytes) -> None:
+        self._pub_status.put(payload)
+
+    def publish_event(self, payload: bytes) -> None:
+        self._pub_event.put(payload)
+
+    def close(self) -> None:
+        for thing in (self._token, self._queryable, self._pub_event, self._pub_status):
+            try:
+                thing.undeclare()
+            except Exception:  # the session may already be closed
+                pass
+
+
+def _sender(query: zenoh.Query) -> str:
+    """Who sent the query, as far as Zenoh tells (its source session id), else ''."""
+    info = getattr(query, "source_info", None)
+    zid = getattr(info, "source_id", None) if info is not None else None
+    return str(zid) if zid is not None else ""
+
+
+class LocalEndpoint:
+    """An in-process endpoint: the newest status and the last ``keep`` events, no network."""
+
+    def __init__(self, keep: int = 1000):
+        self.status: bytes | None = None
+        self.events: collections.deque[bytes] = collections.deque(maxlen=keep)
+
+    def publish_status(self, payload: bytes) -> None:
+        self.status = payload
+
+    def publish_event(self, payload: bytes) -> None:
+        self.events.append(payload)
+
+    def close(self) -> None:
+        pass
+
+
+__all__ = ["Endpoint", "Handler", "LocalEndpoint", "OperatorEndpoint"]

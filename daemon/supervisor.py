@@ -1,0 +1,145 @@
+"""The daemon's watchdog over the stage, pure: is the stage there, did it do what it was told?
+
+Each tick the loop asks ``Supervisor.check(...)`` before a procedure may decide. The answer is
+
+- ``Fault(reason)``: put the stage at 0 V and latch the fault; the reason names the real cause
+  (stage gone, camera frames lost, a command refused or not executed, a stall, a travel limit);
+- ``Pending()``: the last command is not confirmed yet, decide nothing this tick;
+- ``Ready(confirmed)``: decide; ``confirmed`` is True on the tick a command was confirmed.
+
+A pulse counts only once a stage state confirms it (``cmd_seq`` >= its seq and the output back
+at 0 V); a pulse the stage dropped (expired, queue full) is, to the procedure, a pulse that did
+not move, like a stall. Consecutive non-zero pulses that move no axis are a stall fault. The
+supervisor reads no clock and holds no socket: times and states are handed in.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+
+class Faults(Protocol):
+    """The thresholds (``daemon.io.daemon_config.FaultConfig``)."""
+
+    stage_timeout_s: float
+    frame_timeout_s: float
+    command_timeout_s: float
+    stall_pulses: int
+
+
+@dataclass(frozen=True)
+class Fault:
+    reason: str
+
+
+@dataclass(frozen=True)
+class Pending:
+    pass
+
+
+@dataclass(frozen=True)
+class Ready:
+    confirmed: bool = False  # a command was confirmed this tick
+
+
+Verdict = Fault | Pending | Ready
+
+#: stage drop kinds that mean "not executed, no harm": the procedure treats the pulse as a stall
+_BENIGN_DROPS = ("expired",)
+
+
+@dataclass
+class _Sent:
+    seq: int
+    sent_at_s: float
+    counts: tuple[int, int] | None
+    moves: bool  # a non-zero pulse (a zero pulse is a hold and cannot stall)
+
+
+@dataclass
+class Supervisor:
+    faults: Faults
+    pending: _Sent | None = None
+    confirmed_stamp_ns: int = 0  # the stage state that confirmed the last command
+    confirmed_at_s: float = float("-inf")  # when the loop saw that confirmation (its clock)
+    stalled_pulses: int = 0
+    warnings: list[str] = field(default_factory=list)  # said this tick (dropped pulses)
+
+    def sent(self, seq: int, now_s: float, counts: tuple[int, int] | None = None, moves: bool = False) -> None:
+        """A command went out: wait for its confirmation before the next decision."""
+        self.pending = _Sent(seq, now_s, counts, moves)
+
+    def clear(self) -> None:
+        """Stop or fault: nothing is pending any more; a new procedure starts its stall count afresh."""
+        self.pending = None
+        self.stalled_pulses = 0
+
+    def stage_verdict(self, now_wall_ns: int, state: Any, alive: bool) -> Fault | None:
+        """Is the stage there at all (its token, and a state not older than ``stage_timeout_s``)?"""
+        if state is None or not alive:
+            return Fault("stage gone (no liveliness token)" if not alive else "stage gone (no state received)")
+        age_s = (now_wall_ns - state.stamp_ns) * 1e-9
+        if age_s > self.faults.stage_timeout_s:
+            return Fault(f"stage gone (no state for {age_s:.2f} s)")
+        return None
+
+    def check(self, now_s: float, now_wall_ns: int, state: Any, alive: bool, frame_age_s: float | None,
+              dropped: Callable[[int], Any]) -> Verdict:
+        """The verdict for a tick of a running procedure.
+
+        ``frame_age_s``: time since the newest frame (None when the procedure needs no camera);
+        ``dropped(seq)``: the stage's event that dropped command ``seq``, or None.
+        """
+        self.warnings = []
+        gone = self.stage_verdict(now_wall_ns, state, alive)
+        if gone is not None:
+            return gone
+        if frame_age_s is not None and frame_age_s > self.faults.frame_timeout_s:
+            return Fault(f"camera frames lost (none for {frame_age_s:.2f} s)")
+        confirmed = False
+        if self.pending is not None:
+            p = self.pending
+            drop = dropped(p.seq)
+            if state.cmd_seq >= p.seq and tuple(state.output_v) == (0.0, 0.0):
+                self.pending = None
+                self.confirmed_stamp_ns, self.confirmed_at_s = state.stamp_ns, now_s
+                confirmed = True
+                stall = self._account_motion(p, tuple(state.counts))
+                if stall is not None:
+                    return stall
+            elif drop is not None:
+                if drop.kind not in _BENIGN_DROPS:
+                    # refused for a reason the daemon cannot fix by pulsing again (not the owner,
+                    # stale sequence, queue full, malformed): say what the stage said
+                    return Fault(f"stage refused command {p.seq} ({drop.kind}: {drop.message})")
+                self.pending = None
+                self.confirmed_stamp_ns, self.confirmed_at_s = state.stamp_ns, now_s
+                confirmed = True
+                self.warnings.append(f"pulse {p.seq} not executed by the stage ({drop.kind}: {drop.message})")
+            elif now_s - p.sent_at_s > self.faults.command_timeout_s:
+                return Fault(f"stage did not confirm command {p.seq} within {self.faults.command_timeout_s} s "
+                             f"(its state says cmd_seq {state.cmd_seq}, output {list(state.output_v)} V)")
+            else:
+                return Pending()
+        if state.fault:
+            return Fault(f"stage fault: {state.fault}")
+        if any(state.at_min) or any(state.at_max):
+            return Fault(f"travel limit reached (at_min={tuple(state.at_min)}, at_max={tuple(state.at_max)})")
+        return Ready(confirmed)
+
+    def _account_motion(self, sent: _Sent, counts: tuple[int, int]) -> Fault | None:
+        """Count non-zero pulses that moved nothing; a run of them is a stall fault."""
+        if sent.counts is None or not sent.moves:
+            return None
+        if counts == tuple(sent.counts):
+            self.stalled_pulses += 1
+            if self.stalled_pulses >= self.faults.stall_pulses:
+                return Fault(f"stall: {self.stalled_pulses} pulses without motion at counts {counts}")
+        else:
+            self.stalled_pulses = 0
+        return None
+
+
+__all__ = ["Fault", "Faults", "Pending", "Ready", "Supervisor", "Verdict"]
