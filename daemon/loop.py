@@ -21,7 +21,6 @@ tick decides lives in ``daemon.procedures`` and ``daemon.supervisor``.
 from __future__ import annotations
 
 import collections
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -36,24 +35,21 @@ from daemon.control import CharacteristicMatrix, IdentificationStepper, StepMode
 from daemon.control.alignment import AlignmentStepper
 from daemon.control.characterize import CharacterizationPlanner, CharacterizationResult, paper_plan
 from daemon.control.factory import make_positioner_factory
+from daemon.admission import Admission, image_size
 from daemon.errors import NanoalignError
 from daemon.io.api import Endpoint, LocalEndpoint, OperatorEndpoint
 from daemon.io.calibration import CalibrationStore
 from daemon.io.clock import Deadlines
 from daemon.io.daemon_config import DaemonConfig
 from daemon.io.messages import (
-    START_OPS,
     Event,
     Request,
     Status,
     encode_daemon_event,
-    encode_reply,
     encode_status,
-    parse_request,
 )
 from daemon.io.systemd import Notifier
 from daemon.procedures import (
-    PROCEDURE_MODE,
     AlignProcedure,
     CharacterizeProcedure,
     Done,
@@ -61,7 +57,6 @@ from daemon.procedures import (
     Home,
     HomeProcedure,
     IdentifyProcedure,
-    Mode,
     ModeMachine,
     Observation,
     Procedure,
@@ -71,9 +66,6 @@ from daemon.records import CommandRecord, StaticRecord, TickRecord, VisionRecord
 from daemon.supervisor import Fault, Pending, Supervisor
 from daemon.vision import FiducialResult, find_fiducial
 from daemon.vision.overlay import display_overlay
-
-MAX_QUEUED_REQUESTS = 64
-
 
 class StageLink(Protocol):
     """What the loop needs of a stage link (``daemon.io.stage_client.StageClient``, ``LockstepLink``)."""
@@ -123,31 +115,22 @@ class Daemon:
         self.target_px: tuple[float, float] | None = None
         self.counters = collections.Counter[str]()
         self.lateness_ms: collections.deque[float] = collections.deque(maxlen=2000)  # ~1 min of ticks
-        self._requests: collections.deque[Request] = collections.deque()
-        self._lock = threading.Lock()  # requests arrive on the endpoint's thread
-        self._request_id = 0
-        self._stopping = False  # a stop arrived: no pulse may leave until the tick has taken it
+        self.admission = Admission(self)  # requests arrive on the endpoint's thread
         self._stop = threading.Event()
         self._procedure: Procedure | None = None
         self._procedure_request = 0
-        self._failed_result: dict[str, Any] = {}  # a failing procedure's result, for its fault
-        self._saving: tuple[Any, Done] | None = None  # a calibration being written, and its result
+        self._saving: Saving | None = None  # a calibration being written, and its result
         self._supervisor = Supervisor(config.faults)
-        self._used_frame_seq = self._last_frame_seq = -1
+        self._last_frame_seq = -1
         self._last_frame_t = ports.clock()
         self._stage_was_alive = False
         self._events: list[str] = []
-        self._last_vision: FiducialResult | None = None
+        self.mark: FiducialResult | None = None  # the newest vision result
         self._tick = 0
         self._timer = Deadlines(config.period_s, clock=ports.clock)
         self.matrix: CharacteristicMatrix | None = ports.calibration.load_matrix()
-        char = ports.calibration.load_characterization()
-        self.models_source = str(ports.calibration.characterization_file) if char else "Table 1 (paper)"
-        models = (char.to_step_model("x"), char.to_step_model("y")) if char else (StepModel.paper("x"),
-                                                                                     StepModel.paper("y"))
-        self._align_factory = AlignFactory(config, models)
-        # the search's moves are known from the encoder; 50 nm is plenty for identification
-        self._identify_factory = paper_positioner_factory(0.05)
+        self.align_factory = AlignFactory(config, ports.calibration.load_characterization(),
+                                          str(ports.calibration.characterization_file))
 
     @property
     def mode(self) -> str:
@@ -157,84 +140,13 @@ class Daemon:
     def fault_reason(self) -> str:
         return self.modes.fault_reason
 
-    # ------------------------------------------------------------------ requests (any thread)
-    def handle(self, op: str, payload: bytes = b"", who: str = "") -> tuple[bool, bytes]:
-        """The endpoint's handler: (ok, reply). ``status`` is answered at once."""
-        if op == "status":
-            return True, encode_status(self.status())
-        try:
-            req = self.submit(op, payload, who)
-        except NanoalignError as exc:
-            self.counters["requests_refused"] += 1
-            return False, encode_reply(False, error=str(exc))
-        return True, encode_reply(True, request=req.id, op=op)
-
     def submit(self, op: str, payload: bytes = b"", who: str = "") -> Request:
         """Validate a request and queue it for the next tick, or raise NanoalignError saying why not
         (a refused request changes nothing). ``stop`` acts at once: 0 V now, whatever is queued."""
-        with self._lock:
-            req = parse_request(op, payload, self._request_id + 1, who)
-            if req.op == "stop":
-                self._stopping = True
-                self.stage.stop()
-            else:
-                self._check_acceptable(req)
-            self._request_id = req.id
-            self._requests.append(req)
-            return req
+        return self.admission.submit(op, payload, who)
 
-    def _check_acceptable(self, req: Request) -> None:
-        if len(self._requests) >= MAX_QUEUED_REQUESTS:
-            raise NanoalignError(f"request queue full ({MAX_QUEUED_REQUESTS} waiting): try again")
-        starting = next((r for r in self._requests if r.op in START_OPS), None)
-        if req.op in START_OPS and starting is not None:
-            raise NanoalignError(f"busy: request {starting.id} ({starting.op}) starts at the next tick; "
-                                 f"send stop first")
-        event = req.op if req.op in PROCEDURE_MODE or req.op in ("target", "reset") else None
-        why = self.modes.refusal(event) if event else None
-        if why is not None:
-            raise NanoalignError(why)
-        if req.op in START_OPS and not self.stage.alive:
-            raise NanoalignError("the stage is not up (no liveliness token): start it first")
-        if req.op == "align" and self.matrix is None:
-            raise NanoalignError("no characteristic matrix: run identify first")
-        if req.op == "align" and req.target_px is None and self.target_px is None:
-            raise NanoalignError("no target point yet (no camera frame seen): give target_px")
-        if req.target_px is not None:
-            self._check_target(req.target_px)
-
-    def _check_target(self, target_px: tuple[float, float]) -> None:
-        w, h = self._image_size()
-        x, y = target_px
-        if not (0 <= x <= w - 1 and 0 <= y <= h - 1):
-            raise NanoalignError(f"target_px = [{x}, {y}]: outside the {w}x{h} image")
-        v = self._last_vision
-        r = v.radius_px if v is not None and v.found and math.isfinite(v.radius_px) else 0.0
-        if not (r <= x <= w - 1 - r and r <= y <= h - 1 - r):
-            raise NanoalignError(f"target_px = [{x}, {y}]: the mark (radius {r:.0f} px) would leave the "
-                                 f"{w}x{h} image; keep the target at least {r:.0f} px from its edges")
-
-    def _image_size(self) -> tuple[int, int]:
-        f = self.stage.frame
-        return (f.image.shape[1], f.image.shape[0]) if f is not None else (paper.CAMERA_WIDTH_PX,
-                                                                          paper.CAMERA_HEIGHT_PX)
-
-    # ------------------------------------------------------------------ status and events
     def status(self) -> Status:
-        st, v = self.stage.state, self._last_vision
-        lat = sorted(self.lateness_ms)
-        return Status(
-            software=f"nanoalign {__version__}", station=self.config.station, mode=self.mode,
-            fault=self.fault_reason, tick=self._tick, stage_alive=bool(self.stage.alive),
-            counts=tuple(st.counts) if st else None, homed=st.homed if st else False, target_px=self.target_px,
-            matrix=tuple(map(tuple, np.asarray(self.matrix.matrix).tolist())) if self.matrix else None,
-            step_models=self.models_source,
-            mark={"found": v.found, "reason": v.reason, "center_px": list(v.center_px) if v.found else None,
-                  "radius_px": v.radius_px if v.found else None} if v else None,
-            last_result=self.last_result,
-            lateness_ms={"p50": lat[len(lat) // 2], "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))]}
-            if lat else None,
-            overruns=self._timer.overruns, counters=dict(self.counters))
+        return daemon_status(self)
 
     def _event(self, level: str, message: str) -> None:
         self._events.append(f"{level}: {message}")
@@ -244,28 +156,24 @@ class Daemon:
             Event(level=level, message=message, mode=self.mode, tick=self._tick, stamp_ns=self.ports.wall_ns())))
 
     def _fire(self, event: str, why: str, reason: str = "") -> None:
-        old, new = self.modes.fire(event, reason)
-        if new is not old and event != "fault":
-            self._event("info", f"mode {new}: {why}")
+        if self.modes.fire(event, reason)[0] is not self.modes.mode and event != "fault":
+            self._event("info", f"mode {self.modes.mode}: {why}")
 
-    def fault(self, reason: str) -> None:
-        """Drive 0 V, latch ``fault`` with its reason and say so."""
-        try:
-            self.stage.stop()
-        except Exception:  # the link may be gone; the stage's dead-man covers us then
-            pass
+    def fault(self, reason: str, result: dict[str, Any] | None = None) -> None:
+        """Drive 0 V, latch ``fault`` with its reason and say so; a running procedure ends with
+        ``result`` (what it had found) and the reason."""
+        _quietly(self.stage.stop)  # the link may be gone; the stage's dead-man covers us then
         if self._procedure is not None:
             self._saving = None
-            self._end({"success": False, "reason": reason, **self._failed_result}, None)
+            self._end({"success": False, "reason": reason, **(result or {})}, None)
         self._supervisor.clear()
         self._fire("fault", reason, reason)
         self._event("error", f"fault: {reason}; stage commanded to 0 V")
 
     def _end(self, result: dict[str, Any], event: tuple[str, str] | None) -> None:
         """End the running procedure with ``result`` (its op the verb, tagged with its request)."""
-        verb = self._procedure.verb if self._procedure is not None else result.get("op", "")
-        self.last_result = {**result, "op": verb, "request": self._procedure_request}
-        self._procedure, self._failed_result = None, {}
+        self.last_result = {**result, "op": self._procedure.verb, "request": self._procedure_request}  # type: ignore[union-attr]
+        self._procedure = None
         if event is not None:
             self._fire(*event)
 
@@ -276,7 +184,7 @@ class Daemon:
     def run(self, max_ticks: int | None = None) -> None:
         """Tick on absolute deadlines until ``request_stop()`` (or ``max_ticks``)."""
         if self.ports.recorder is not None:
-            self.ports.recorder.log_static(self._static_record())
+            self.ports.recorder.log_static(static_record(self))
         self._timer.start()
         self.ports.notifier.ready(f"station {self.config.station}: idle")
         while not self._stop.is_set() and (max_ticks is None or self._tick < max_ticks):
@@ -287,17 +195,11 @@ class Daemon:
         """Stop the stage (0 V), withdraw the endpoint, write pending calibration, close the
         recorder: nothing recorded is lost."""
         self.ports.notifier.stopping()
-        try:
-            self.stage.stop()
-        except Exception:
-            pass
+        _quietly(self.stage.stop)  # the link may be gone already: the stage's dead-man covers that
         self._event("info", "daemon shutting down: stage commanded to 0 V")
-        self.ports.endpoint.close()
-        self.stage.close()
-        self.ports.calibration.close()
-        if self.ports.recorder is not None:
-            self.ports.recorder.close()
-        self.ports.notifier.close()
+        for close in (self.ports.endpoint.close, self.stage.close, self.ports.calibration.close,
+                      self.ports.recorder.close if self.ports.recorder else None, self.ports.notifier.close):
+            _quietly(close)
 
     def tick(self, lateness_s: float = 0.0) -> TickRecord:
         """One tick: read -> sense -> decide -> act -> record."""
@@ -323,20 +225,15 @@ class Daemon:
         if frame is None or frame.seq == self._last_frame_seq:
             return None, None
         self._last_frame_seq, self._last_frame_t = frame.seq, t0
-        if self.target_px is None:
-            t = self.config.align.target_px
-            h, w = frame.image.shape[:2]
+        if self.target_px is None:  # the configured target, else the frame's centre
+            t, (h, w) = self.config.align.target_px, frame.image.shape[:2]
             self.target_px = (t[0], t[1]) if t else ((w - 1) / 2.0, (h - 1) / 2.0)
-        a = time.perf_counter()
         # intermediates only for frames whose image is recorded: they are for display
         keep = self.ports.recorder is not None and self.ports.recorder.wants_image()
-        try:
-            vision = find_fiducial(frame.image, self.config.vision, keep_intermediates=keep)
-        except Exception as exc:  # an odd frame must not end the process
-            self.counters["vision_errors"] += 1
-            vision = FiducialResult(found=False, reason=f"vision error: {type(exc).__name__}: {exc}")
-        self._last_vision = vision
-        return vision, vision_record(frame.seq, vision, (time.perf_counter() - a) * 1e3)
+        vision, vrec = locate(frame, self.config.vision, keep)
+        self.counters["vision_errors"] += vision.reason.startswith("vision error")
+        self.mark = vision
+        return vision, vrec
 
     def _decide(self, now: float, state, frame, vision: FiducialResult | None):
         """The command (Pulse or Home) to send this tick, or None."""
@@ -355,10 +252,7 @@ class Daemon:
         return None
 
     def _take_requests(self, state) -> None:
-        with self._lock:
-            requests, self._requests = list(self._requests), collections.deque()
-            self._stopping = False
-        for req in requests:
+        for req in self.admission.take():
             if req.op == "stop":
                 self._supervisor.clear()
                 if self._procedure is not None:
@@ -378,86 +272,59 @@ class Daemon:
                 self._start(req, state)
 
     def _start(self, req: Request, state) -> None:
-        upc = state.um_per_count if state else paper.ENCODER_UM_PER_COUNT
-        if req.op == "home":
-            self._procedure, why = HomeProcedure(), "going to the reference mark"
-        elif req.op == "characterize":
-            plan = paper_plan(req.repetitions or 50)
-            self._procedure = CharacterizeProcedure(CharacterizationPlanner(plan, upc))
-            why = f"characterising the motors: {plan.recorded_pulses} recorded pulses"
-        elif req.op == "identify":
-            self._procedure = IdentifyProcedure(IdentificationStepper(self._identify_factory, frames_per_point=2,
-                                                                      um_per_count=upc))
-            why = "characteristic-matrix search"
-        else:
-            if req.target_px is not None:
-                self.target_px = req.target_px
-            assert self.matrix is not None and self.target_px is not None  # checked at admission
-            self._procedure = AlignProcedure(AlignmentStepper(self.matrix, self.target_px, self._align_factory.get(),
-                                                              self.config.align.alignment(), um_per_count=upc))
-            why = f"to target {self.target_px} px"
+        if req.op == "align" and req.target_px is not None:
+            self.target_px = req.target_px
+        self._procedure, why = make_procedure(self, req, state.um_per_count if state else paper.ENCODER_UM_PER_COUNT)
         self._procedure_request = req.id
         self._supervisor.clear()
-        self._used_frame_seq = self._last_frame_seq  # only frames from now on
+        self._supervisor.used_frame_seq = self._last_frame_seq  # only frames from now on
         self._fire(req.op, why)
 
     def _step(self, now: float, state, frame, vision):
         proc = self._procedure
-        needs_camera = isinstance(proc, (IdentifyProcedure, AlignProcedure))
-        verdict = self._supervisor.check(now, self.ports.wall_ns(), state, bool(self.stage.alive),
-                                         now - self._last_frame_t if needs_camera else None, self.stage.dropped)
+        frame_age_s = now - self._last_frame_t if isinstance(proc, (IdentifyProcedure, AlignProcedure)) else None
+        verdict = self._supervisor.check(now, self.ports.wall_ns(), state, bool(self.stage.alive), frame_age_s,
+                                         self.stage.dropped)
         for w in self._supervisor.warnings:
             self._event("warn", w)
         if isinstance(verdict, Fault):
             raise NanoalignError(verdict.reason)
         if isinstance(verdict, Pending):
             return None
-        # a frame is evidence only if exposed after the confirming state, and used once
-        mark = None
-        if (vision is not None and frame.seq > self._used_frame_seq
-                and frame.stamp_ns > self._supervisor.confirmed_stamp_ns):
-            mark, self._used_frame_seq = vision, frame.seq
-        if (mark is None and proc.wants_frame
-                and now - self._supervisor.confirmed_at_s < self.config.align.wait_for_frame_s):
-            # visual servoing: decide on the camera's view of the completed pulse, not on the
-            # encoder alone; a frame exposed after the confirmation is at most a frame period away
+        mark = self._supervisor.evidence(frame, vision)
+        if mark is None and proc.wants_frame and self._supervisor.frame_due(now, self.config.align.wait_for_frame_s):
             return None
         out = proc.next(Observation(state, mark))
         if isinstance(out, Done):
             self._finished(out)
             return None
         if isinstance(out, Failed):
-            self._failed_result = out.result
-            raise NanoalignError(out.reason)
+            self.fault(out.reason, out.result)
+            return None
         return out if isinstance(out, (Pulse, Home)) else None
 
     def _finished(self, done: Done) -> None:
         """A procedure is done: keep what it found; a calibration is reported once it is on disk."""
+        store = self.ports.calibration
         if isinstance(self._procedure, IdentifyProcedure):
             self.matrix = done.artifact
-            self._saving = (self.ports.calibration.save_matrix(done.artifact, {"pulses": done.result["pulses"]}), done)
+            self._saving = Saving(store.save_matrix(done.artifact, {"pulses": done.result["pulses"]}), done)
         elif isinstance(self._procedure, CharacterizeProcedure):
-            self._align_factory.rebuild((done.artifact.to_step_model("x"), done.artifact.to_step_model("y")))
-            self._saving = (self.ports.calibration.save_characterization(done.artifact),
-                            Done(done.result, done.artifact, f"{done.message}; its step models now drive the controllers"))
+            self.align_factory.rebuild(done.artifact)
+            self._saving = Saving(store.save_characterization(done.artifact), done)
         else:
             self._end(done.result, ("done", done.message))
 
     def _saved(self) -> None:
         """End the procedure whose calibration file is being written, once it is (or failed)."""
-        future, done = self._saving  # type: ignore[misc]
-        if not future.done():
+        result = self._saving.poll()  # type: ignore[union-attr]
+        if result is None:
             return
-        self._saving = None
-        result = dict(done.result)
-        try:
-            path = future.result()
-            result["file"] = str(Path(path).resolve()) if path else ""
-        except Exception as exc:  # kept in memory, not on disk: say so, the result says so too
-            result["file"], result["save_error"] = "", str(exc)
-            self._event("error", f"could not save the calibration: {exc}")
+        done, self._saving = self._saving.done, None  # type: ignore[union-attr]
+        if "save_error" in result:
+            self._event("error", f"could not save the calibration: {result['save_error']}")
         if isinstance(done.artifact, CharacterizationResult):
-            self.models_source = result["file"] or "characterisation (not saved)"
+            self.align_factory.source = result["file"] or "characterisation (not saved)"
         self._end(result, ("done", done.message))
 
     def _act(self, step, state, t0: float) -> CommandRecord | None:
@@ -465,8 +332,8 @@ class Daemon:
             return None
         ttl_s = self.config.faults.pulse_ttl_s
         try:
-            with self._lock:
-                if self._stopping:  # a stop arrived during this tick: it wins
+            with self.admission.lock:
+                if self.admission.stopping:  # a stop arrived during this tick: it wins
                     return None
                 if isinstance(step, Home):
                     seq = self.stage.send("home")
@@ -481,26 +348,52 @@ class Daemon:
 
     def _record(self, t0, lateness_s, state, frame, vision, vrec, crec) -> TickRecord:
         rec = tick_record(self, t0, lateness_s, state, frame, vision, vrec, crec)
-        try:
-            if self.ports.recorder is not None:
-                self.ports.recorder.log_tick(rec)
-            if self._tick % self.config.status_every == 0:
-                self.ports.endpoint.publish_status(encode_status(self.status()))
-        except Exception as exc:  # a recorder or publisher fault never stops the loop
+        if not publish(self, rec):
             self.counters["record_errors"] += 1
             if self.counters["record_errors"] == 1:
-                self._event("warn", f"recording/status failed (counted from now on): {type(exc).__name__}: {exc}")
+                self._event("warn", "recording or status publication failed (counted from now on)")
         return rec
 
-    def _static_record(self) -> StaticRecord:
-        st = self.stage.state
-        return StaticRecord(
-            station=self.config.station, period_s=self.config.period_s, image_size_px=self._image_size(),
-            um_per_count=st.um_per_count if st else paper.ENCODER_UM_PER_COUNT,
-            stage_from_image=tuple(map(tuple, np.linalg.inv(np.asarray(self.matrix.matrix)).tolist()))
-            if self.matrix else None,
-            target_px=self.target_px, tolerance_um=self.config.align.tolerance_um,
-            controller=self.config.align.controller, config_toml=self.config_text)
+
+def publish(d: Daemon, rec: TickRecord) -> bool:
+    """Hand the tick to the recorder and publish the status; False when either failed (a
+    recorder or publisher fault never stops the loop)."""
+    try:
+        if d.ports.recorder is not None:
+            d.ports.recorder.log_tick(rec)
+        if rec.tick % d.config.status_every == 0:
+            d.ports.endpoint.publish_status(encode_status(d.status()))
+        return True
+    except Exception:
+        return False
+
+
+def _quietly(fn: Callable[[], Any] | None) -> None:
+    """Call ``fn`` for its effect on the way down; an error there must not hide the first one."""
+    try:
+        if fn is not None:
+            fn()
+    except Exception:
+        pass
+
+
+class Saving:
+    """A finished procedure whose calibration file is being written (a ``Future`` of its path)."""
+
+    def __init__(self, future: Any, done: Done):
+        self.future, self.done = future, done
+
+    def poll(self) -> dict[str, Any] | None:
+        """The procedure's result with ``file`` (or ``save_error``) once written, else None."""
+        if not self.future.done():
+            return None
+        result = dict(self.done.result)
+        try:
+            path = self.future.result()
+            result["file"] = str(Path(path).resolve()) if path else ""
+        except Exception as exc:  # kept in memory, not on disk: the result says so
+            result["file"], result["save_error"] = "", str(exc)
+        return result
 
 
 class AlignFactory:
@@ -508,9 +401,13 @@ class AlignFactory:
     policy (seconds): that is done off the loop's thread and swapped in when ready; until then
     the previous factory stays in use."""
 
-    def __init__(self, config: DaemonConfig, models: tuple[StepModel, StepModel]):
+    def __init__(self, config: DaemonConfig, characterization: CharacterizationResult | None = None,
+                 source: str = ""):
+        """Step models from ``characterization`` (read from ``source``) when there is one, else
+        the paper's Table 1."""
         self._align = config.align
-        self._factory = self._build(models)
+        self.source = source if characterization is not None else "Table 1 (paper)"
+        self._factory = self._build(step_models(characterization))
 
     def _build(self, models):
         a = self._align
@@ -520,9 +417,9 @@ class AlignFactory:
     def get(self):
         return self._factory
 
-    def rebuild(self, models: tuple[StepModel, StepModel]) -> None:
+    def rebuild(self, characterization: CharacterizationResult) -> None:
         def build() -> None:
-            self._factory = self._build(models)
+            self._factory = self._build(step_models(characterization))
 
         if self._align.controller == "dp":
             threading.Thread(target=build, name="dp-solve", daemon=True).start()
@@ -530,10 +427,64 @@ class AlignFactory:
             build()
 
 
+def daemon_status(d: Daemon) -> Status:
+    """The daemon's status as published (docs/api.md)."""
+    st, v = d.stage.state, d.mark
+    lat = sorted(d.lateness_ms)
+    return Status(
+        software=f"nanoalign {__version__}", station=d.config.station, mode=d.mode,
+        fault=d.fault_reason, tick=d._tick, stage_alive=bool(d.stage.alive),
+        counts=tuple(st.counts) if st else None, homed=st.homed if st else False, target_px=d.target_px,
+        matrix=tuple(map(tuple, np.asarray(d.matrix.matrix).tolist())) if d.matrix else None,
+        step_models=d.align_factory.source,
+        mark={"found": v.found, "reason": v.reason, "center_px": list(v.center_px) if v.found else None,
+              "radius_px": v.radius_px if v.found else None} if v else None,
+        last_result=d.last_result,
+        lateness_ms={"p50": lat[len(lat) // 2], "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))]}
+        if lat else None,
+        overruns=d._timer.overruns, counters=dict(d.counters))
+
+
+def static_record(d: Daemon) -> StaticRecord:
+    """The run's constants, logged once: configuration and calibration."""
+    st = d.stage.state
+    return StaticRecord(
+        station=d.config.station, period_s=d.config.period_s, image_size_px=image_size(d.stage.frame),
+        um_per_count=st.um_per_count if st else paper.ENCODER_UM_PER_COUNT,
+        stage_from_image=tuple(map(tuple, np.linalg.inv(np.asarray(d.matrix.matrix)).tolist()))
+        if d.matrix else None,
+        target_px=d.target_px, tolerance_um=d.config.align.tolerance_um,
+        controller=d.config.align.controller, config_toml=d.config_text)
+
+
+def make_procedure(d: Daemon, req: Request, um_per_count: float) -> tuple[Procedure, str]:
+    """The procedure a start request asks for, and the line that says what it does."""
+    if req.op == "home":
+        return HomeProcedure(), "going to the reference mark"
+    if req.op == "characterize":
+        plan = paper_plan(req.repetitions or 50)
+        return (CharacterizeProcedure(CharacterizationPlanner(plan, um_per_count)),
+                f"characterising the motors: {plan.recorded_pulses} recorded pulses")
+    if req.op == "identify":
+        # the search's moves are known from the encoder; 50 nm is plenty for identification
+        stepper = IdentificationStepper(paper_positioner_factory(0.05), frames_per_point=2, um_per_count=um_per_count)
+        return IdentifyProcedure(stepper), "characteristic-matrix search"
+    assert d.matrix is not None and d.target_px is not None  # checked at admission
+    stepper = AlignmentStepper(d.matrix, d.target_px, d.align_factory.get(), d.config.align.alignment(),
+                               um_per_count=um_per_count)
+    return AlignProcedure(stepper), f"to target {d.target_px} px"
+
+
+def step_models(characterization: CharacterizationResult | None) -> tuple[StepModel, StepModel]:
+    if characterization is None:
+        return (StepModel.paper("x"), StepModel.paper("y"))
+    return (characterization.to_step_model("x"), characterization.to_step_model("y"))
+
+
 def tick_record(d: Daemon, t0, lateness_s, state, frame, vision, vrec, crec) -> TickRecord:
     """One record of everything the tick read, sensed, decided and did."""
     error_um = None
-    v = d._last_vision
+    v = d.mark
     if v is not None and v.found and d.matrix and d.target_px:
         e = d.matrix.stage_from_image(np.asarray(d.target_px) - np.asarray(v.center_px))
         error_um = (float(e[0]), float(e[1]))
@@ -549,6 +500,17 @@ def tick_record(d: Daemon, t0, lateness_s, state, frame, vision, vrec, crec) -> 
         vision=vrec, target_px=d.target_px, error_um=error_um,
         estimate_um=est[0] if est else None, estimate_sd_um=est[1] if est else None,
         command=crec, events=tuple(d._events))
+
+
+def locate(frame, config, keep_intermediates: bool) -> tuple[FiducialResult, VisionRecord]:
+    """Vision on one frame, contained: an exception is a result with ``found=False`` and a
+    reason starting "vision error", never the end of the process."""
+    a = time.perf_counter()
+    try:
+        vision = find_fiducial(frame.image, config, keep_intermediates=keep_intermediates)
+    except Exception as exc:  # an odd frame must not end the process
+        vision = FiducialResult(found=False, reason=f"vision error: {type(exc).__name__}: {exc}")
+    return vision, vision_record(frame.seq, vision, (time.perf_counter() - a) * 1e3)
 
 
 def vision_record(frame_seq: int, v: FiducialResult, elapsed_ms: float) -> VisionRecord:
@@ -579,7 +541,8 @@ def open_daemon(config: DaemonConfig, session=None, *, stage: StageLink | None =
         calibration.close()
         raise
     if session is not None:
-        ports.endpoint = OperatorEndpoint(session, config.station, d.handle)
+        ports.endpoint = OperatorEndpoint(session, config.station, submit=d.submit, status=d.status,
+                                          refused=lambda: d.counters.update(["requests_refused"]))
     return d
 
 

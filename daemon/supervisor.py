@@ -65,6 +65,7 @@ class Supervisor:
     confirmed_stamp_ns: int = 0  # the stage state that confirmed the last command
     confirmed_at_s: float = float("-inf")  # when the loop saw that confirmation (its clock)
     stalled_pulses: int = 0
+    used_frame_seq: int = -1  # the newest frame a decision was taken on
     warnings: list[str] = field(default_factory=list)  # said this tick (dropped pulses)
 
     def sent(self, seq: int, now_s: float, counts: tuple[int, int] | None = None, moves: bool = False) -> None:
@@ -75,6 +76,20 @@ class Supervisor:
         """Stop or fault: nothing is pending any more; a new procedure starts its stall count afresh."""
         self.pending = None
         self.stalled_pulses = 0
+
+    def evidence(self, frame: Any, vision: Any) -> Any:
+        """``vision`` if it may be decided on: a new frame's result, exposed after the state that
+        confirmed the last command, not used before; else None."""
+        if (vision is None or frame.seq <= self.used_frame_seq
+                or frame.stamp_ns <= self.confirmed_stamp_ns):
+            return None
+        self.used_frame_seq = frame.seq
+        return vision
+
+    def frame_due(self, now_s: float, wait_s: float) -> bool:
+        """Still worth waiting for a frame of the completed pulse (visual servoing: decide on the
+        camera's view of it, not on the encoder alone; one frame period is enough at 30 Hz)."""
+        return now_s - self.confirmed_at_s < wait_s
 
     def stage_verdict(self, now_wall_ns: int, state: Any, alive: bool) -> Fault | None:
         """Is the stage there at all (its token, and a state not older than ``stage_timeout_s``)?"""

@@ -13,15 +13,16 @@ from __future__ import annotations
 
 import collections
 from collections.abc import Callable
-from typing import Protocol
+from typing import Any, Protocol
 
 import zenoh
 
 from daemon.io.keys import StationKeys
-from daemon.io.messages import encode_reply, short
+from daemon.errors import NanoalignError
+from daemon.io.messages import Status, encode_reply, encode_status, short
 
-#: (ok, reply body) for (op, payload, sender)
-Handler = Callable[[str, bytes, str], tuple[bool, bytes]]
+#: queue a request (op, payload, sender) -> the accepted request (its ``.id``), or raise NanoalignError
+Submit = Callable[[str, bytes, str], Any]
 
 
 class Endpoint(Protocol):
@@ -35,10 +36,12 @@ class Endpoint(Protocol):
 
 
 class OperatorEndpoint:
-    """The daemon on a Zenoh session: ``handle`` answers each query on ``api/<op>``."""
+    """The daemon on a Zenoh session: each query on ``api/<op>`` is answered at once, with the
+    status (``api/status``), the accepted request's id, or the reason it was refused."""
 
-    def __init__(self, session: zenoh.Session, station: str, handle: Handler):
-        self._handle = handle
+    def __init__(self, session: zenoh.Session, station: str, submit: Submit, status: Callable[[], Status],
+                 refused: Callable[[], None] = lambda: None):
+        self._submit, self._status, self._refused = submit, status, refused
         keys = StationKeys(station)
         self._pub_status = session.declare_publisher(keys.daemon_status)
         self._pub_event = session.declare_publisher(keys.daemon_event)
@@ -51,12 +54,21 @@ class OperatorEndpoint:
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
                 ok, body = self._handle(op, payload, _sender(query))
+            except NanoalignError as exc:
+                self._refused()
+                ok, body = False, encode_reply(False, error=str(exc))
             except Exception as exc:  # never leave a query without a reply
                 ok, body = False, encode_reply(False, error=f"internal error: {short(str(exc), 120)}")
             if ok:
                 query.reply(query.key_expr, body)
             else:
                 query.reply_err(body)
+
+    def _handle(self, op: str, payload: bytes, who: str) -> tuple[bool, bytes]:
+        if op == "status":
+            return True, encode_status(self._status())
+        req = self._submit(op, payload, who)
+        return True, encode_reply(True, request=req.id, op=op)
 
     def publish_status(self, payload: bytes) -> None:
         self._pub_status.put(payload)
@@ -96,4 +108,4 @@ class LocalEndpoint:
         pass
 
 
-__all__ = ["Endpoint", "Handler", "LocalEndpoint", "OperatorEndpoint"]
+__all__ = ["Endpoint", "LocalEndpoint", "OperatorEndpoint", "Submit"]

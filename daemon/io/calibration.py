@@ -33,7 +33,6 @@ import math
 import os
 import re
 import tempfile
-import time
 from collections.abc import Mapping
 from pathlib import Path
 from concurrent.futures import Future
@@ -50,7 +49,7 @@ from daemon.control.characterize import (
     AXES,
     CharacterizationResult,
 )
-from daemon.errors import CalibrationError, NanoalignError
+from daemon.errors import CalibrationError
 
 __all__ = [
     "CalibrationStore",
