@@ -37,6 +37,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 from filterpy.kalman import update as kf_update
 
+from daemon import paper
 from daemon.control.steps import StepModel
 from daemon.errors import ConfigError
 
@@ -96,7 +97,7 @@ class AxisKalman:
         self,
         x0_um: float,
         p0_um2: float,
-        um_per_count: float = 0.02,
+        um_per_count: float = paper.ENCODER_UM_PER_COUNT,
         encoder_noise_um: float = 0.0,
         encoder_offset_counts: float = 0.0,
         fuse_repeated_counts: bool = False,
@@ -178,7 +179,7 @@ class StageKalman:
         self,
         x0_um: Sequence[float],
         p0_um2: float | np.ndarray,
-        um_per_count: float = 0.02,
+        um_per_count: float = paper.ENCODER_UM_PER_COUNT,
         encoder_noise_um: float = 0.0,
         encoder_offset_counts: float = 0.0,
         fuse_repeated_counts: bool = False,

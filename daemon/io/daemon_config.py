@@ -49,7 +49,7 @@ class AlignConfig:
         if self.adapt_gain and self.controller == "dp":
             raise ConfigError("align.adapt_gain = true with align.controller = 'dp': the policy would be re-solved "
                               "(seconds) inside a control tick; use 'greedy' or adapt_gain = false")
-        if self.stop_on == "encoder" and self.tolerance_um - self.margin_um < 0.010:
+        if self.stop_on == "encoder" and self.tolerance_um - self.margin_um < paper.ENCODER_UM_PER_COUNT / 2:
             raise ConfigError(f"align.stop_on = 'encoder' with tolerance - margin = "
                               f"{(self.tolerance_um - self.margin_um) * 1e3:.1f} nm: a 20 nm scale cannot read errors "
                               f"below half a count; use stop_on = 'estimate'")

@@ -20,6 +20,7 @@ from daemon.errors import NanoalignError
 from daemon.io.calibration import save_characteristic_matrix
 from daemon.io.config import ZenohConfig
 from daemon.io.ctl import DaemonClient
+from daemon.io.keys import StationKeys
 from daemon.io.stage_client import StageClient
 from daemon.io.zenoh_session import free_port, open_session
 
@@ -124,7 +125,7 @@ def test_identify_then_align(station: Station) -> None:
 def test_bad_requests_get_a_clear_error_and_change_nothing(station: Station, op, body, message) -> None:
     ctl = station.ctl
     before = ctl.request("status")
-    replies = list(ctl.session.get(f"nanoalign/sim1/api/{op}", payload=body, timeout=5.0))
+    replies = list(ctl.session.get(StationKeys("sim1").api(op), payload=body, timeout=5.0))
     assert len(replies) == 1 and replies[0].err is not None
     assert message in json.loads(replies[0].err.payload.to_bytes())["error"]
     after = ctl.request("status")

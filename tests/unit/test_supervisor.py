@@ -1,0 +1,110 @@
+"""The supervisor without sockets: confirmation, dropped and refused commands, stall, timeouts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import pytest
+
+from daemon.io.daemon_config import FaultConfig
+from daemon.supervisor import Fault, Pending, Ready, Supervisor
+
+NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class State:
+    stamp_ns: int = 10 * NS
+    cmd_seq: int = -1
+    output_v: tuple[float, float] = (0.0, 0.0)
+    counts: tuple[int, int] = (0, 0)
+    fault: str = ""
+    at_min: tuple[bool, bool] = (False, False)
+    at_max: tuple[bool, bool] = (False, False)
+
+
+@dataclass(frozen=True)
+class Drop:
+    kind: str
+    message: str
+
+
+def _none(_seq):
+    return None
+
+
+def _check(sup, state=State(), now=10.0, alive=True, frame_age=None, dropped=_none):
+    return sup.check(now, int(now * NS), state, alive, frame_age, dropped)
+
+
+def test_no_state_or_no_token_is_stage_gone() -> None:
+    sup = Supervisor(FaultConfig())
+    assert "stage gone" in _check(sup, state=None).reason
+    assert _check(sup, alive=False) == Fault("stage gone (no liveliness token)")
+    assert "no state for 0.60 s" in _check(sup, state=State(stamp_ns=int(9.4 * NS))).reason
+
+
+def test_a_pulse_counts_once_a_state_confirms_it() -> None:
+    sup = Supervisor(FaultConfig())
+    sup.sent(5, 10.0, (0, 0), moves=True)
+    assert _check(sup, State(cmd_seq=4)) == Pending()
+    assert _check(sup, State(cmd_seq=5, output_v=(0.4, 0.0))) == Pending()  # still driving
+    assert _check(sup, State(cmd_seq=5, counts=(12, 0), stamp_ns=10 * NS + 5), now=10.02) == Ready(confirmed=True)
+    assert sup.confirmed_stamp_ns == 10 * NS + 5 and sup.confirmed_at_s == 10.02
+    assert _check(sup, State(cmd_seq=5)) == Ready(confirmed=False)
+
+
+def test_an_unconfirmed_command_faults_after_the_timeout_and_says_what_the_stage_reported() -> None:
+    sup = Supervisor(FaultConfig(command_timeout_s=0.5))
+    sup.sent(7, 10.0)
+    assert _check(sup, State(cmd_seq=6), now=10.4) == Pending()
+    f = _check(sup, State(cmd_seq=6, stamp_ns=int(10.5 * NS)), now=10.51)
+    assert isinstance(f, Fault) and "did not confirm command 7" in f.reason and "cmd_seq 6" in f.reason
+
+
+def test_an_expired_pulse_is_a_pulse_that_did_not_move_and_a_refusal_is_a_fault() -> None:
+    sup = Supervisor(FaultConfig())
+    sup.sent(3, 10.0, (0, 0), moves=True)
+    out = _check(sup, State(cmd_seq=2), dropped=lambda s: Drop("expired", "ttl") if s == 3 else None)
+    assert out == Ready(confirmed=True) and "not executed" in sup.warnings[0]
+    sup.sent(4, 10.0, (0, 0), moves=True)
+    out = _check(sup, State(cmd_seq=2), dropped=lambda s: Drop("stale", "seq 4 <= 10**15"))
+    assert isinstance(out, Fault) and out.reason.startswith("stage refused command 4 (stale")
+
+
+def test_a_run_of_pulses_without_motion_is_a_stall() -> None:
+    sup = Supervisor(FaultConfig(stall_pulses=3))
+    for seq in range(1, 3):
+        sup.sent(seq, 10.0, (5, 5), moves=True)
+        assert _check(sup, State(cmd_seq=seq, counts=(5, 5))) == Ready(confirmed=True)
+    sup.sent(3, 10.0, (5, 5), moves=True)
+    assert _check(sup, State(cmd_seq=3, counts=(5, 5))) == Fault("stall: 3 pulses without motion at counts (5, 5)")
+    sup.clear()
+    sup.sent(4, 10.0, (5, 5), moves=False)  # a hold cannot stall
+    assert _check(sup, State(cmd_seq=4, counts=(5, 5))) == Ready(confirmed=True) and sup.stalled_pulses == 0
+
+
+@pytest.mark.parametrize(("change", "word"), [({"fault": "amplifier"}, "stage fault: amplifier"),
+                                              ({"at_max": (False, True)}, "travel limit")])
+def test_stage_faults_and_limits(change, word) -> None:
+    assert word in _check(Supervisor(FaultConfig()), replace(State(), **change)).reason
+
+
+def test_frames_lost_only_counts_when_the_camera_is_needed() -> None:
+    sup = Supervisor(FaultConfig(frame_timeout_s=0.5))
+    assert _check(sup, frame_age=None) == Ready()
+    assert _check(sup, frame_age=0.6) == Fault("camera frames lost (none for 0.60 s)")
+
+
+def test_a_frame_is_evidence_once_and_only_after_the_confirming_state() -> None:
+    @dataclass
+    class F:
+        seq: int
+        stamp_ns: int
+
+    sup = Supervisor(FaultConfig())
+    sup.confirmed_stamp_ns = 100
+    assert sup.evidence(F(1, 90), "v") is None  # exposed before the pulse completed
+    assert sup.evidence(F(2, 110), "v") == "v"
+    assert sup.evidence(F(2, 110), "v") is None  # used once
+    assert sup.evidence(F(3, 120), None) is None
