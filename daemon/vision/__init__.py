@@ -1,4 +1,4 @@
-"""Machine vision, pure: 8-bit frames in, the fiducial mark's centre (with covariance) out.
+"""Machine vision, pure: grey frames in, the fiducial mark's centre (with covariance) out.
 
 Coordinates are (x = column, y = row) in image pixels with pixel centres at integers (OpenCV's
 convention). Nothing here opens sockets, reads clocks, starts threads or keeps state.
@@ -8,12 +8,14 @@ convention). Nothing here opens sockets, reads clocks, starts threads or keeps s
 - ``fit_circle_kasa(points)``, ``fit_circle(points, method=...)`` -> ``Circle(x_px, y_px, radius_px)``
 - ``VisionConfig``: the pipeline's knobs; ``TargetPoint`` and ``teach_target`` for the target.
 - ``pipeline``: the paper's steps one by one (lookup table, threshold, invert, morphology, ...).
+- ``result``: the result types shared by circles and crosses. docs/vision.md: how it works.
 """
 
 from daemon.vision.config import VisionConfig
-from daemon.vision.fiducial import FiducialResult, Intermediates, find_fiducial
-from daemon.vision.target import TargetPoint, TeachResult, teach_target
+from daemon.vision.fiducial import find_fiducial
 from daemon.vision.fit import METHODS, Circle, GeometricFit, fit_circle, fit_circle_geometric, fit_circle_kasa, fit_circle_robust
+from daemon.vision.result import FiducialResult, Intermediates, SpokePass
+from daemon.vision.target import TargetPoint, TeachResult, teach_target
 
 __all__ = [
     "METHODS",
@@ -24,6 +26,7 @@ __all__ = [
     "FiducialResult",
     "GeometricFit",
     "Intermediates",
+    "SpokePass",
     "VisionConfig",
     "find_fiducial",
     "fit_circle",

@@ -1,28 +1,12 @@
 """The centre of a cross-shaped mark: the intersection of its two bars' centre lines.
 
 A cross is two bars of width ``2 hw`` and length ``2 L`` crossing at their middles. Each bar is
-measured on its two arms, away from the crossing (where the other bar's edges would enter the
-profiles) and from its ends, from profiles *across* the arm:
-
-1. first pass, from the coarse centre: profiles sampled by one ``cv2.remap`` per bar, each
-   profile's centre the centroid of its background-subtracted intensity (exact for any profile
-   symmetric about the bar's centre line, needs no edge width), a robust line through them;
-   the bar's half-width and edge width from the same profiles. This only places pass 2.
-2. model pass: the pixels themselves (no interpolation, so independent noise), one pixel column
-   or row per profile, each fitted by least squares with a two-edge bar model: the Gaussian-
-   blurred bar integrated over the pixel's box (exact for a bar along a pixel axis, as the
-   simulated camera renders it), a level, an illumination slope, the contrast, the offset,
-   the half-width and the edge width, the last two shared by the bar. Gauss-Newton, with the
-   profiles that share a sub-pixel shift sharing one design. Both edges of a profile give its
-   centre at once; a robust line through the centres, weighted by their variances, is the
-   bar's centre line.
-
-The midpoint of a chord across a strip lies on the strip's centre line whatever the chord's
-direction, so an orientation guess that is a few degrees off does not bias the centre points
-(the line's slope takes it up; a rotated bar's pixel box is then only approximately the
-model's). The centre is where the two lines cross; its covariance is the pixel noise
-(pooled from the profiles' misfits) propagated through each profile's fit, the line fits and
-the crossing, scaled up when the centres scatter about their line more than that predicts.
+measured on its two arms, away from the crossing and its ends, from profiles across the arm:
+a centroid pass places them, then a pixel-level two-edge bar model fitted to every profile
+gives each profile's centre; a weighted robust line through the centres is the bar's centre
+line, and the centre is where the two lines cross, with the pixel noise propagated to its
+covariance. The steps are ``find_cross``'s helpers in order; docs/vision.md ("The cross")
+derives them.
 
 Coordinates: (x = column, y = row) px, pixel centres at integers.
 """
@@ -31,20 +15,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 from scipy.special import ndtr
 
 from daemon.vision.config import VisionConfig
-from daemon.vision.edges import _median
-from daemon.vision.fiducial import _sample_noise_kernel
-from daemon.vision.pipeline import Region, region_outline, small_to_full_px
-
-if TYPE_CHECKING:
-    from daemon.vision.fiducial import FiducialResult
+from daemon.vision.noise import profile_kernels
+from daemon.vision.pipeline import CoarseSearch, Region, region_outline, relative_step, run_coarse_search, small_to_full_px
+from daemon.vision.result import FiducialResult, Intermediates
+from daemon.vision.robust import MAD_TO_SD, median
 
 # Profiles across an arm stop this far (px, plus 3 edge widths) from the crossing and the tip.
 _ARM_MARGIN_PX = 2.0
@@ -129,7 +109,7 @@ def _first_lines(
         if okb.sum() < 8:
             return f"bar {bar}: only {int(okb.sum())} usable profiles across it"
         a, b, _, _ = _weighted_line_fit(s_all[okb], t_c[sl][okb], None, outlier_sd, 3)
-        out.append((a, b, _median(half[sl][okb]), _median(width[sl][okb])))
+        out.append((a, b, median(half[sl][okb]), median(width[sl][okb])))
     return out
 
 
@@ -156,8 +136,8 @@ def _weighted_line_fit(
         a, b = (m2 * mt - m1 * mst) / det, (m0 * mst - m1 * mt) / det
         z = sw * (t - a - b * s)
         zk = z[keep]
-        med = _median(zk)
-        scale = max(1.4826 * _median(np.abs(zk - med)), 1e-12)
+        med = median(zk)
+        scale = max(MAD_TO_SD * median(np.abs(zk - med)), 1e-12)
         new = np.abs(z - med) <= outlier_sd * scale
         n_new = int(np.count_nonzero(new))
         if n_new < 4 or np.array_equal(new, keep):
@@ -246,24 +226,6 @@ def _interp_profiles(
     return _PixelProfiles(pixels, grid, np.zeros(len(s)), line, normal)
 
 
-@lru_cache(maxsize=64)
-def _sample_kernels(m_half: int, step_px: float) -> np.ndarray:
-    """(L + 1, m, m) covariances, per unit pixel noise variance, of the bilinear samples of one
-    profile (L = 0) and of profiles L = 1, 2, .. ``step_px`` apart (as long as they share
-    pixels), for samples ``step_px`` * (-m_half .. m_half) along each. Read-only."""
-    dk, kk = _sample_noise_kernel()
-    across = step_px * np.arange(-m_half, m_half + 1)
-    dt2 = np.square(np.subtract.outer(across, across))
-    mats = []
-    lag = 0
-    while lag * step_px < dk[-1]:
-        mats.append(np.interp(np.sqrt(dt2 + (lag * step_px) ** 2), dk, kk))
-        lag += 1
-    out = np.stack(mats)
-    out.setflags(write=False)
-    return out
-
-
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
@@ -326,7 +288,7 @@ def _fit_bars(
     1/``_SHIFT_BINS`` px and one design per bar and distinct shift serves all the profiles that
     share it (few for a bar along a pixel axis); the offset is measured from the rounded shift,
     so the rounding only sets where the last step is linearised. ``kernels``
-    (``_sample_kernels``) for interpolated samples, None for pixels (independent noise).
+    (``noise.profile_kernels``) for interpolated samples, None for pixels (independent noise).
     """
     p = np.concatenate([pr.pixels for pr in profs])
     phase = np.concatenate([pr.phase_px for pr in profs])
@@ -370,9 +332,9 @@ def _fit_bars(
                     continue
                 # linearise about the bar's centre line, not each profile's noisy offset (the
                 # noise is far below the edge width): fewer distinct shifts, the same answer
-                c[sl] = _median(c_new[sl][g_i])
-                dh = _median(coef[sl, 4][g_i] / gam[sl][g_i])
-                ds = _median(coef[sl, 5][g_i] / gam[sl][g_i])
+                c[sl] = median(c_new[sl][g_i])
+                dh = median(coef[sl, 4][g_i] / gam[sl][g_i])
+                ds = median(coef[sl, 5][g_i] / gam[sl][g_i])
                 h[i] += min(max(dh, -0.5 * s[i]), 0.5 * s[i])
                 s[i] = min(max(s[i] + ds, 0.7 * s[i]), 1.5 * s[i])
         if kernels is None:
@@ -394,10 +356,213 @@ def _fit_bars(
     return _BarFit(c_new, gam, misfit, rss, var_unit, rss_unit[which], rho, h, s)
 
 
-def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool = False) -> "FiducialResult":
-    """Centre of a cross-shaped mark in an 8-bit frame; see the module docstring."""
-    from daemon.vision.fiducial import FiducialResult, Intermediates, _relative_step, run_coarse_search
+@dataclass(frozen=True, eq=False)
+class _CrossGeometry:
+    """The cross as the coarse search sees it: centre ``c0`` (full-resolution px), orientation
+    ``psi`` (rad), bar directions ``axes`` and their ``normals`` (rows, unit vectors), ``half_len`` and the bars'
+    half-width ``hw`` (px); ``roi`` the float32 neighbourhood that serves both passes, ``cr``
+    the centre in its coordinates (``c0 - origin``); ``sign`` -1 for a dark cross, +1 bright."""
 
+    c0: np.ndarray
+    psi: float
+    axes: np.ndarray
+    normals: np.ndarray
+    half_len: float
+    hw: float
+    roi: np.ndarray
+    origin: np.ndarray
+    cr: np.ndarray
+    sign: float
+
+
+@dataclass(frozen=True, eq=False)
+class _BarLine:
+    """One bar's centre line t = a + b s (s along its axis, t along its normal, from c0): the
+    used profiles' positions ``s_px`` and offset variances per unit pixel variance
+    ``var_unit``, their normalised residuals ``z``, how many profiles were used of how many,
+    the RMS of the centres about the line, the bar's edge width, the profiles' correlation
+    ``rho`` at lags 0, 1, ... (one entry: independent), and the used profiles' summed residual
+    sum of squares ``rss`` and its expectation per unit pixel variance ``rss_unit``."""
+
+    a: float
+    b: float
+    s_px: np.ndarray
+    var_unit: np.ndarray
+    z: np.ndarray
+    n_used: int
+    n_profiles: int
+    rms_px: float
+    sigma_px: float
+    rho: np.ndarray
+    rss: float
+    rss_unit: float
+
+
+def _cross_geometry(image: np.ndarray, coarse: CoarseSearch, cfg: VisionConfig) -> _CrossGeometry | str:
+    """Orientation, size and neighbourhood of the cross from the coarse region, or a reason."""
+    assert coarse.region is not None
+    region: Region = coarse.region
+    d = coarse.factor
+    outline = small_to_full_px(region.outline_px, d)
+    if len(region_outline(region, coarse.decimated.shape)) < len(region.outline_px):
+        return "the cross touches the frame's border; its arms cannot all be measured"
+    if len(outline) < 12:
+        return "the mark's outline is too short for a cross"
+    psi = cross_orientation(outline)
+    c0 = small_to_full_px(np.array(region.centroid_px), d)
+    axes = np.array([[math.cos(psi), math.sin(psi)], [-math.sin(psi), math.cos(psi)]])  # rows: bar directions
+    normals = np.array([[-axes[i][1], axes[i][0]] for i in (0, 1)])
+    half_len = float(np.max(np.abs((outline - c0) @ axes.T)))
+    if not cfg.min_radius_px <= half_len <= cfg.max_radius_px:
+        return f"the mark's half-length {half_len:.1f} px is outside [{cfg.min_radius_px}, {cfg.max_radius_px}] px"
+    # area of a cross of arm length 2L and width w is 4 L w - w^2, solved for w
+    length = 2.0 * half_len
+    hw = 0.5 * (length - math.sqrt(max(length * length - region.area_px * d * d, 0.0)))
+    if not 1.0 <= hw < 0.5 * half_len:
+        return f"the mark does not look like a cross (bar half-width {hw:.1f} px, half-length {half_len:.1f} px)"
+    reach = half_len + hw + cfg.edge_window_px + cfg.edge_window_sigmas * _MAX_SIGMA_PX + 4.0
+    h, w = image.shape
+    x0, y0 = max(int(c0[0] - reach), 0), max(int(c0[1] - reach), 0)
+    x1, y1 = min(int(c0[0] + reach) + 2, w), min(int(c0[1] + reach) + 2, h)
+    origin = np.array([x0, y0], dtype=np.float64)
+    sign = -1.0 if coarse.polarity == "dark" else 1.0
+    roi = image[y0:y1, x0:x1].astype(np.float32)
+    return _CrossGeometry(c0, psi, axes, normals, half_len, hw, roi, origin, c0 - origin, sign)
+
+
+def _first_pass(geo: _CrossGeometry, cfg: VisionConfig) -> list[tuple[float, float, float, float]] | str:
+    """``_first_lines`` on profiles placed from the coarse geometry (every third sample step
+    along the arms, clear of the crossing and the tips)."""
+    margin = _ARM_MARGIN_PX + 3.0 * _PLACEMENT_SIGMA_PX
+    s_near, s_far = geo.hw + margin, geo.half_len - margin
+    if s_far - s_near < 4.0:
+        return "the cross's arms are too short to measure"
+    along = np.arange(s_near, s_far + 1e-9, cfg.spoke_step_px * _FIRST_PASS_STRIDE)
+    s_all = np.concatenate([-along[::-1], along])
+    across = np.arange(-(geo.hw + margin + 2.0), geo.hw + margin + 2.0 + 1e-9, 1.0)
+    return _first_lines(geo.roi, geo.cr, geo.axes, geo.normals, s_all, across, geo.sign, geo.hw, cfg.outlier_sd)
+
+
+def _model_profiles(
+    geo: _CrossGeometry, first: list[tuple[float, float, float, float]], sigma: float, cfg: VisionConfig
+) -> tuple[list[_PixelProfiles], list[float], np.ndarray | None] | str:
+    """Profiles across each bar about the first lines: pixel columns (rows), or interpolated
+    along the normal for a bar far from the pixel axes. Returns the profiles, the bars'
+    starting half-widths and the samples' noise kernels (None for pixels), or a reason."""
+    step = cfg.spoke_step_px
+    slope = max(abs(first[0][1]), abs(first[1][1]))
+    hws = [min(max(f[2], 1.0), 0.5 * geo.half_len) for f in first]
+    half_t = max(hws) + cfg.edge_window_px + cfg.edge_window_sigmas * sigma
+    # a pixel column (row) crosses a bar at the angle theta to its normal, so its pixels reach
+    # half_t tan(theta) further along the bar than its centre
+    tan_theta = max(abs(math.tan(geo.psi + math.atan(f[1]))) for f in first)
+    use_pixels = tan_theta <= _PIXEL_TAN_MAX
+    if use_pixels:
+        m_half = int(math.ceil(half_t * math.sqrt(1.0 + tan_theta * tan_theta)))
+        kernels = None
+    else:
+        m_half = int(math.ceil(half_t / step))
+        kernels = profile_kernels(m_half, step)
+    profs = []
+    for bar in (0, 1):
+        a1, b1 = first[bar][:2]
+        # clear of the crossing (the other bar's blurred edge, tilted by the slope across the
+        # window) and of the bar's ends
+        near = hws[1 - bar] + 1.0 + 2.0 * sigma + half_t * slope
+        far = geo.half_len - 2.0 - 2.0 * sigma
+        if use_pixels:
+            near, far = near + half_t * tan_theta, far - half_t * tan_theta
+        if far - near < 4.0:
+            return "the cross's arms are too short to measure"
+        args = (geo.roi, geo.cr, geo.axes[bar], geo.normals[bar], a1, b1, near, far, m_half)
+        prof = _pixel_profiles(*args) if use_pixels else _interp_profiles(*args, step)
+        if prof is None:
+            return f"bar {bar}: its profiles leave the frame"
+        profs.append(prof)
+    return profs, hws, kernels
+
+
+def _bar_lines(
+    geo: _CrossGeometry, profs: list[_PixelProfiles], fit: _BarFit, contrast: float, cfg: VisionConfig
+) -> list[_BarLine] | str:
+    """Each bar's weighted robust centre line through its clean profiles' centres, or a reason."""
+    n0 = len(profs[0].pixels)
+    lines = []
+    for bar in (0, 1):
+        prof = profs[bar]
+        sl = slice(0, n0) if bar == 0 else slice(n0, None)
+        off, gam, misfit = fit.offset_px[sl], fit.gamma[sl], fit.misfit[sl]
+        ok = np.isfinite(off) & (gam * contrast > 0) & (np.abs(off) < 0.5 * fit.half_width_px[bar])
+        if ok.sum() < 8:
+            return f"bar {bar}: only {int(ok.sum())} usable profiles across it"
+        # dust and scratches bend the profile even where they barely move the centre
+        ok &= misfit <= _MISFIT_FACTOR * max(median(misfit[ok]), 1e-3)
+        if ok.sum() < 8:
+            return f"bar {bar}: only {int(ok.sum())} clean profiles across it"
+        idx = np.flatnonzero(ok)
+        # each profile's centre point, in the bar's (s along, t across) coordinates from c0
+        pts = prof.line_px[idx] + off[idx, None] * prof.normal[None, :] - geo.cr
+        s_pt, t_pt = pts @ geo.axes[bar], pts @ geo.normals[bar]
+        # variance of t per unit pixel variance: the offsets are along the normal, t along v
+        var_unit = fit.var_unit[sl][idx] * float(prof.normal @ geo.normals[bar]) ** 2
+        a, b, keep, z = _weighted_line_fit(s_pt, t_pt, 1.0 / var_unit, cfg.outlier_sd)
+        used = idx[keep]
+        res = t_pt[keep] - a - b * s_pt[keep]
+        lines.append(_BarLine(
+            a, b, s_pt[keep], var_unit[keep], z[keep], len(used), len(prof.pixels),
+            float(np.sqrt(np.mean(res * res))), float(fit.sigma_px[bar]), fit.rho,
+            float(fit.rss[sl][used].sum()), float(fit.rss_unit[sl][used].sum()),
+        ))
+    return lines
+
+
+def _line_covariance(line: _BarLine, sigma2: float, step_px: float) -> np.ndarray:
+    """2x2 covariance of a bar line's (a, b): the profiles' offset variances (sigma2 per unit),
+    correlated between interpolated neighbours, inflated by any excess scatter about the line."""
+    wts = 1.0 / line.var_unit
+    x = np.column_stack([np.ones_like(line.s_px), line.s_px])
+    a_inv = np.linalg.inv((x * wts[:, None]).T @ x)
+    rho = line.rho
+    if len(rho) == 1:  # independent pixels: neighbouring profiles share none
+        cov_ab = sigma2 * a_inv
+    else:  # interpolated samples: neighbours L apart share pixels
+        lag = np.rint(np.abs(np.subtract.outer(line.s_px, line.s_px)) / step_px).astype(int)
+        corr = np.where(lag < len(rho), rho[np.minimum(lag, len(rho) - 1)], 0.0)
+        sd = np.sqrt(line.var_unit)
+        xw = x * wts[:, None]
+        cov_ab = sigma2 * a_inv @ (xw.T @ (corr * np.outer(sd, sd)) @ xw) @ a_inv
+    # excess scatter about the line over the noise model: a model violation, inflate
+    excess = float(line.z @ line.z) / max(sigma2 * max(line.n_used - 2, 1), 1e-300)
+    return cov_ab * max(excess, 1.0)
+
+
+def _crossing(geo: _CrossGeometry, lines: list[_BarLine], covs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Where the two centre lines cross (full-resolution px) and its 2x2 covariance (the
+    Jacobian of the crossing in the four line parameters, by central differences)."""
+    u0, u1 = geo.axes
+    v0, v1 = geo.normals
+
+    def point(p: np.ndarray) -> np.ndarray:
+        # line i: c0 + s u_i + (a_i + b_i s) v_i; s0 from s0 d0 - s1 d1 = r (Cramer's rule)
+        a0, b0, a1, b1 = p
+        d0, d1 = u0 + b0 * v0, u1 + b1 * v1
+        r = a1 * v1 - a0 * v0
+        s0 = (r[0] * -d1[1] + d1[0] * r[1]) / (d0[0] * -d1[1] + d1[0] * d0[1])
+        return geo.c0 + s0 * u0 + (a0 + b0 * s0) * v0
+
+    params = np.array([lines[0].a, lines[0].b, lines[1].a, lines[1].b])
+    jac = np.empty((2, 4))
+    for i in range(4):
+        dp = np.zeros(4)
+        dp[i] = 1e-6
+        jac[:, i] = (point(params + dp) - point(params - dp)) / 2e-6
+    cov_p = np.zeros((4, 4))
+    cov_p[:2, :2], cov_p[2:, 2:] = covs
+    return point(params), jac @ cov_p @ jac.T
+
+
+def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool = False) -> FiducialResult:
+    """Centre of a cross-shaped mark in a grey frame; see the module docstring."""
     coarse = run_coarse_search(image, cfg, keep_intermediates)
 
     def miss(reason: str, coverage: float = 0.0) -> FiducialResult:
@@ -406,177 +571,46 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
 
     if coarse.region is None:
         return miss(coarse.reason)
-    region: Region = coarse.region
-    d = coarse.factor
-    outline = small_to_full_px(region.outline_px, d)
-    if len(region_outline(region, coarse.decimated.shape)) < len(region.outline_px):
-        return miss("the cross touches the frame's border; its arms cannot all be measured")
-    if len(outline) < 12:
-        return miss("the mark's outline is too short for a cross")
-    psi = cross_orientation(outline)
-    c0 = small_to_full_px(np.array(region.centroid_px), d)
-    axes = np.array([[math.cos(psi), math.sin(psi)], [-math.sin(psi), math.cos(psi)]])  # rows: bar directions
-    normals = np.array([[-axes[i][1], axes[i][0]] for i in (0, 1)])
-    rel = outline - c0
-    half_len = float(np.max(np.abs(rel @ axes.T)))
-    if not cfg.min_radius_px <= half_len <= cfg.max_radius_px:
-        return miss(f"the mark's half-length {half_len:.1f} px is outside [{cfg.min_radius_px}, {cfg.max_radius_px}] px")
-    # area of a cross of arm length 2L and width w is 4 L w - w^2, solved for w
-    area_full = region.area_px * d * d
-    length = 2.0 * half_len
-    width = length - math.sqrt(max(length * length - area_full, 0.0))
-    hw = 0.5 * width
-    if not 1.0 <= hw < 0.5 * half_len:
-        return miss(f"the mark does not look like a cross (bar half-width {hw:.1f} px, half-length {half_len:.1f} px)")
-    margin = _ARM_MARGIN_PX + 3.0 * _PLACEMENT_SIGMA_PX
-    s_near, s_far = hw + margin, half_len - margin
-    if s_far - s_near < 4.0:
-        return miss("the cross's arms are too short to measure")
-    step = cfg.spoke_step_px
-    along = np.arange(s_near, s_far + 1e-9, step * _FIRST_PASS_STRIDE)
-    s_all = np.concatenate([-along[::-1], along])
-    across = np.arange(-(hw + margin + 2.0), hw + margin + 2.0 + 1e-9, 1.0)
-    # one float copy of the cross's neighbourhood serves both bars and both passes
-    reach = half_len + hw + cfg.edge_window_px + cfg.edge_window_sigmas * _MAX_SIGMA_PX + 4.0
-    h, w = image.shape
-    x0, y0 = max(int(c0[0] - reach), 0), max(int(c0[1] - reach), 0)
-    x1, y1 = min(int(c0[0] + reach) + 2, w), min(int(c0[1] + reach) + 2, h)
-    roi = image[y0:y1, x0:x1].astype(np.float32)
-    origin = np.array([x0, y0], dtype=np.float64)
-    cr = c0 - origin
-    sign = -1.0 if coarse.polarity == "dark" else 1.0
-
-    # -- first pass: profile centroids from the coarse guess (no edge width needed)
-    first = _first_lines(roi, cr, axes, normals, s_all, across, sign, hw, cfg.outlier_sd)
+    geo = _cross_geometry(image, coarse, cfg)
+    if isinstance(geo, str):
+        return miss(geo)
+    first = _first_pass(geo, cfg)
     if isinstance(first, str):
         return miss(first)
     # the profiles' width includes the pixel box and the interpolation (~0.3 px^2 together)
     width = 0.5 * (first[0][3] + first[1][3])
     sigma = min(max(math.sqrt(max(width * width - 0.3, 0.0)), 0.15), _MAX_SIGMA_PX)
+    placed = _model_profiles(geo, first, sigma, cfg)
+    if isinstance(placed, str):
+        return miss(placed)
+    profs, hws, kernels = placed
     # the bar level relative to the background, for the illumination gradient's term
-    k_rel = 1.0 / (1.0 + _relative_step(coarse)) - 1.0
-
-    # -- model pass: profiles across each bar about the first lines (pixel columns or rows, or
-    # interpolated along the normal for a bar far from the pixel axes), the two-edge model
-    # fitted to both bars' profiles at once, weighted line fits
-    slope = max(abs(first[0][1]), abs(first[1][1]))
-    hws = [min(max(f[2], 1.0), 0.5 * half_len) for f in first]
-    half_t = max(hws) + cfg.edge_window_px + cfg.edge_window_sigmas * sigma
-    # a pixel column (row) crosses a bar at the angle theta to its normal, so its pixels reach
-    # half_t tan(theta) further along the bar than its centre
-    tan_theta = max(abs(math.tan(psi + math.atan(f[1]))) for f in first)
-    use_pixels = tan_theta <= _PIXEL_TAN_MAX
-    if use_pixels:
-        m_half = int(math.ceil(half_t * math.sqrt(1.0 + tan_theta * tan_theta)))
-        kernels = None
-    else:
-        m_half = int(math.ceil(half_t / step))
-        kernels = _sample_kernels(m_half, step)
-    profs = []
-    for bar in (0, 1):
-        a1, b1 = first[bar][:2]
-        # clear of the crossing (the other bar's blurred edge, tilted by the slope across the
-        # window) and of the bar's ends
-        near = hws[1 - bar] + 1.0 + 2.0 * sigma + half_t * slope
-        far = half_len - 2.0 - 2.0 * sigma
-        if use_pixels:
-            near, far = near + half_t * tan_theta, far - half_t * tan_theta
-        if far - near < 4.0:
-            return miss("the cross's arms are too short to measure")
-        if use_pixels:
-            prof = _pixel_profiles(roi, cr, axes[bar], normals[bar], a1, b1, near, far, m_half)
-        else:
-            prof = _interp_profiles(roi, cr, axes[bar], normals[bar], a1, b1, near, far, m_half, step)
-        if prof is None:
-            return miss(f"bar {bar}: its profiles leave the frame")
-        profs.append(prof)
-    n0 = len(profs[0].pixels)
+    k_rel = 1.0 / (1.0 + relative_step(coarse)) - 1.0
     fit = _fit_bars(profs, hws, sigma, k_rel, kernels)
-    fits = []
-    pooled_rss = pooled_dof = 0.0
-    for bar in (0, 1):
-        prof = profs[bar]
-        sl = slice(0, n0) if bar == 0 else slice(n0, None)
-        off, gam, misfit = fit.offset_px[sl], fit.gamma[sl], fit.misfit[sl]
-        ok = np.isfinite(off) & (gam * coarse.contrast > 0) & (np.abs(off) < 0.5 * fit.half_width_px[bar])
-        if ok.sum() < 8:
-            return miss(f"bar {bar}: only {int(ok.sum())} usable profiles across it")
-        # dust and scratches bend the profile even where they barely move the centre
-        ok &= misfit <= _MISFIT_FACTOR * max(_median(misfit[ok]), 1e-3)
-        if ok.sum() < 8:
-            return miss(f"bar {bar}: only {int(ok.sum())} clean profiles across it")
-        idx = np.flatnonzero(ok)
-        # each profile's centre point, in the bar's (s along, t across) coordinates from c0
-        pts = prof.line_px[idx] + off[idx, None] * prof.normal[None, :] - cr
-        s_pt, t_pt = pts @ axes[bar], pts @ normals[bar]
-        # variance of t per unit pixel variance: the offsets are along the normal, t along v
-        var_unit = fit.var_unit[sl][idx] * float(prof.normal @ normals[bar]) ** 2
-        a_, b_, keep, z = _weighted_line_fit(s_pt, t_pt, 1.0 / var_unit, cfg.outlier_sd)
-        used = idx[keep]
-        pooled_rss += float(fit.rss[sl][used].sum())
-        pooled_dof += float(fit.rss_unit[sl][used].sum())
-        res = t_pt[keep] - a_ - b_ * s_pt[keep]
-        fits.append((a_, b_, s_pt[keep], var_unit[keep], z[keep], len(used), len(prof.pixels), float(np.sqrt(np.mean(res * res))), fit.sigma_px[bar], fit.rho))
-    sigma2 = pooled_rss / max(pooled_dof, 1e-12)
-    cov_lines = []
-    for _, _, su, vu, z_used, n_used, _, _, _, rho in fits:
-        wts = 1.0 / vu
-        x = np.column_stack([np.ones_like(su), su])
-        a_inv = np.linalg.inv((x * wts[:, None]).T @ x)
-        if len(rho) == 1:  # independent pixels: neighbouring profiles share none
-            cov_ab = sigma2 * a_inv
-        else:  # interpolated samples: neighbours L apart share pixels
-            lag = np.rint(np.abs(np.subtract.outer(su, su)) / step).astype(int)
-            corr = np.where(lag < len(rho), rho[np.minimum(lag, len(rho) - 1)], 0.0)
-            sd = np.sqrt(vu)
-            xw = x * wts[:, None]
-            cov_ab = sigma2 * a_inv @ (xw.T @ (corr * np.outer(sd, sd)) @ xw) @ a_inv
-        # excess scatter about the line over the noise model: a model violation, inflate
-        excess = float(z_used @ z_used) / max(sigma2 * max(n_used - 2, 1), 1e-300)
-        cov_lines.append(cov_ab * max(excess, 1.0))
-    n_points = sum(f[5] for f in fits)
-    n_profiles = sum(f[6] for f in fits)
-    rms = [f[7] for f in fits]
-    coverage = n_points / max(n_profiles, 1)
-    if max(rms) > cfg.max_rms_residual_px:
-        return miss(f"bar centres scatter {max(rms):.3f} px RMS about a line; not a clean cross", coverage)
-    # line i: points c0 + s u_i + (a_i + b_i s) v_i. Solve for the crossing (s0 on line 0, s1 on line 1).
-    u0, u1 = axes
-    v0, v1 = normals
-    a0, b0, a1, b1 = fits[0][0], fits[0][1], fits[1][0], fits[1][1]
-
-    def crossing(p: np.ndarray) -> np.ndarray:
-        a0_, b0_, a1_, b1_ = p
-        d0, d1 = u0 + b0_ * v0, u1 + b1_ * v1
-        r = a1_ * v1 - a0_ * v0
-        # s0 from s0 d0 - s1 d1 = r (Cramer's rule)
-        s0 = (r[0] * -d1[1] + d1[0] * r[1]) / (d0[0] * -d1[1] + d1[0] * d0[1])
-        return c0 + s0 * u0 + (a0_ + b0_ * s0) * v0
-
-    params = np.array([a0, b0, a1, b1])
-    centre = crossing(params)
-    # covariance by the Jacobian of the crossing in the four line parameters
-    jac = np.empty((2, 4))
-    for i in range(4):
-        dp = np.zeros(4)
-        dp[i] = 1e-6
-        jac[:, i] = (crossing(params + dp) - crossing(params - dp)) / 2e-6
-    cov_p = np.zeros((4, 4))
-    cov_p[:2, :2] = cov_lines[0]
-    cov_p[2:, 2:] = cov_lines[1]
-    cov = jac @ cov_p @ jac.T
+    lines = _bar_lines(geo, profs, fit, coarse.contrast, cfg)
+    if isinstance(lines, str):
+        return miss(lines)
+    # the pixel noise, pooled over both bars' used profiles
+    sigma2 = sum(line.rss for line in lines) / max(sum(line.rss_unit for line in lines), 1e-12)
+    covs = [_line_covariance(line, sigma2, cfg.spoke_step_px) for line in lines]
+    n_points = sum(line.n_used for line in lines)
+    coverage = n_points / max(sum(line.n_profiles for line in lines), 1)
+    rms = max(line.rms_px for line in lines)
+    if rms > cfg.max_rms_residual_px:
+        return miss(f"bar centres scatter {rms:.3f} px RMS about a line; not a clean cross", coverage)
+    centre, cov = _crossing(geo, lines, covs)
     return FiducialResult(
         found=True,
         reason="",
         center_px=(float(centre[0]), float(centre[1])),
-        radius_px=half_len,
+        radius_px=geo.half_len,
         covariance_px2=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[1, 0]), float(cov[1, 1]))),
         n_edge_points=n_points,
-        rms_residual_px=float(max(rms)),
+        rms_residual_px=rms,
         coverage=coverage,
         mark="cross",
         polarity=coarse.polarity,
         contrast=coarse.contrast,
-        blur_sigma_px=0.5 * (fits[0][8] + fits[1][8]),
+        blur_sigma_px=0.5 * (lines[0].sigma_px + lines[1].sigma_px),
         intermediates=Intermediates(coarse) if keep_intermediates else None,
     )

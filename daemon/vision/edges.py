@@ -8,16 +8,9 @@ sample positions). Each spoke gives one edge point: the radius where its profile
 mark's edge. Because every edge point lies *on the ray*, a centre guess that is off by a pixel
 only tilts the rays slightly; the points are still points of the edge.
 
-Two edge estimators:
-
-- ``edges_by_area``: the step position that balances the area under the profile between the
-  levels at the window's ends. Needs no blur width; robust; used for the first pass.
-- ``edges_linearised``: per-spoke least squares of the model
-  ``y(t) = alpha + beta t (1 + k S) + gamma S((t - t0) / s)``, S a smooth symmetric step
-  (logistic, close to the Gaussian-blurred edge), linearised about the predicted edge so that
-  all spokes share one design matrix. The slope term absorbs an illumination gradient along
-  the spoke, which would otherwise move opposite edges in opposite directions; because the
-  model is symmetric about t0, a symmetric blur of any shape leaves t0 unbiased.
+Two edge estimators: ``edges_by_area`` (area balance between the window's end levels; needs no
+blur width; the first pass) and ``edges_linearised`` (a per-spoke edge model linearised about the
+predicted edge, one design for all spokes). docs/vision.md derives both.
 """
 
 from __future__ import annotations
@@ -29,6 +22,7 @@ import cv2
 import numpy as np
 
 from daemon.vision._linalg import inv_spd
+from daemon.vision.robust import median
 
 # S(u) = (1 + tanh(K u)) / 2 matches the Gaussian CDF Phi(u) to within 0.01 for K = 0.851
 # (the logistic approximation Phi(u) ~ 1 / (1 + exp(-1.702 u))); tanh is much cheaper than erf.
@@ -58,18 +52,6 @@ class Spokes:
         if self.cos is None or self.sin is None:
             return np.cos(self.angles_rad), np.sin(self.angles_rad)
         return self.cos, self.sin
-
-    def points_px(self, radius_px: np.ndarray, index: np.ndarray | None = None) -> np.ndarray:
-        """(k, 2) points (x, y) at ``radius_px`` (k,) along the spokes ``index`` (default all)."""
-        cx, cy = self.center_px
-        cos, sin = self.cos_sin()
-        if index is not None:
-            cos, sin = cos[index], sin[index]
-        out = np.empty((len(cos), 2))
-        np.multiply(radius_px, cos, out=out[:, 0])
-        np.multiply(radius_px, sin, out=out[:, 1])
-        out += (cx, cy)
-        return out
 
 
 def spoke_angles(n: int) -> np.ndarray:
@@ -276,25 +258,15 @@ class EdgeModel:
         return self.gamma
 
 
-def _step(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """S(u) and dS/du of the logistic step."""
-    th = np.tanh(_K * u)
-    return 0.5 * (1.0 + th), (0.5 * _K) * (1.0 - th * th)
-
-
 def edges_linearised(
     spokes: Spokes, sigma_px: float, relative_step: float = 0.0, *, width_iterations: int = 2
 ) -> EdgeModel:
     """Edge model of every spoke by linear least squares, the edge near t = 0.
 
-    The spokes' sample radii must be centred on the predicted edge radius. Linearised around
-    t0 = 0 and the width s, the model is linear in (alpha, beta, gamma, eps, zeta) with columns
-    (1, t (1 + k S), S, S', S' t / s): one design matrix shared by all spokes, so a single
-    matrix product solves them all. Then t0 = -eps s / gamma, accurate to third order in
-    t0 / s because the profile is symmetric, *if* s is the profile's width; so the width is
-    first corrected ``width_iterations`` times by the median of -zeta s / gamma (a wrong width
-    scales every t0). ``sigma_px`` is the starting width, ``relative_step`` is k.
-    Wide windows are cheap here and pin the levels down, which is what makes t0 precise.
+    The spokes' sample radii must be centred on the predicted edge radius. Linearised about
+    t0 = 0 and the width, one design matrix serves all spokes; the width (from ``sigma_px``) is
+    first corrected ``width_iterations`` times by the spokes' median; ``relative_step`` is k.
+    Derivation: docs/vision.md ("Edge model along a spoke").
     """
     p = spokes.profiles.astype(np.float64)  # (n, m)
     r = spokes.radii_px
@@ -337,16 +309,10 @@ def edges_linearised(
                 coef = pd @ inv
                 t0 = coef[:, 3] * (-s / coef[:, 2])
                 break
-            s = min(max(s + s * _median(-ratio[good, 1]), 0.7 * s), 1.5 * s)
+            s = min(max(s + s * median(-ratio[good, 1]), 0.7 * s), 1.5 * s)
     # residual sum of squares of a least-squares fit: |p|^2 - coef . (P D)
     rss = np.einsum("ij,ij->i", p, p) - np.einsum("ij,ij->i", coef, pd)
     misfit = np.sqrt(np.maximum(rss, 0.0) / m)
     coef_t = coef.T
     t0 = np.where(np.isfinite(t0), t0, np.nan)
     return EdgeModel(r_ref, coef_t[0], coef_t[1], coef_t[2], t0, s, misfit, rows, inv)
-
-
-def _median(values: np.ndarray) -> float:
-    v = np.ravel(values)
-    k = v.size // 2
-    return float(np.partition(v, k)[k])

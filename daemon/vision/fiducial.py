@@ -31,8 +31,8 @@ import numpy as np
 from daemon.errors import FitError
 from daemon.vision._linalg import inv_spd, solve_spd
 from daemon.vision.config import VisionConfig
+from daemon.vision.cross import find_cross
 from daemon.vision.edges import (
-    EdgeEstimates,
     EdgeModel,
     Spokes,
     edges_by_area,
@@ -40,11 +40,13 @@ from daemon.vision.edges import (
     sample_spoke_window,
     spoke_angles,
 )
-from daemon.vision.fit import Circle, GeometricFit
-from daemon.vision.pipeline import CoarseSearch, coarse_search, region_outline
+from daemon.vision.fit import Circle, GeometricFit, fit_circle_kasa
+from daemon.vision.noise import SAMPLE_VARIANCE, spoke_window_kernels
+from daemon.vision.pipeline import CoarseSearch, region_outline, relative_step, run_coarse_search
+from daemon.vision.result import FiducialResult, Intermediates, SpokePass
+from daemon.vision.robust import MAD_TO_SD, median
 
-_NAN2 = (math.nan, math.nan)
-_NAN22 = ((math.nan, math.nan), (math.nan, math.nan))
+__all__ = ["FiducialResult", "Intermediates", "SpokePass", "find_fiducial", "fit_spoke_circle", "run_coarse_search"]
 
 # First-pass spokes: a fixed window wide enough for the coarse centre's error plus a 3 px blur.
 _PASS1_HALF_WINDOW_PX = 10.0
@@ -52,64 +54,6 @@ _PASS1_HALF_WINDOW_PX = 10.0
 _MAX_SIGMA_PX = 6.0
 # A spoke whose profile misfit exceeds this multiple of the median misfit is not a clean edge.
 _MISFIT_FACTOR = 3.0
-
-
-@dataclass(frozen=True, eq=False)
-class SpokePass:
-    """One pass of spokes: the spokes, their edge estimates, the (n,) mask of edge points the
-    pass's circle fit used, and that circle (None when the pass gave up)."""
-
-    spokes: Spokes
-    edges: EdgeEstimates | EdgeModel
-    inliers: np.ndarray
-    circle: Circle | None
-
-
-@dataclass(frozen=True, eq=False)
-class Intermediates:
-    """Everything the pipeline computed on the way, for display (e.g. in Rerun).
-
-    ``coarse`` holds the shrunk-frame images (decimated, background, flattened, stretched,
-    thresholded/inverted, cleaned) and regions; ``coarse_circle`` is the Kåsa fit to the mark's
-    outline (full-resolution px); ``passes`` the spoke passes in order, the last one final.
-    """
-
-    coarse: CoarseSearch
-    coarse_circle: Circle | None = None
-    passes: tuple[SpokePass, ...] = ()
-
-
-@dataclass(frozen=True, eq=False)
-class FiducialResult:
-    """One frame's answer.
-
-    ``found`` False means ``reason`` says why and the numbers are NaN. ``center_px`` (x, y);
-    ``radius_px`` the circle's radius (for a cross: half its arm length); ``covariance_px2`` the
-    2x2 covariance of the centre (px^2); ``n_edge_points`` the edge points used;
-    ``rms_residual_px`` their RMS distance from the fitted shape; ``coverage`` the fraction of
-    the circumference (cross: of the arms' edges) inside the frame; ``polarity`` "dark"/"bright";
-    ``contrast`` mark minus background level (grey levels); ``blur_sigma_px`` the measured edge
-    width.
-    """
-
-    found: bool
-    reason: str = ""
-    center_px: tuple[float, float] = _NAN2
-    radius_px: float = math.nan
-    covariance_px2: tuple[tuple[float, float], tuple[float, float]] = _NAN22
-    n_edge_points: int = 0
-    rms_residual_px: float = math.nan
-    coverage: float = 0.0
-    mark: str = "circle"
-    polarity: str = ""
-    contrast: float = math.nan
-    blur_sigma_px: float = math.nan
-    intermediates: Intermediates | None = None
-
-    @property
-    def covariance(self) -> np.ndarray:
-        """``covariance_px2`` as a (2, 2) array."""
-        return np.array(self.covariance_px2, dtype=float)
 
 
 def _check_image(image: np.ndarray) -> np.ndarray:
@@ -121,25 +65,6 @@ def _check_image(image: np.ndarray) -> np.ndarray:
     if min(img.shape) < 8:
         raise ValueError(f"image: shape {img.shape} is too small")
     return img
-
-
-def run_coarse_search(image: np.ndarray, config: VisionConfig, intermediates: bool = True) -> CoarseSearch:
-    """The coarse search with the thresholds of ``config`` (sizes converted to shrunk pixels);
-    ``intermediates`` as in ``pipeline.coarse_search``."""
-    d = config.decimation
-    # a partial mark may show half its area; the morphology erodes a little more
-    min_area = max(4, int(0.25 * math.pi * (config.min_radius_px / d) ** 2))
-    return coarse_search(
-        image,
-        factor=d,
-        polarity=config.polarity,
-        min_contrast=config.min_contrast,
-        min_contrast_sd=config.min_contrast_sd,
-        min_area_px=min_area,
-        morphology_radius_px=config.morphology_radius_px,
-        second_area_fraction=config.second_mark_area_fraction,
-        intermediates=intermediates,
-    )
 
 
 def find_fiducial(
@@ -155,8 +80,6 @@ def find_fiducial(
     cfg = config or VisionConfig()
     img = _check_image(image)
     if cfg.mark == "cross":
-        from daemon.vision.cross import find_cross  # a separate module: a different geometry
-
         return find_cross(img, cfg, keep_intermediates=keep_intermediates)
     coarse = run_coarse_search(img, cfg, keep_intermediates)
     keeping = keep_intermediates
@@ -174,7 +97,7 @@ def find_fiducial(
     if len(outline) < 6:
         return miss("the mark's outline is too short to fit a circle")
     try:
-        cs = _kasa(outline)  # on the shrunk frame: the fit is equivariant under scaling and shifts
+        cs = fit_circle_kasa(outline)  # on the shrunk frame: the fit is equivariant under scaling and shifts
         c0 = Circle((cs.x_px + 0.5) * d - 0.5, (cs.y_px + 0.5) * d - 0.5, cs.radius_px * d)
     except FitError as exc:
         return miss(f"the mark's outline is not a circle ({exc})")
@@ -194,7 +117,7 @@ def find_fiducial(
     if np.count_nonzero(ok1) < max(6, 0.5 * cfg.min_coverage * n_early):
         passes.append(SpokePass(s1, e1, ok1, None))
         return miss(f"the mark's edge was found on only {np.count_nonzero(ok1)} of {n_early} spokes")
-    sigma = min(max(_median(e1.sigma_px[ok1]), 0.3), _MAX_SIGMA_PX)
+    sigma = min(max(median(e1.sigma_px[ok1]), 0.3), _MAX_SIGMA_PX)
     try:
         fit, inl = fit_spoke_circle(s1, e1.radius_px, ok1, cfg.outlier_sd, polish=False)
     except FitError as exc:
@@ -203,13 +126,13 @@ def find_fiducial(
     passes.append(SpokePass(s1, e1, inl, fit.circle))
 
     # -- model passes, each from the previous circle; the last with the full number of spokes
-    relative_step = _relative_step(coarse)
+    rel_step = relative_step(coarse)
     circle = fit.circle
     for k in range(cfg.refinements):
         last = k == cfg.refinements - 1
         n = n_final if last else n_early
         half = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, 0.5 * circle.radius_px)
-        out = _model_pass(img, circle, n, half, sigma, relative_step, coarse, cfg, 2 if k == 0 else 1)
+        out = _model_pass(img, circle, n, half, sigma, rel_step, coarse, cfg, 2 if k == 0 else 1)
         passes.append(out.record)
         if out.coverage < cfg.min_coverage:
             return miss(
@@ -267,16 +190,12 @@ def fit_spoke_circle(
 ) -> tuple[GeometricFit, np.ndarray]:
     """Robust circle through edge points given as radii along spokes: fast because linear.
 
-    Near the spokes' centre c, a circle's edge along the spoke at angle theta lies at radius
-    R + dx cos(theta) + dy sin(theta) (+ |d|^2 / 2R, negligible), linear in (R, dx, dy): the
-    outlier rejection (as in ``fit_circle_robust``) iterates 3x3 solves. One exact
-    Gauss-Newton step of the geometric fit then polishes the inliers' circle and gives its
-    covariance sigma^2 (J^T J)^-1 (3x3, of x, y, r).
-    Without ``polish`` the linear solution is returned as it is (its centre is off by less
-    than |d|^2 / 2R only in the radius and an ellipticity the centre does not see; for a circle
-    that only has to place the next pass's windows), with the linear residuals and a NaN
-    covariance.
-    Returns the fit and the (n,) inlier mask over all spokes.
+    Near the spokes' centre the edge along the spoke at angle theta lies at radius
+    R + dx cos(theta) + dy sin(theta), linear in (R, dx, dy): outlier rejection iterates 3x3
+    solves, then one exact geometric Gauss-Newton step polishes the inliers' circle and gives its
+    3x3 covariance of (x, y, r). Without ``polish`` the linear solution is returned (good enough
+    to place the next pass's windows) with a NaN covariance. See docs/vision.md ("Circle fit
+    along spokes"). Returns the fit and the (n,) inlier mask over all spokes.
     """
     idx = np.flatnonzero(ok)
     if len(idx) < 4:
@@ -299,13 +218,8 @@ def fit_spoke_circle(
         solved, x = cv2.solve(normal[:3, :3], normal[:3, 3:], flags=cv2.DECOMP_CHOLESKY)
         sol = x[:, 0] if solved else np.linalg.solve(normal[:3, :3], normal[:3, 3])
         res = rho - design @ sol
-        kept = res[inl] if n_inl < len(idx) else res.copy()  # partitioned in place below
-        k = kept.size // 2
-        kept.partition(k)
-        dev = np.abs(res - float(kept[k]))
-        kept = dev[inl] if n_inl < len(idx) else dev.copy()
-        kept.partition(k)
-        scale = max(1.4826 * float(kept[k]), 1e-4)
+        dev = np.abs(res - (median(res[inl]) if n_inl < len(idx) else median(res)))
+        scale = max(MAD_TO_SD * (median(dev[inl]) if n_inl < len(idx) else median(dev)), 1e-4)
         new = dev <= outlier_sd * scale
         n_new = int(np.count_nonzero(new))
         if n_new < 4:
@@ -349,71 +263,11 @@ def fit_spoke_circle(
     return GeometricFit(Circle(x, y, r), cov, res, math.sqrt(cost / n_inl), 1), mask
 
 
-# the variance of a bilinearly interpolated sample per unit pixel variance, averaged over its
-# sub-pixel position: (2/3)^2
-_SAMPLE_VARIANCE = 4.0 / 9.0
-
-
-@lru_cache(maxsize=1)
-def _sample_noise_kernel() -> tuple[np.ndarray, np.ndarray]:
-    """The covariance of two bilinearly interpolated samples a distance d apart, per unit
-    pixel noise variance, averaged over the samples' sub-pixel position and the direction
-    between them: a table (d, K(d)) for d in [0, 2 sqrt 2] px. Per axis the average of
-    sum_p w_p(u) w_p(u + d) over u is the triangle kernel's autocorrelation
-    A(d) = 2/3 - d^2 + |d|^3 / 2 (|d| <= 1), (2 - |d|)^3 / 6 (1 < |d| < 2), 0 beyond;
-    K(0) = A(0)^2 = 4/9: a sample carries less than a pixel's noise, but neighbouring samples
-    share it. Read-only."""
-    d = np.linspace(0.0, 2.0 * math.sqrt(2.0), 283)
-    phi = (np.arange(90) + 0.5) * (0.5 * math.pi / 90)
-
-    def a(u: np.ndarray) -> np.ndarray:
-        u = np.abs(u)
-        return np.where(u <= 1.0, 2.0 / 3.0 - u * u + 0.5 * u**3, np.where(u < 2.0, (2.0 - u) ** 3 / 6.0, 0.0))
-
-    k = (a(np.outer(d, np.cos(phi))) * a(np.outer(d, np.sin(phi)))).mean(axis=1)
-    for v in (d, k):
-        v.setflags(write=False)
-    return d, k
-
-
-@lru_cache(maxsize=64)
-def _window_kernels(n: int, m: int, step_px: float, first_radius_px: float) -> np.ndarray:
-    """(L + 1, m, m) covariances, per unit pixel noise variance, of the samples of one spoke
-    (L = 0) and of spokes L = 1.. apart (as long as they can share pixels), for ``n`` spokes
-    with ``m`` samples ``step_px`` apart from ``first_radius_px`` (which the callers round: the
-    neighbours' terms change slowly with it). Read-only."""
-    dk, kk = _sample_noise_kernel()
-    radii = first_radius_px + step_px * np.arange(m)
-    dth = 2.0 * math.pi / n
-    mats = [np.interp(np.abs(np.subtract.outer(radii, radii)), dk, kk)]
-    for lag in range(1, n // 2):
-        if 2.0 * first_radius_px * math.sin(0.5 * lag * dth) >= dk[-1]:
-            break
-        d2 = np.add.outer(radii**2, radii**2) - (2.0 * math.cos(lag * dth)) * np.outer(radii, radii)
-        mats.append(np.interp(np.sqrt(np.maximum(d2, 0.0)), dk, kk))
-    out = np.stack(mats)
-    out.setflags(write=False)
-    return out
-
-
 def _centre_covariance(spokes: Spokes, model: EdgeModel, inliers: np.ndarray, residuals_px: np.ndarray) -> np.ndarray:
-    """The centre's 2x2 covariance (px^2) from the pixel noise propagated through the edge
-    model and the circle fit.
-
-    Each edge radius is a linear function of its spoke's samples, t0 = -(s / gamma) g . p with
-    g the row of the shared least-squares solve that gives eps; the samples are bilinear
-    mixtures of pixels, so the covariance of two samples is sigma^2 K(distance) (see
-    ``_sample_noise_kernel``), sigma^2 the pixel noise variance. Then
-    var(t0_j) = sigma^2 (s / gamma_j)^2 g' M_0 g, and spokes L apart (which share pixels on
-    the window's inner side) correlate by rho_L = g' M_L g / g' M_0 g, M_L the covariances
-    between their samples. sigma^2 comes from the profiles' own misfits pooled over the
-    inliers: E[rss_j] = sigma^2 tr((I - H) M_0), H the design's hat matrix (the samples'
-    sharing of pixels makes the misfit understate the pixel noise, to ~2/3); the misfits' part
-    common to all spokes in proportion to their contrast is the edge model's shape error, not
-    noise, and is removed first. The centre's covariance is the circle fit's sandwich
-    (X'X)^-1 X' C X (X'X)^-1, X the rows (cos, sin, 1) of the inliers. When the edge points
-    scatter about the circle more than this predicts (dust or a scratch the rejection kept),
-    it is scaled up by the excess.
+    """The centre's 2x2 covariance (px^2): the pixel noise, pooled from the profiles' misfits,
+    propagated through each spoke's linear edge estimator (with the samples' shared pixels,
+    ``daemon.vision.noise``) and the circle fit's sandwich; inflated when the edge points
+    scatter more than that predicts. Derivation: docs/vision.md ("The circle's covariance").
     """
     rows, inv = model.design_rows, model.normal_inv
     assert rows is not None and inv is not None
@@ -421,12 +275,12 @@ def _centre_covariance(spokes: Spokes, model: EdgeModel, inliers: np.ndarray, re
     k = int(np.count_nonzero(inliers))
     radii = spokes.radii_px
     m = len(radii)
-    mats = _window_kernels(n, m, round(float(radii[1] - radii[0]), 6), round(float(radii[0]) * 4.0) / 4.0)
+    mats = spoke_window_kernels(n, m, round(float(radii[1] - radii[0]), 6), round(float(radii[0]) * 4.0) / 4.0)
     # g' M_L g = c' (D M_L D') c, c the solve's column for eps (g = D' c), D the design's rows
     w = rows @ mats @ rows.T  # (L + 1, 5, 5)
     c = inv[:, 3]
     q = (w @ c) @ c
-    e_rss = m * _SAMPLE_VARIANCE - float(np.sum(inv * w[0]))
+    e_rss = m * SAMPLE_VARIANCE - float(np.sum(inv * w[0]))
     # the inliers' contrasts (zero elsewhere) weigh the common part of the residual profiles
     gam = np.where(inliers, model.gamma, 0.0).astype(np.float32)
     v = (spokes.profiles.T @ gam).astype(np.float64)  # float32: its noise part is far above the rounding
@@ -459,62 +313,8 @@ def _unit_design(n: int) -> np.ndarray:
     return u
 
 
-def _kasa(points: np.ndarray) -> Circle:
-    """The Kåsa fit (``fit.fit_circle_kasa``) of (N, 2) finite points in closed form, from
-    one product of the moments (coordinates taken from the first point, for precision): with
-    D eliminated the normal equations are a 2x2 system on the centred moments. Raises
-    ``FitError`` for (nearly) collinear points."""
-    n = len(points)
-    ox, oy = float(points[0, 0]), float(points[0, 1])
-    v = np.empty((n, 4))
-    q = np.subtract(points, (ox, oy), out=v[:, :2])
-    np.einsum("ij,ij->i", q, q, out=v[:, 2])
-    v[:, 3] = 1.0
-    (sxx, sxy, sxz, sx), (_, syy, syz, sy), (_, _, _, sz), _ = (v.T @ v).tolist()
-    # centred moments: minimise sum (z + A x + B y + D)^2, D = -(sz + A sx + B sy) / n
-    cxx, cxy, cyy = sxx - sx * sx / n, sxy - sx * sy / n, syy - sy * sy / n
-    bx, by = sxz - sx * sz / n, syz - sy * sz / n
-    det = cxx * cyy - cxy * cxy
-    if not det > 1e-12 * (cxx + cyy) ** 2:
-        raise FitError("points: are collinear or degenerate; the algebraic fit gave no circle")
-    a = -(cyy * bx - cxy * by) / det
-    b = -(cxx * by - cxy * bx) / det
-    d = -(sz + a * sx + b * sy) / n
-    r2 = 0.25 * (a * a + b * b) - d
-    x, y = ox - 0.5 * a, oy - 0.5 * b
-    if not (r2 > 0.0 and math.isfinite(x) and math.isfinite(y)):
-        raise FitError("points: are nearly collinear; the circle's radius is not finite")
-    return Circle(x, y, math.sqrt(r2))
-
-
-def _expand(mask: np.ndarray, sub: np.ndarray) -> np.ndarray:
-    """A mask over all spokes from a mask ``sub`` over the spokes where ``mask`` is True."""
-    out = np.zeros(len(mask), bool)
-    out[np.flatnonzero(mask)[sub]] = True
-    return out
-
-
-def _median(values: np.ndarray) -> float:
-    v = np.ravel(values)
-    k = v.size // 2
-    return float(np.partition(v, k)[k])
-
-
 def _reason_few(n: int, n_spokes: int, cfg: VisionConfig) -> str:
     return f"only {n} of {n_spokes} spokes gave a clean edge point (min_edge_points {cfg.min_edge_points})"
-
-
-def _relative_step(coarse: CoarseSearch) -> float:
-    """Outer level / inner level - 1 at the edge, from the coarse search's levels."""
-    assert coarse.region is not None
-    surface = coarse.background.surface
-    h, w = surface.shape
-    cx, cy = coarse.region.centroid_px
-    background = float(surface[min(max(int(round(cy)), 0), h - 1), min(max(int(round(cx)), 0), w - 1)])
-    mark = background + coarse.contrast
-    if mark <= 1.0:
-        return 0.0
-    return background / mark - 1.0
 
 
 @lru_cache(maxsize=16)
@@ -580,7 +380,7 @@ def _model_pass(
     if np.count_nonzero(ok) < cfg.min_edge_points:
         return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
     # dust and scratches bend the profile even where they barely move the edge
-    ok &= model.misfit <= _MISFIT_FACTOR * max(_median(model.misfit[ok]), 1e-3)
+    ok &= model.misfit <= _MISFIT_FACTOR * max(median(model.misfit[ok]), 1e-3)
     if np.count_nonzero(ok) < cfg.min_edge_points:
         return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
     try:

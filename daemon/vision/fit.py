@@ -22,6 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from daemon.errors import FitError
+from daemon.vision.robust import MAD_TO_SD, median
 
 #: The methods ``fit_circle`` accepts.
 METHODS = ("kasa", "taubin", "hyper", "geometric")
@@ -53,13 +54,6 @@ class GeometricFit:
     residuals_px: np.ndarray  # (N,)
     rms_residual_px: float
     iterations: int
-
-
-def _median(values: np.ndarray) -> float:
-    # by partition: several times faster than np.median on a few hundred values
-    v = np.ravel(values)
-    k = v.size // 2
-    return float(np.partition(v, k)[k])
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:
@@ -104,16 +98,33 @@ def _circle_from_algebraic(a: np.ndarray, mean: np.ndarray) -> Circle:
 def fit_circle_kasa(points: np.ndarray) -> Circle:
     """The paper's best-fit circle (Section 5, Eq. 12): minimise S = sum (x^2 + y^2 + A x + B y + D)^2.
 
-    S is quadratic in (A, B, D), so the minimum solves a 3x3 linear system (solved here by least
-    squares on centred coordinates, which has the same solution and better conditioning).
-    Centre (-A/2, -B/2), radius sqrt(A^2 + B^2 - 4 D) / 2. Points (N, 2) of (x, y) px.
+    S is quadratic in (A, B, D); with D eliminated the normal equations are a 2x2 system on the
+    centred moments, solved in closed form from one product of the moments (coordinates taken
+    from the first point, for precision). Centre (-A/2, -B/2), radius sqrt(A^2 + B^2 - 4 D) / 2.
+    Points (N, 2) of (x, y) px.
     """
     p = _as_points(points)
-    q, mean = _centred(p)
-    z = q[:, 0] ** 2 + q[:, 1] ** 2
-    m = np.column_stack([q[:, 0], q[:, 1], np.ones(len(q))])
-    sol, *_ = np.linalg.lstsq(m, -z, rcond=None)
-    return _circle_from_algebraic(np.array([1.0, sol[0], sol[1], sol[2]]), mean)
+    n = len(p)
+    ox, oy = float(p[0, 0]), float(p[0, 1])
+    v = np.empty((n, 4))
+    q = np.subtract(p, (ox, oy), out=v[:, :2])
+    np.einsum("ij,ij->i", q, q, out=v[:, 2])
+    v[:, 3] = 1.0
+    (sxx, sxy, sxz, sx), (_, syy, syz, sy), (_, _, _, sz), _ = (v.T @ v).tolist()
+    # centred moments: minimise sum (z + A x + B y + D)^2, D = -(sz + A sx + B sy) / n
+    cxx, cxy, cyy = sxx - sx * sx / n, sxy - sx * sy / n, syy - sy * sy / n
+    bx, by = sxz - sx * sz / n, syz - sy * sz / n
+    det = cxx * cyy - cxy * cxy
+    if not det > 1e-12 * (cxx + cyy) ** 2:
+        raise FitError("points: are collinear or degenerate; the algebraic fit gave no circle")
+    a = -(cyy * bx - cxy * by) / det
+    b = -(cxx * by - cxy * bx) / det
+    d = -(sz + a * sx + b * sy) / n
+    r2 = 0.25 * (a * a + b * b) - d
+    x, y = ox - 0.5 * a, oy - 0.5 * b
+    if not (r2 > 0.0 and math.isfinite(x) and math.isfinite(y)):
+        raise FitError("points: are nearly collinear; the circle's radius is not finite")
+    return Circle(x, y, math.sqrt(r2))
 
 
 def _fit_taubin(p: np.ndarray) -> Circle:
@@ -258,8 +269,8 @@ def fit_circle_robust(
     for _ in range(max_iterations):
         x, y, r = fit.circle
         res = np.hypot(p[:, 0] - x, p[:, 1] - y) - r
-        med = _median(res[inliers])
-        scale = max(1.4826 * _median(np.abs(res[inliers] - med)), min_scale_px)
+        med = median(res[inliers])
+        scale = max(MAD_TO_SD * median(np.abs(res[inliers] - med)), min_scale_px)
         new = np.abs(res - med) <= outlier_sd * scale
         if new.sum() < 3:
             raise FitError("points: fewer than 3 remain after rejecting outliers")

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from daemon.vision.fiducial import FiducialResult
+from daemon.vision.result import FiducialResult
 
 
 @dataclass(frozen=True, eq=False)
@@ -30,7 +30,7 @@ def display_overlay(v: FiducialResult) -> Overlay:
     if inter is None:
         return Overlay(None, None, None, 1)
     coarse = inter.coarse
-    binary = coarse.cleaned if coarse.cleaned is not None else coarse.binary
+    binary = None if coarse is None else coarse.cleaned if coarse.cleaned is not None else coarse.binary
     points = inliers = None
     if inter.passes:
         last = inter.passes[-1]
@@ -41,4 +41,4 @@ def display_overlay(v: FiducialResult) -> Overlay:
         inliers = np.asarray(last.inliers, dtype=bool)
         keep = np.isfinite(points).all(axis=1)
         points, inliers = points[keep], inliers[keep]
-    return Overlay(points, inliers, binary, int(coarse.factor))
+    return Overlay(points, inliers, binary, 1 if coarse is None else int(coarse.factor))

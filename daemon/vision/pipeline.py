@@ -25,6 +25,8 @@ import cv2
 import numpy as np
 
 from daemon.vision._linalg import solve_spd
+from daemon.vision.config import VisionConfig
+from daemon.vision.robust import MAD_TO_SD, median
 
 # Offset and scale of the flattened frame's 8-bit encoding: 128 + (frame - background) / 2,
 # so that both polarities and the full 8-bit contrast fit.
@@ -39,14 +41,6 @@ _MIN_SD = 1.0
 
 _LEVELS = np.arange(256, dtype=np.float64)
 _LEVELS.setflags(write=False)
-
-
-def median(values: np.ndarray) -> float:
-    """Median of a 1-D array by partition (several times faster than np.median on small arrays;
-    for an even count it is the upper of the two middle values, which is fine for robust scales)."""
-    v = np.asarray(values).ravel()
-    k = v.size // 2
-    return float(np.partition(v, k)[k])
 
 
 def decimate(image: np.ndarray, factor: int) -> np.ndarray:
@@ -87,7 +81,7 @@ def noise_sd(image: np.ndarray) -> float:
         med = float(np.searchsorted(counts, diff.size // 2, side="right"))
     else:
         med = median(np.abs(rows[:, 1:] - rows[:, :-1]))
-    return 1.4826 * med / math.sqrt(2.0)
+    return MAD_TO_SD * med / math.sqrt(2.0)
 
 
 def small_to_full_px(xy_small: np.ndarray, factor: int) -> np.ndarray:
@@ -168,13 +162,8 @@ def estimate_background(
         ok, sol = cv2.solve(normal[:, :6], normal[:, 6:], flags=cv2.DECOMP_CHOLESKY)
         coef = sol[:, 0] if ok else solve_spd(normal[:, :6].copy(), normal[:, 6].copy())
         res = values - basis @ coef
-        kept = res[keep]  # a copy: partitioned in place
-        k = kept.size // 2
-        kept.partition(k)
-        dev = np.abs(res - float(kept[k]))
-        kept = dev[keep]
-        kept.partition(k)
-        sd = 1.4826 * float(kept[k])
+        dev = np.abs(res - median(res[keep]))
+        sd = MAD_TO_SD * median(dev[keep])
         keep = dev <= _BACKGROUND_SD * max(sd, _MIN_SD)
         if np.count_nonzero(keep) < 6:
             break
@@ -416,3 +405,36 @@ def coarse_search(
         return miss(f"{len(big)} mark-like regions in the frame; expected one", **kw)
     return CoarseSearch(factor, small, bg, flat, stretched, binary, cleaned, tuple(regions),
                         regions[0], polarity, sign * contrast, bg.noise_sd, "")
+
+
+def run_coarse_search(image: np.ndarray, config: VisionConfig, intermediates: bool = True) -> CoarseSearch:
+    """``coarse_search`` with the thresholds of ``config`` (sizes converted to shrunk pixels);
+    ``intermediates`` as there."""
+    d = config.decimation
+    # a partial mark may show half its area; the morphology erodes a little more
+    min_area = max(4, int(0.25 * math.pi * (config.min_radius_px / d) ** 2))
+    return coarse_search(
+        image,
+        factor=d,
+        polarity=config.polarity,
+        min_contrast=config.min_contrast,
+        min_contrast_sd=config.min_contrast_sd,
+        min_area_px=min_area,
+        morphology_radius_px=config.morphology_radius_px,
+        second_area_fraction=config.second_mark_area_fraction,
+        intermediates=intermediates,
+    )
+
+
+def relative_step(coarse: CoarseSearch) -> float:
+    """Background level / mark level - 1 at the mark, from the coarse search's levels (0 when
+    the mark's level is not positive)."""
+    assert coarse.region is not None
+    surface = coarse.background.surface
+    h, w = surface.shape
+    cx, cy = coarse.region.centroid_px
+    background = float(surface[min(max(int(round(cy)), 0), h - 1), min(max(int(round(cx)), 0), w - 1)])
+    mark = background + coarse.contrast
+    if mark <= 1.0:
+        return 0.0
+    return background / mark - 1.0
