@@ -32,13 +32,16 @@ import re
 import statistics
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import imagemodel  # noqa: E402  (bench/imagemodel.py)
 from daemon.sim.camera import Camera, CameraConfig  # noqa: E402
 from daemon.vision import VisionConfig, find_fiducial  # noqa: E402
 
@@ -61,6 +64,57 @@ CONDITIONS: dict[str, tuple[dict, str]] = {
     "uneven light": (dict(illumination_falloff=0.5, illumination_tilt=(0.4, -0.3)), "full"),
     "cross": (dict(mark="cross"), "full"),
     "cross, noise 5, blur 2": (dict(mark="cross", read_noise=5.0, blur_sigma_px=2.0), "full"),
+}
+
+
+
+def _scene(rng: np.random.Generator, radius: tuple[float, float] = (60.0, 200.0), how: str = "full",
+           fraction_out: tuple[float, float] = (0.2, 0.4), occluded: tuple[float, float] | None = None,
+           dust: int = 0, scratch: bool = False, **kw: object) -> imagemodel.Scene:
+    """An independent-model scene: radius uniform in ``radius``, placed whole or cut by the frame
+    (``fraction_out`` of the circumference outside), optionally covered by a straight strip."""
+    s = imagemodel.Scene(center_px=(0.0, 0.0), radius_px=float(rng.uniform(*radius)), **kw)  # type: ignore[arg-type]
+    if how == "full":
+        c = imagemodel.place_full(rng, s)
+    elif how == "middle":
+        c = (float(rng.uniform(370.0, 397.0)), float(rng.uniform(240.0, 253.0)))
+    else:
+        c = imagemodel.place_partial(rng, s, float(rng.uniform(*fraction_out)))
+    s = dataclasses.replace(s, center_px=c)
+    if occluded is not None:
+        s = dataclasses.replace(s, occluder=imagemodel.occluder_for(rng, s, float(rng.uniform(*occluded))))
+    if dust:
+        s = dataclasses.replace(s, dust=imagemodel.dust_for(rng, s, dust))
+    if scratch:
+        a = rng.uniform(0.0, math.pi)
+        x, y = c
+        ln = 1.5 * s.radius_px
+        s = dataclasses.replace(s, scratch=(x - ln * math.cos(a), y - ln * math.sin(a) + 0.3 * s.radius_px,
+                                            x + ln * math.cos(a), y + ln * math.sin(a) + 0.3 * s.radius_px, 1.0))
+    return s
+
+
+# name -> scene maker; the independent model's conditions (radius 60-200 px unless named)
+MODEL_CONDITIONS = {
+    "R 53 (paper's hole)": lambda rng: _scene(rng, radius=(53.3, 53.3)),
+    "R 60-200": lambda rng: _scene(rng),
+    "R 200": lambda rng: _scene(rng, radius=(200.0, 200.0)),
+    "R 230-250 (cut top and bottom)": lambda rng: _scene(rng, radius=(230.0, 250.0), how="middle"),
+    "R 8-20": lambda rng: _scene(rng, radius=(8.0, 20.0)),
+    "shot noise, full well 1500 e": lambda rng: _scene(rng, full_well_e=1500.0),
+    "defocus 4 px": lambda rng: _scene(rng, defocus_px=4.0),
+    "contrast 20": lambda rng: _scene(rng, background_level=120.0, mark_level=100.0),
+    "bright (back-lit)": lambda rng: _scene(rng, background_level=40.0, mark_level=200.0),
+    "vignetting 0.6 + gradient": lambda rng: _scene(rng, vignetting=0.6, gradient=(0.3, -0.25)),
+    "dust + scratch": lambda rng: _scene(rng, dust=6, scratch=True),
+    "partial 20-40 %": lambda rng: _scene(rng, how="partial"),
+    "partial 40-45 %": lambda rng: _scene(rng, how="partial", fraction_out=(0.4, 0.45)),
+    "occluded 10-25 %": lambda rng: _scene(rng, occluded=(0.1, 0.25)),
+    "12-bit (uint16)": lambda rng: _scene(rng, bits=12),
+}
+#: conditions where less than half the circumference is visible: a clear refusal is right
+MODEL_REFUSALS = {
+    "mostly outside (55-70 % out)": lambda rng: _scene(rng, how="partial", fraction_out=(0.55, 0.7)),
 }
 
 
@@ -164,41 +218,69 @@ def ours(img: np.ndarray, vcfg: VisionConfig):  # noqa: ANN201
 METHODS = ("nanoalign", "Hough", "Hough-ALT", "Otsu+moments", "Otsu+MEC", "Otsu+ellipse")
 
 
-def run_condition(name: str, n: int, reps: int, seed: int) -> dict:
+def sim_frames(name: str, n: int, seed: int) -> tuple[list, float, str]:
+    """Frames of a simulated-camera condition: [(image, (x, y), radius)], the CRLB, the mark."""
     overrides, how = CONDITIONS[name]
     cfg = dataclasses.replace(CameraConfig(), **overrides)
     cam = Camera(cfg, seed)
     rng = np.random.default_rng(seed + 1)
     r_nominal = cam.radius_px if cfg.mark == "circle" else cfg.cross_arm_um / 2.0 / cfg.optics_um_per_px
-    frames = [cam.render(place(rng, cfg, how, r_nominal)) for _ in range(n)]
-    vcfg = VisionConfig(mark=cfg.mark)
+    frames = []
+    for _ in range(n):
+        img, truth = cam.render(place(rng, cfg, how, r_nominal))
+        frames.append((img, truth.center_px, truth.radius_px))
+    crlb = crlb_px(Camera(cfg, seed), [f[1] for f in frames[: min(8, n)]])
+    return frames, crlb, cfg.mark
+
+
+def model_frames(maker, n: int, seed: int) -> tuple[list, float, str]:  # noqa: ANN001
+    """Frames of an independent-model condition (``bench/imagemodel.py``), with its CRLB (RMS
+    over the first 8 frames' bounds)."""
+    rng = np.random.default_rng(seed)
+    frames, bounds, mark = [], [], "circle"
+    for i in range(n):
+        scene = maker(rng)
+        mark = scene.mark
+        mu = imagemodel.expected(scene)
+        frames.append((imagemodel.render(scene, rng, mu), scene.center_px, scene.radius_px))
+        if i < 8:
+            bounds.append(imagemodel.crlb_px(scene) ** 2)
+    return frames, math.sqrt(statistics.mean(bounds)), mark
+
+
+def run_condition(name: str, frames: list, crlb: float, mark: str, reps: int, expect_refusal: bool = False) -> dict:
+    """Every method on the same frames: errors against the truth, failures, times."""
+    n = len(frames)
+    vcfg = VisionConfig(mark=mark)
     calls = {
-        "nanoalign": lambda im: ours(im, vcfg),
-        "Hough": lambda im: hough(im, r_nominal, cv2.HOUGH_GRADIENT),
-        "Hough-ALT": lambda im: hough(im, r_nominal, cv2.HOUGH_GRADIENT_ALT),
-        "Otsu+moments": otsu_moments,
-        "Otsu+MEC": otsu_enclosing,
-        "Otsu+ellipse": otsu_ellipse,
+        "nanoalign": lambda im, r: ours(im, vcfg),
+        "Hough": lambda im, r: hough(im, r, cv2.HOUGH_GRADIENT),
+        "Hough-ALT": lambda im, r: hough(im, r, cv2.HOUGH_GRADIENT_ALT),
+        "Otsu+moments": lambda im, r: otsu_moments(im),
+        "Otsu+MEC": lambda im, r: otsu_enclosing(im),
+        "Otsu+ellipse": lambda im, r: otsu_ellipse(im),
     }
-    out: dict = {"name": name, "n": n}
+    out: dict = {"name": name, "n": n, "expect_refusal": expect_refusal}
     for method, fn in calls.items():
         times = []
         answers = []
         for rep in range(reps):
             per = []
             # the answers come from the first repetition; later ones only time (on 30 frames)
-            for img, _ in frames if rep == 0 else frames[:30]:
+            for img, _, r_true in frames if rep == 0 else frames[:30]:
+                im8 = img if img.dtype == np.uint8 or method == "nanoalign" else (img >> 4).astype(np.uint8)
                 t0 = time.perf_counter()
-                a = fn(img)
+                a = fn(im8, r_true)
                 per.append(time.perf_counter() - t0)
                 if rep == 0:
                     answers.append(a)
             times.append(statistics.median(per))
-        errs, rerrs, nees, fails = [], [], [], 0
-        for (img, truth), a in zip(frames, answers):
+        errs, rerrs, nees, fails, reasons = [], [], [], 0, []
+        for (img, centre, radius), a in zip(frames, answers):
             if method == "nanoalign":
                 if not a.found:
                     fails += 1
+                    reasons.append(a.reason)
                     continue
                 x, y, r = a.center_px[0], a.center_px[1], a.radius_px
             else:
@@ -206,12 +288,13 @@ def run_condition(name: str, n: int, reps: int, seed: int) -> dict:
                     fails += 1
                     continue
                 x, y, r = a
-            e = np.array([x - truth.center_px[0], y - truth.center_px[1]])
+            e = np.array([x - centre[0], y - centre[1]])
             if float(np.hypot(*e)) > FAIL_PX:
                 fails += 1
+                reasons.append(f"wrong by {float(np.hypot(*e)):.2f} px")
                 continue
             errs.append(e)
-            rerrs.append(r - truth.radius_px)
+            rerrs.append(r - radius)
             if method == "nanoalign":
                 nees.append(float(e @ np.linalg.solve(a.covariance, e)))
         e2 = np.array([float(v @ v) for v in errs]) if errs else np.array([math.nan])
@@ -220,11 +303,13 @@ def run_condition(name: str, n: int, reps: int, seed: int) -> dict:
             "max": math.sqrt(float(np.max(e2))),
             "radius_rms": math.sqrt(float(np.mean(np.square(rerrs)))) if rerrs else math.nan,
             "fails": fails,
-            "time_s": min(times),  # the least disturbed repetition (shared machine)
+            "reasons": reasons,
+            "times_s": times,
+            "time_s": statistics.median(times),
             "nees": statistics.mean(nees) if nees else math.nan,
             "sq_errors": e2,
         }
-    out["crlb"] = crlb_px(Camera(cfg, seed), [t.center_px for _, t in frames[: min(8, n)]])
+    out["crlb"] = crlb
     return out
 
 
@@ -232,30 +317,49 @@ def fmt(x: float, digits: int = 4) -> str:
     return "—" if not math.isfinite(x) else f"{x:.{digits}f}"
 
 
+def _time_cell(o: dict, hough: dict) -> str:
+    ratios = [a / b for a, b in zip(o["times_s"], hough["times_s"])]
+    return f"{statistics.median(ratios):.2f} ({min(ratios):.2f}-{max(ratios):.2f})"
+
+
 def tables(results: list[dict], n: int, reps: int) -> str:
     lines = [
-        "| condition | RMS err px | max err px | radius err px | fails | CRLB px | RMS / CRLB | e·Σ⁻¹·e | ms / frame | time / Hough |",
+        "| condition | RMS err px | max err px | radius err px | fails | CRLB px | RMS / CRLB | e·Σ⁻¹·e | ms / frame | time / Hough (spread) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
         o = r["nanoalign"]
-        hough_t = r["Hough"]["time_s"]
+        ms = [t * 1e3 for t in o["times_s"]]
+        fails = f"{o['fails']}/{r['n']}" + (" (refusals expected)" if r["expect_refusal"] else "")
         lines.append(
-            f"| {r['name']} | {fmt(o['rms'])} | {fmt(o['max'])} | {fmt(o['radius_rms'], 3)} | {o['fails']}/{r['n']} | "
-            f"{fmt(r['crlb'])} | {o['rms'] / r['crlb']:.2f} | {o['nees']:.2f} | {o['time_s'] * 1e3:.2f} | "
-            f"{o['time_s'] / hough_t:.2f} |"
+            f"| {r['name']} | {fmt(o['rms'])} | {fmt(o['max'])} | {fmt(o['radius_rms'], 3)} | {fails} | "
+            f"{fmt(r['crlb'])} | {o['rms'] / r['crlb']:.2f} | {o['nees']:.2f} | "
+            f"{statistics.median(ms):.2f} ({min(ms):.2f}-{max(ms):.2f}) | {_time_cell(o, r['Hough'])} |"
         )
-    all_sq = np.concatenate([r["nanoalign"]["sq_errors"] for r in results])
-    circ = [r["nanoalign"]["sq_errors"] for r in results if "cross" not in r["name"]]
+    kept = [r for r in results if not r["expect_refusal"]]
+    all_sq = np.concatenate([r["nanoalign"]["sq_errors"] for r in kept])
+    circ = [r["nanoalign"]["sq_errors"] for r in kept if "cross" not in r["name"]]
     circ_sq = np.concatenate(circ) if circ else np.array([math.nan])
-    times = [r["nanoalign"]["time_s"] for r in results]
+    times = [r["nanoalign"]["time_s"] for r in kept]
     lines.append("")
     lines.append(
         f"Over all conditions: RMS {math.sqrt(float(np.nanmean(all_sq))):.4f} px "
         f"(circles only {math.sqrt(float(np.nanmean(circ_sq))):.4f} px), "
         f"median time {statistics.median(times) * 1e3:.2f} ms; "
-        f"{n} frames per condition, times = the fastest of {reps} repetitions (each a median over the frames)."
+        f"{n} frames per condition; times: the median of {reps} repetitions (each a median over the frames), "
+        f"the repetitions' range in brackets; time / Hough: per repetition, then the median."
     )
+    refusals = [(r["name"], reason) for r in results for reason in r["nanoalign"]["reasons"]]
+    if refusals:
+        lines.append("")
+        lines.append("Reasons given (condition: reason × count):")
+        lines.append("")
+        counts: dict = {}
+        for name, reason in refusals:
+            key = (name, re.sub(r"[0-9.]+", "#", reason))
+            counts[key] = counts.get(key, 0) + 1
+        for (name, reason), k in sorted(counts.items()):
+            lines.append(f"- {name}: {reason} × {k}")
     lines.append("")
     lines.append("Baselines on the same frames (RMS centre error px, failures, time as a ratio to HOUGH_GRADIENT):")
     lines.append("")
@@ -286,29 +390,56 @@ def write_docs(section: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=100, help="frames per condition")
-    ap.add_argument("--reps", type=int, default=3, help="timing repetitions")
+    ap.add_argument("--reps", type=int, default=5, help="timing repetitions")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--models", default="sim,model", help="sim (daemon/sim/camera.py), model (bench/imagemodel.py)")
     ap.add_argument("--only", nargs="*", help="run only these conditions")
     ap.add_argument("--write-docs", action="store_true", help="replace the Vision section of docs/benchmarks.md")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
-    names = args.only or list(CONDITIONS)
-    results = []
-    for i, name in enumerate(names):
+    models = args.models.split(",")
+    plan = []
+    if "sim" in models:
+        plan += [("sim", name, False) for name in CONDITIONS]
+    if "model" in models:
+        plan += [("model", name, False) for name in MODEL_CONDITIONS]
+        plan += [("model", name, True) for name in MODEL_REFUSALS]
+    if args.only:
+        plan = [p for p in plan if p[1] in args.only]
+    results: dict[str, list[dict]] = {"sim": [], "model": []}
+    for i, (model, name, refusal) in enumerate(plan):
         t0 = time.perf_counter()
-        results.append(run_condition(name, args.n, args.reps, args.seed + 100 * i))
-        o = results[-1]["nanoalign"]
+        seed = args.seed + zlib.crc32(f"{model}/{name}".encode()) % 100_000  # the same frames in any selection
+        if model == "sim":
+            frames, crlb, mark = sim_frames(name, args.n, seed)
+        else:
+            maker = MODEL_REFUSALS[name] if refusal else MODEL_CONDITIONS[name]
+            frames, crlb, mark = model_frames(maker, args.n, seed)
+        res = run_condition(name, frames, crlb, mark, args.reps, refusal)
+        results[model].append(res)
+        o = res["nanoalign"]
         print(
-            f"{name:24s} rms {o['rms']:.4f} max {o['max']:.4f} fails {o['fails']} crlb {results[-1]['crlb']:.4f} "
-            f"nees {o['nees']:.2f} {o['time_s'] * 1e3:.2f} ms  ({time.perf_counter() - t0:.0f} s)",
+            f"{model:5s} {name:32s} rms {o['rms']:.4f} max {o['max']:.4f} fails {o['fails']} crlb {crlb:.4f} "
+            f"ratio {o['rms'] / crlb:.2f} nees {o['nees']:.2f} {o['time_s'] * 1e3:.2f} ms "
+            f"x{o['time_s'] / res['Hough']['time_s']:.2f} Hough ({time.perf_counter() - t0:.0f} s)",
             flush=True,
         )
-    table = tables(results, args.n, args.reps)
+        for reason in sorted(set(o["reasons"]))[:4]:
+            print(f"      {reason}", flush=True)
+    text = []
+    for model, title in (("sim", SIM_TITLE), ("model", MODEL_TITLE)):
+        if results[model]:
+            text.append(title + "\n\n" + tables(results[model], args.n, args.reps))
+    table = "\n\n".join(text)
     print()
     print(table)
     if args.write_docs:
         write_docs(SECTION_HEAD + table + "\n" + SECTION_TAIL)
     return 0
+
+
+SIM_TITLE = "#### The simulated camera (`daemon/sim/camera.py`)"
+MODEL_TITLE = "#### The independent image model (`bench/imagemodel.py`)"
 
 
 SECTION_HEAD = """## Vision

@@ -21,9 +21,14 @@ class VisionConfig:
     mark: str = rule("circle", choices=("circle", "cross"))
     #: "dark": the mark is darker than the mask (ring light); "bright": back-lit; "auto": decide per frame.
     polarity: str = rule("auto", choices=("auto", "dark", "bright"))
-    #: size limits of the mark: circle radius, or half the cross's arm length (px).
+    #: size limits of the mark: the fitted circle's radius, or half the cross's arm length (px).
+    #: They apply to the fit, not to the coarse region (which only seeds it).
     min_radius_px: float = rule(8.0, gt=0.0)
-    max_radius_px: float = rule(200.0, gt=0.0)
+    max_radius_px: float = rule(260.0, gt=0.0)
+    #: bit depth of integer frames other than uint8 (mono16 and the like), scaled to 8-bit grey
+    #: levels by 255 / (2^bits - 1); 0 = the smallest depth of at least 8 bits that holds the
+    #: frame's largest value.
+    bit_depth: int = rule(0, min=0, max=32)
     #: the coarse search (lookup table, threshold, morphology, components) runs on the frame
     #: shrunk by this factor: fast, and averaging lowers the noise.
     decimation: int = rule(4, min=1, max=16)

@@ -21,6 +21,7 @@ Every way of failing returns ``found=False`` with a reason; nothing raises for a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -33,6 +34,7 @@ from daemon.vision._linalg import inv_spd, solve_spd
 from daemon.vision.config import VisionConfig
 from daemon.vision.cross import find_cross
 from daemon.vision.edges import (
+    EdgeEstimates,
     EdgeModel,
     Spokes,
     edges_by_area,
@@ -40,7 +42,8 @@ from daemon.vision.edges import (
     sample_spoke_window,
     spoke_angles,
 )
-from daemon.vision.fit import Circle, GeometricFit, fit_circle_kasa
+from daemon.vision.fit import Circle, GeometricFit, fit_circle_kasa, fit_circle_ransac
+from daemon.vision.frame import as_grey
 from daemon.vision.noise import SAMPLE_VARIANCE, spoke_window_kernels
 from daemon.vision.pipeline import CoarseSearch, region_outline, relative_step, run_coarse_search
 from daemon.vision.result import FiducialResult, Intermediates, SpokePass
@@ -56,33 +59,32 @@ _MAX_SIGMA_PX = 6.0
 _MISFIT_FACTOR = 3.0
 
 
-def _check_image(image: np.ndarray) -> np.ndarray:
-    img = np.asarray(image)
-    if img.ndim != 2:
-        raise ValueError(f"image: expected a (rows, cols) grey image, got shape {img.shape}")
-    if img.dtype != np.uint8:
-        raise ValueError(f"image: expected uint8, got {img.dtype}")
-    if min(img.shape) < 8:
-        raise ValueError(f"image: shape {img.shape} is too small")
-    return img
-
-
 def find_fiducial(
     image: np.ndarray, config: VisionConfig | None = None, *, keep_intermediates: bool = False
 ) -> FiducialResult:
-    """Find the fiducial mark in an 8-bit grey frame (rows, cols) and measure its centre.
+    """Find the fiducial mark in a grey frame and measure its centre.
 
-    Returns a ``FiducialResult``; ``found=False`` with a reason when there is no mark, more
-    than one, too little of it in the frame, or a fit that cannot be trusted. Raises
-    ``ValueError`` only for an image that is not a 2-D uint8 array. With
-    ``keep_intermediates`` the result carries every intermediate image and estimate.
+    Any array is accepted (``frame.as_grey``: mono8, mono16, float, colour); returns a
+    ``FiducialResult``, with ``found=False`` and a reason when the frame cannot be used, there
+    is no mark, more than one, too little of it visible, or a fit that cannot be trusted.
+    Never raises for a frame. With ``keep_intermediates`` the result carries every
+    intermediate image and estimate.
     """
     cfg = config or VisionConfig()
-    img = _check_image(image)
-    if cfg.mark == "cross":
-        return find_cross(img, cfg, keep_intermediates=keep_intermediates)
-    coarse = run_coarse_search(img, cfg, keep_intermediates)
-    keeping = keep_intermediates
+    img, reason = as_grey(image, cfg.bit_depth, cfg.decimation)
+    if img is None:
+        return FiducialResult(False, reason, mark=cfg.mark)
+    try:
+        if cfg.mark == "cross":
+            return find_cross(img, cfg, keep_intermediates=keep_intermediates)
+        return _find_circle(img, cfg, keep_intermediates)
+    except Exception as exc:  # noqa: BLE001 - a frame never ends the caller's loop
+        return FiducialResult(False, f"internal error on this frame ({type(exc).__name__}: {exc})", mark=cfg.mark)
+
+
+def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialResult:
+    """The circle pipeline (module docstring) on a grey frame from ``as_grey``."""
+    coarse = run_coarse_search(img, cfg, keeping)
     passes: list[SpokePass] = []
     c0: Circle | None = None
 
@@ -90,40 +92,34 @@ def find_fiducial(
         inter = Intermediates(coarse, c0, tuple(passes)) if keeping else None
         return FiducialResult(False, reason, coverage=coverage, mark=cfg.mark, intermediates=inter)
 
+    if coarse.region is None and len(coarse.regions) > 1:
+        coarse = _pick_circle_region(coarse, cfg)
     if coarse.region is None:
         return miss(coarse.reason)
-    d = coarse.factor
-    outline = region_outline(coarse.region, coarse.decimated.shape)
-    if len(outline) < 6:
-        return miss("the mark's outline is too short to fit a circle")
-    try:
-        cs = fit_circle_kasa(outline)  # on the shrunk frame: the fit is equivariant under scaling and shifts
-        c0 = Circle((cs.x_px + 0.5) * d - 0.5, (cs.y_px + 0.5) * d - 0.5, cs.radius_px * d)
-    except FitError as exc:
-        return miss(f"the mark's outline is not a circle ({exc})")
-    if not cfg.min_radius_px <= c0.radius_px <= cfg.max_radius_px:
-        return miss(
-            f"the mark's radius {c0.radius_px:.1f} px is outside [{cfg.min_radius_px}, {cfg.max_radius_px}] px"
-        )
-    n_final = int(min(max(round(2.0 * math.pi * c0.radius_px / cfg.spoke_spacing_px), cfg.min_spokes), cfg.max_spokes))
+    seed = _seed_circle(coarse, cfg)
+    if isinstance(seed, str):
+        return miss(seed)
+    c0 = seed
+    # the spokes' count from the seed's radius, within the configured limits (the limits
+    # themselves apply to the fitted circle)
+    r_spokes = min(max(c0.radius_px, cfg.min_radius_px), cfg.max_radius_px)
+    n_final = int(min(max(round(2.0 * math.pi * r_spokes / cfg.spoke_spacing_px), cfg.min_spokes), cfg.max_spokes))
     n_early = max(cfg.min_spokes, n_final // 4)
 
-    # -- first pass: wide windows from the coarse centre, area-balance edges
-    half1 = min(max(_PASS1_HALF_WINDOW_PX, 1.5 * d), 0.8 * c0.radius_px)
-    m1 = int(math.ceil(2.0 * half1 + 0.5))  # the length of arange(-half1, half1 + 0.5, 1)
-    s1 = sample_spoke_window(img, (c0.x_px, c0.y_px), n_early, c0.radius_px, -half1, 1.0, m1)
-    e1 = edges_by_area(s1)
-    ok1 = e1.ok & (e1.contrast * coarse.contrast < 0)  # outer minus inner = -(mark - background)
-    if np.count_nonzero(ok1) < max(6, 0.5 * cfg.min_coverage * n_early):
-        passes.append(SpokePass(s1, e1, ok1, None))
-        return miss(f"the mark's edge was found on only {np.count_nonzero(ok1)} of {n_early} spokes")
-    sigma = min(max(median(e1.sigma_px[ok1]), 0.3), _MAX_SIGMA_PX)
-    try:
-        fit, inl = fit_spoke_circle(s1, e1.radius_px, ok1, cfg.outlier_sd, polish=False)
-    except FitError as exc:
-        passes.append(SpokePass(s1, e1, ok1, None))
-        return miss(f"the first circle fit failed ({exc})")
-    passes.append(SpokePass(s1, e1, inl, fit.circle))
+    # -- first pass from the seed; when it finds the edge on too few of the spokes that can see
+    # it, the seed was wrong: search the edge over a wide range of radii, then again
+    first = _first_pass(img, c0, n_early, coarse, cfg)
+    passes.append(first.record)
+    if not first.trusted:
+        found = _search_pass(img, c0, n_early, coarse, cfg)
+        if found.fit is not None:
+            passes.append(found.record)
+            first = _first_pass(img, found.fit.circle, n_early, coarse, cfg)
+            passes.append(first.record)
+    if first.fit is None:
+        return miss(first.reason)
+    sigma = first.sigma_px
+    fit = first.fit
 
     # -- model passes, each from the previous circle; the last with the full number of spokes
     rel_step = relative_step(coarse)
@@ -134,9 +130,10 @@ def find_fiducial(
         half = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, 0.5 * circle.radius_px)
         out = _model_pass(img, circle, n, half, sigma, rel_step, coarse, cfg, 2 if k == 0 else 1)
         passes.append(out.record)
-        if out.coverage < cfg.min_coverage:
+        if out.frame_coverage < cfg.min_coverage:
             return miss(
-                f"the mark is mostly outside the frame (coverage {out.coverage:.2f} < min_coverage {cfg.min_coverage})",
+                f"the mark is mostly outside the frame ({out.frame_coverage:.0%} of its edge inside; "
+                f"min_coverage {cfg.min_coverage})",
                 out.coverage,
             )
         if out.fit is None:
@@ -148,12 +145,17 @@ def find_fiducial(
     outlier_fraction = 1.0 - n_used / max(n_seen, 1)
     if outlier_fraction > cfg.max_outlier_fraction:
         return miss(
-            f"{outlier_fraction:.0%} of the seen edge is not on one circle "
+            f"{outlier_fraction:.0%} of the edge seen in the frame is not on one circle "
             f"(max_outlier_fraction {cfg.max_outlier_fraction})",
             out.coverage,
         )
     if n_used < cfg.min_edge_points:
         return miss(_reason_few(n_used, n_final, cfg), out.coverage)
+    if out.coverage < cfg.min_coverage:
+        return miss(
+            f"only {out.coverage:.0%} of the circumference gave clean edge points (min_coverage {cfg.min_coverage})",
+            out.coverage,
+        )
     if fit.rms_residual_px > cfg.max_rms_residual_px:
         return miss(
             f"edge points scatter {fit.rms_residual_px:.3f} px RMS about the circle "
@@ -161,6 +163,8 @@ def find_fiducial(
             out.coverage,
         )
     x, y, r = fit.circle
+    if not cfg.min_radius_px <= r <= cfg.max_radius_px:
+        return miss(f"the mark's radius {r:.1f} px is outside [{cfg.min_radius_px}, {cfg.max_radius_px}] px", out.coverage)
     cov = _centre_covariance(out.record.spokes, out.model, inliers, fit.residuals_px)
     return FiducialResult(
         found=True,
@@ -177,6 +181,169 @@ def find_fiducial(
         blur_sigma_px=sigma,
         intermediates=Intermediates(coarse, c0, tuple(passes)) if keeping else None,
     )
+
+
+# The coarse outline is trusted as a circle when every outline pixel lies within this many
+# shrunk pixels of its Kåsa circle; otherwise RANSAC finds the circle among the outliers.
+_OUTLINE_TOLERANCE_PX = 1.5
+# A region whose best circle is supported on less than this fraction of its circumference is
+# not a circular mark (a straight structure, the frame's border).
+_MIN_SUPPORT = 0.3
+
+
+def _outline_circle(outline: np.ndarray, cfg: VisionConfig, d: int) -> tuple[Circle, float] | str:
+    """The circle of a region's outline (shrunk px) and its support, or a reason."""
+    try:
+        c = fit_circle_kasa(outline)
+        res = np.abs(np.hypot(outline[:, 0] - c.x_px, outline[:, 1] - c.y_px) - c.radius_px)
+        if float(res.max()) <= _OUTLINE_TOLERANCE_PX:
+            return c, float(len(outline)) / max(2.0 * math.pi * c.radius_px, 1e-9)
+        limits = (0.5 * cfg.min_radius_px / d, 1.5 * cfg.max_radius_px / d)
+        c, _, support = fit_circle_ransac(outline, _OUTLINE_TOLERANCE_PX, limits)
+        return c, support
+    except FitError as exc:
+        return f"the mark's outline is not a circle ({exc})"
+
+
+def _pick_circle_region(coarse: CoarseSearch, cfg: VisionConfig) -> CoarseSearch:
+    """When several regions stand out, the one circular region among them (a straight
+    structure or the frame's dark corners are not circles); else ``coarse`` unchanged."""
+    shape = coarse.decimated.shape
+    big = [r for r in coarse.regions if r.area_px >= cfg.second_mark_area_fraction * coarse.regions[0].area_px]
+    circular = []
+    for region in big:
+        outline = region_outline(region, shape)
+        if len(outline) < 6:
+            continue
+        got = _outline_circle(outline, cfg, coarse.factor)
+        if not isinstance(got, str) and got[1] >= _MIN_SUPPORT:
+            circular.append(region)
+    if len(circular) != 1:
+        return coarse
+    return dataclasses.replace(coarse, region=circular[0], reason="")
+
+
+def _seed_circle(coarse: CoarseSearch, cfg: VisionConfig) -> Circle | str:
+    """The coarse circle (full-resolution px) from the region's outline, without the pixels on
+    the frame's border; RANSAC when part of the outline is not on one circle."""
+    assert coarse.region is not None
+    d = coarse.factor
+    outline = region_outline(coarse.region, coarse.decimated.shape)
+    if len(outline) < 6:
+        return "the mark's outline is too short to fit a circle"
+    got = _outline_circle(outline, cfg, d)
+    if isinstance(got, str):
+        return got
+    cs = got[0]
+    # on the shrunk frame: the fit is equivariant under scaling and shifts
+    return Circle((cs.x_px + 0.5) * d - 0.5, (cs.y_px + 0.5) * d - 0.5, cs.radius_px * d)
+
+
+@dataclass(frozen=True, eq=False)
+class _FirstPass:
+    """A pass that places the model pass: its record, circle fit (None: gave up, ``reason``),
+    edge width, and whether it saw the edge on enough of the spokes that could see it."""
+
+    record: SpokePass
+    fit: GeometricFit | None
+    sigma_px: float
+    trusted: bool
+    reason: str = ""
+
+
+def _first_pass(img: np.ndarray, c0: Circle, n: int, coarse: CoarseSearch, cfg: VisionConfig) -> _FirstPass:
+    """Wide windows about ``c0``'s edge, area-balance edges, a first edge width, a robust linear
+    circle fit started by least median of squares."""
+    d = coarse.factor
+    half1 = min(max(_PASS1_HALF_WINDOW_PX, 1.5 * d), 0.8 * c0.radius_px)
+    m1 = int(math.ceil(2.0 * half1 + 0.5))  # the length of arange(-half1, half1 + 0.5, 1)
+    s1 = sample_spoke_window(img, (c0.x_px, c0.y_px), n, c0.radius_px, -half1, 1.0, m1)
+    e1 = edges_by_area(s1)
+    ok1 = e1.ok & (e1.contrast * coarse.contrast < 0)  # outer minus inner = -(mark - background)
+    n_ok = int(np.count_nonzero(ok1))
+    n_inside = int(np.count_nonzero(s1.inside))
+    if n_ok < max(6, 0.25 * cfg.min_coverage * n):
+        return _FirstPass(SpokePass(s1, e1, ok1, None), None, math.nan, False,
+                          f"the mark's edge was found on only {n_ok} of {n} spokes")
+    sigma = min(max(median(e1.sigma_px[ok1]), 0.3), _MAX_SIGMA_PX)
+    try:
+        fit, inl = fit_spoke_circle(s1, e1.radius_px, ok1, cfg.outlier_sd, polish=False)
+        if np.count_nonzero(inl) < 0.8 * n_ok:
+            # many outliers may have pulled the least-squares start: start from least median
+            start = _lmeds_start(s1, e1.radius_px, ok1)
+            fit, inl = fit_spoke_circle(s1, e1.radius_px, start, cfg.outlier_sd, polish=False)
+    except FitError as exc:
+        return _FirstPass(SpokePass(s1, e1, ok1, None), None, sigma, False, f"the first circle fit failed ({exc})")
+    # the edge seen on at least half the spokes whose windows are in the frame
+    trusted = np.count_nonzero(inl) >= 0.5 * max(n_inside, 1) and abs(fit.circle.radius_px - c0.radius_px) < half1
+    return _FirstPass(SpokePass(s1, e1, inl, fit.circle), fit, sigma, bool(trusted))
+
+
+def _search_pass(img: np.ndarray, c0: Circle, n: int, coarse: CoarseSearch, cfg: VisionConfig) -> _FirstPass:
+    """The edge along each spoke from ``c0``'s centre over radii 0.5-1.6 times its radius (the
+    strongest step of the mark's polarity), then a robust circle: for a seed that the coarse
+    region got wrong (a mark larger than its region, a region merged with a neighbour)."""
+    r_lo = max(2.0, 0.5 * min(c0.radius_px, cfg.max_radius_px))
+    r_hi = max(min(1.6 * c0.radius_px, 1.2 * cfg.max_radius_px), r_lo + 8.0)
+    m = int(math.ceil(r_hi - r_lo)) + 1
+    sp = sample_spoke_window(img, (c0.x_px, c0.y_px), n, r_lo, 0.0, 1.0, m)
+    sign = -1.0 if coarse.contrast < 0 else 1.0  # outward, a dark mark's edge rises
+    p = sp.profiles
+    w = 2
+    g = sign * (p[:, 2 * w :] - p[:, : -2 * w])  # (n, m - 2w): the step over 2w px, at k + w
+    k = np.argmax(g, axis=1)
+    rows = np.arange(n)
+    peak = g[rows, k]
+    # sub-pixel by a parabola through the peak and its neighbours
+    km, kp = np.maximum(k - 1, 0), np.minimum(k + 1, g.shape[1] - 1)
+    gm, gp = g[rows, km], g[rows, kp]
+    den = gm - 2.0 * peak + gp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where(den < 0, 0.5 * (gm - gp) / den, 0.0)
+    radius = r_lo + (k + w + np.clip(frac, -0.5, 0.5))
+    ok = sp.inside & (peak > 0.3 * abs(coarse.contrast)) & (k > 0) & (k < g.shape[1] - 1)
+    edges = EdgeEstimates(radius, -sign * peak, np.full(n, math.nan), np.zeros(n), ok)
+    if np.count_nonzero(ok) < 6:
+        return _FirstPass(SpokePass(sp, edges, ok, None), None, math.nan, False,
+                          f"no edge of the mark found along {n} spokes")
+    try:
+        start = _lmeds_start(sp, radius, ok)
+        fit, inl = fit_spoke_circle(sp, radius, start, cfg.outlier_sd, polish=False)
+    except FitError as exc:
+        return _FirstPass(SpokePass(sp, edges, ok, None), None, math.nan, False, f"the edge search failed ({exc})")
+    return _FirstPass(SpokePass(sp, edges, inl, fit.circle), fit, math.nan, True)
+
+
+# Random triples of spokes for the least-median start (fractions of the count; fixed, so that
+# a fit is a pure function of its input).
+_LMEDS_TRIPLES = np.random.default_rng(2008).random((64, 3))
+_LMEDS_TRIPLES.setflags(write=False)
+
+
+def _lmeds_start(spokes: Spokes, radius_px: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """``ok`` narrowed to the edge points near the least-median-of-squares circle: the circle
+    (R, dx, dy) through three spokes' edges with the smallest median residual over all of them,
+    then the points within 5 robust SDs (at least 1 px). A start that up to half outliers do
+    not pull. Raises ``FitError`` with too few points."""
+    idx = np.flatnonzero(ok)
+    if len(idx) < 4:
+        raise FitError(f"points: a circle needs at least 4 edge points, got {len(idx)}")
+    cos, sin = spokes.cos_sin()
+    ci, si, rho = cos[idx], sin[idx], radius_px[idx]
+    tri = np.minimum((_LMEDS_TRIPLES * len(idx)).astype(np.intp), len(idx) - 1)
+    a = np.stack([np.ones(tri.shape), ci[tri], si[tri]], axis=2)  # (k, 3, 3)
+    good = np.abs(np.linalg.det(a)) > 1e-3
+    if not good.any():
+        return ok
+    sol = np.linalg.solve(a[good], rho[tri[good]][:, :, None])[:, :, 0]  # (k, 3): R, dx, dy
+    res = rho[None, :] - (sol[:, 0:1] + sol[:, 1:2] * ci[None, :] + sol[:, 2:3] * si[None, :])
+    k = res.shape[1] // 2
+    med = np.partition(np.abs(res), k, axis=1)[:, k]
+    best = int(np.argmin(med))
+    keep = np.abs(res[best]) <= max(5.0 * MAD_TO_SD * float(med[best]), 1.0)
+    out = np.zeros(len(ok), bool)
+    out[idx[keep]] = True
+    return out if np.count_nonzero(out) >= 4 else ok
 
 
 def fit_spoke_circle(
@@ -341,11 +508,20 @@ def _edge_coverage(shape: tuple[int, int], circle: Circle, n: int) -> float:
 
 @dataclass(frozen=True, eq=False)
 class _PassOutcome:
+    """A model pass: its record, edge model, fit (None: gave up, ``reason``), the fraction of the
+    circumference inside the frame and ``coverage``, the fraction of the spokes it used."""
+
     record: SpokePass
     model: EdgeModel
     fit: GeometricFit | None
+    frame_coverage: float
     coverage: float
     reason: str
+
+
+# A spoke's edge contrast must lie within these factors of the median (a straight structure
+# or a speck over the edge changes the step's height before it moves the edge).
+_CONTRAST_RANGE = (0.5, 2.0)
 
 
 def _model_pass(
@@ -360,7 +536,9 @@ def _model_pass(
     width_iterations: int,
 ) -> _PassOutcome:
     """Spokes from ``circle``'s centre with windows centred on its radius, one model-fitted edge
-    per spoke, rejection of spokes whose profile is not a clean edge, robust geometric fit."""
+    per spoke, rejection of spokes whose profile is not a clean edge (outside the frame, no
+    step of the mark's polarity, a step of another height, a bent profile, an edge far from
+    the others'), robust geometric fit of the rest."""
     m_half = max(3, int(math.ceil(half_window_px / cfg.spoke_step_px)))
     step = cfg.spoke_step_px
     spokes = sample_spoke_window(
@@ -368,23 +546,33 @@ def _model_pass(
     )
     # the fraction of the circumference inside the frame (a spoke is used only if its whole
     # window is, so fewer spokes than that give edge points near the frame's border)
-    coverage = _edge_coverage(img.shape, circle, n_spokes)
+    frame_coverage = _edge_coverage(img.shape, circle, n_spokes)
     model = edges_linearised(spokes, sigma_px, relative_step, width_iterations=width_iterations)
     # outer minus inner = -(mark - background); |t0| inside the window (NaN compares False)
     ok = spokes.inside & ((model.contrast * coarse.contrast) < 0)
     ok &= np.abs(model.t0_px) < half_window_px - model.sigma_px
 
     def give_up(reason: str) -> _PassOutcome:
-        return _PassOutcome(SpokePass(spokes, model, ok, None), model, None, coverage, reason)
+        used = float(np.count_nonzero(ok)) / n_spokes
+        return _PassOutcome(SpokePass(spokes, model, ok, None), model, None, frame_coverage, used, reason)
 
     if np.count_nonzero(ok) < cfg.min_edge_points:
         return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
+    height = np.abs(model.gamma)
+    typical = median(height[ok])
+    ok &= (height >= _CONTRAST_RANGE[0] * typical) & (height <= _CONTRAST_RANGE[1] * typical)
     # dust and scratches bend the profile even where they barely move the edge
     ok &= model.misfit <= _MISFIT_FACTOR * max(median(model.misfit[ok]), 1e-3)
     if np.count_nonzero(ok) < cfg.min_edge_points:
         return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
+    # the previous circle predicts every edge at t0 = 0: edges far from the others' are not on it
+    t0 = model.t0_px
+    centre_t = median(t0[ok])
+    spread = MAD_TO_SD * median(np.abs(t0[ok] - centre_t))
+    ok &= np.abs(t0 - centre_t) <= 2.0 * cfg.outlier_sd * spread + 0.3
     try:
         fit, inliers = fit_spoke_circle(spokes, model.radius_px, ok, cfg.outlier_sd)
     except FitError as exc:
         return give_up(f"the circle fit failed ({exc})")
-    return _PassOutcome(SpokePass(spokes, model, inliers, fit.circle), model, fit, coverage, "")
+    used = float(np.count_nonzero(inliers)) / n_spokes
+    return _PassOutcome(SpokePass(spokes, model, inliers, fit.circle), model, fit, frame_coverage, used, "")

@@ -24,6 +24,11 @@ import numpy as np
 from daemon.errors import FitError
 from daemon.vision.robust import MAD_TO_SD, median
 
+# Random triples (as fractions of the point count) for ``fit_circle_ransac``: fixed, so that a
+# fit is a pure function of its points.
+_TRIPLES = np.random.default_rng(20081).random((128, 3))
+_TRIPLES.setflags(write=False)
+
 #: The methods ``fit_circle`` accepts.
 METHODS = ("kasa", "taubin", "hyper", "geometric")
 
@@ -279,3 +284,56 @@ def fit_circle_robust(
         inliers = new
         fit = fit_circle_geometric(p[inliers], fit.circle)
     return fit, inliers
+
+
+def fit_circle_ransac(
+    points: np.ndarray,
+    tolerance_px: float,
+    radius_range_px: tuple[float, float] = (0.0, math.inf),
+    *,
+    samples: int = 96,
+) -> tuple[Circle, np.ndarray, float]:
+    """The circle through most of ``points`` (N, 2) within ``tolerance_px``, among up to half
+    outliers (a straight structure merged with the mark, the frame's border, specks).
+
+    RANSAC: the circles through ``samples`` fixed pseudo-random triples of points whose radius
+    lies in ``radius_range_px``; the one with the most points within the tolerance wins, and
+    the Kåsa fit to those points (then to the points within the tolerance of that fit) is the
+    answer. Returns the circle, the (N,) inlier mask and the support: the inliers' count over
+    the circle's circumference in units of the points' spacing (about the visible fraction
+    of the circle for a pixel outline). Raises ``FitError`` when no triple gives a circle.
+    """
+    p = _as_points(points)
+    n = len(p)
+    mean = p.mean(axis=0)
+    q = p - mean
+    idx = np.minimum((_TRIPLES[: min(samples, len(_TRIPLES))] * n).astype(np.intp), n - 1)
+    a, b, c = q[idx[:, 0]], q[idx[:, 1]], q[idx[:, 2]]
+    ax, ay, bx, by, cx, cy = a[:, 0], a[:, 1], b[:, 0], b[:, 1], c[:, 0], c[:, 1]
+    d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
+        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
+        r = np.hypot(ax - ux, ay - uy)
+    valid = np.isfinite(r) & (r >= radius_range_px[0]) & (r <= radius_range_px[1])
+    if not valid.any():
+        raise FitError("points: no three of them give a circle of the expected size")
+    ux, uy, r = ux[valid], uy[valid], r[valid]
+    dist = np.abs(np.hypot(q[None, :, 0] - ux[:, None], q[None, :, 1] - uy[:, None]) - r[:, None])
+    best = int(np.argmax(np.count_nonzero(dist <= tolerance_px, axis=1)))
+    inl = dist[best] <= tolerance_px
+    circle = Circle(float(ux[best] + mean[0]), float(uy[best] + mean[1]), float(r[best]))
+    for _ in range(2):
+        if np.count_nonzero(inl) < 3:
+            break
+        try:
+            refit = fit_circle_kasa(p[inl])
+        except FitError:
+            break
+        new = np.abs(np.hypot(p[:, 0] - refit.x_px, p[:, 1] - refit.y_px) - refit.radius_px) <= tolerance_px
+        if np.count_nonzero(new) < np.count_nonzero(inl) // 2:
+            break
+        circle, inl = refit, new
+    support = float(np.count_nonzero(inl)) / max(2.0 * math.pi * circle.radius_px, 1e-9)
+    return circle, inl, support

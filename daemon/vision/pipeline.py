@@ -126,14 +126,28 @@ def _quadratic_basis(hc: int, wc: int, h: int, w: int) -> tuple[np.ndarray, np.n
     return out
 
 
+@lru_cache(maxsize=16)
+def _ring_mask(hc: int, wc: int) -> np.ndarray | None:
+    """(hc * wc,) mask of the blocks within two blocks of the frame's border, None when the
+    frame is too small for a ring to leave an interior. Read-only."""
+    if hc < 6 or wc < 6:
+        return None
+    m = np.zeros((hc, wc), bool)
+    m[:2], m[-2:], m[:, :2], m[:, -2:] = True, True, True, True
+    m = m.reshape(-1)
+    m.setflags(write=False)
+    return m
+
+
 def estimate_background(
     image: np.ndarray, iterations: int = 3, cell_px: int = 6, *, noise_sd_grey: float | None = None
 ) -> Background:
     """Fit a quadratic illumination surface to an image, ignoring the mark as outliers.
 
     The fit runs on ``cell_px`` x ``cell_px`` block means (six coefficients need few points;
-    the rows and columns beyond the last whole block are left out of the fit), first on all
-    but the brightest and darkest tenth of them; each iteration refits to the blocks within 3
+    the rows and columns beyond the last whole block are left out of the fit), first on the
+    frame's outer ring of blocks but the brightest and darkest tenth of them (a large mark may
+    cover half the frame but little of its border); each iteration refits to the blocks within 3
     robust SDs of the previous surface, so the mark (a minority of the blocks, far from the
     surface) stops pulling it. The surface is evaluated at every pixel. The noise SD is
     measured on the image itself, from differences of horizontal neighbours (robust to the
@@ -147,10 +161,17 @@ def estimate_background(
     cells = cv2.resize(img[: hc * ch, : wc * cw], (wc, hc), interpolation=cv2.INTER_AREA)
     basis, basis_t, rows_basis, cols_basis = _quadratic_basis(hc, wc, h, w)
     values = cells.reshape(-1).astype(np.float64)
-    # start without the most extreme tenth of the blocks on either side: the mark's, mostly
-    k_lo, k_hi = values.size // 10, values.size - 1 - values.size // 10
-    lo, hi = np.partition(values, [k_lo, k_hi])[[k_lo, k_hi]]
+    # start on the frame's outer ring of blocks (a mark may cover half the frame, but hardly
+    # any of its border), without the most extreme tenth of them on either side
+    ring = _ring_mask(hc, wc)
+    start = values[ring] if ring is not None else values
+    k_lo, k_hi = start.size // 10, start.size - 1 - start.size // 10
+    lo, hi = np.partition(start, [k_lo, k_hi])[[k_lo, k_hi]]
     keep = (values >= lo) & (values <= hi)
+    if ring is not None:
+        # and near the ring's median level: a mark covering a quarter of the ring is far from it
+        mid = median(start)
+        keep &= ring & (np.abs(values - mid) <= 3.0 * max(MAD_TO_SD * median(np.abs(start - mid)), _MIN_SD))
     coef = np.zeros(6)
     # the basis with the values as a 7th column: one product gives the normal equations
     basis_values = np.empty((values.size, 7))
@@ -302,7 +323,7 @@ class CoarseSearch:
     """The coarse search's outcome and intermediates (shrunk-frame images, for display).
 
     ``region`` is the mark's region on the shrunk frame (None when not found, then ``reason``
-    says why). ``polarity`` is "dark" or "bright"; ``contrast`` the mark's level minus the
+    says why; when several regions stand out ``regions`` holds them and ``contrast`` is set). ``polarity`` is "dark" or "bright"; ``contrast`` the mark's level minus the
     background's (grey levels, signed); ``noise_sd`` the background's robust SD on the shrunk
     frame (grey levels).
     """
@@ -364,10 +385,10 @@ def coarse_search(
     sign = -1.0 if polarity == "dark" else 1.0
     flat = flatten(small, bg)
 
-    def miss(reason: str, **kw: object) -> CoarseSearch:
+    def miss(reason: str, contrast: float = 0.0, **kw: object) -> CoarseSearch:
         base = dict(stretched=None, binary=None, cleaned=None, regions=(), region=None)
         base.update(kw)
-        return CoarseSearch(factor, small, bg, flat, polarity=polarity, contrast=0.0,
+        return CoarseSearch(factor, small, bg, flat, polarity=polarity, contrast=contrast,
                             noise_sd=bg.noise_sd, reason=reason, **base)  # type: ignore[arg-type]
 
     standing = beyond[beyond > 0.0]  # the deviations beyond the level, minus the level
@@ -402,7 +423,8 @@ def coarse_search(
         return miss(f"no mark: no region of at least {min_area_px} px after morphology", **kw)
     big = [r for r in regions if r.area_px >= second_area_fraction * regions[0].area_px]
     if len(big) > 1:
-        return miss(f"{len(big)} mark-like regions in the frame; expected one", **kw)
+        # the levels are known: a caller that can tell the mark by its shape may pick one
+        return miss(f"{len(big)} mark-like regions in the frame; expected one", sign * contrast, **kw)
     return CoarseSearch(factor, small, bg, flat, stretched, binary, cleaned, tuple(regions),
                         regions[0], polarity, sign * contrast, bg.noise_sd, "")
 

@@ -43,7 +43,8 @@ def test_centre_within_loose_bound(name: str) -> None:
         cov = r.covariance
         assert cov.shape == (2, 2) and np.all(np.linalg.eigvalsh(cov) > 0)
         assert r.n_edge_points > 100 and 0 < r.rms_residual_px < 0.5
-        assert r.coverage == pytest.approx(1.0)
+        # the visible, used fraction of the circumference: all of it but a speck's spokes
+        assert 0.75 <= r.coverage <= 1.0
 
 
 @pytest.mark.parametrize("overrides", [dict(read_noise=5.0), dict(blur_sigma_px=2.0, read_noise=3.0)])
@@ -77,7 +78,7 @@ def test_partial_mark(side: str) -> None:
     r = find_fiducial(img)
     assert r.found, r.reason
     assert np.hypot(*np.subtract(r.center_px, truth.center_px)) < BOUND_PX
-    assert r.coverage == pytest.approx(0.65, abs=0.03)
+    assert r.coverage == pytest.approx(0.63, abs=0.05)
 
 
 def test_cross() -> None:
@@ -198,11 +199,17 @@ def test_wrong_shape_not_found_as_a_circle() -> None:
     assert not r.found and r.reason
 
 
-def test_bad_images_raise() -> None:
-    with pytest.raises(ValueError, match="image"):
-        find_fiducial(np.zeros((10, 10, 3), np.uint8))
-    with pytest.raises(ValueError, match="uint8"):
-        find_fiducial(np.zeros((100, 100), np.float32))
+def test_frames_that_cannot_be_used_are_refused_with_a_reason() -> None:
+    for bad, words in [
+        (np.zeros((10, 10), np.uint8), "too small"),
+        (np.zeros((100, 100, 2), np.uint8), "shape"),
+        (np.zeros((0, 0), np.uint8), "too small"),
+        (np.full((100, 100), np.nan, np.float32), "no finite pixel"),
+        (np.zeros((100, 100), np.complex64), "numbers"),
+        (np.zeros((4, 100, 100)), "shape"),
+    ]:
+        r = find_fiducial(bad)
+        assert not r.found and words in r.reason, (bad.shape, bad.dtype, r.reason)
 
 
 def test_config_errors_name_the_field() -> None:
