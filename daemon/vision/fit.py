@@ -22,6 +22,12 @@ from typing import NamedTuple
 import numpy as np
 
 from daemon.errors import FitError
+from daemon.vision.robust import MAD_TO_SD, median
+
+# Random triples (as fractions of the point count) for ``fit_circle_ransac``: fixed, so that a
+# fit is a pure function of its points.
+_TRIPLES = np.random.default_rng(20081).random((128, 3))
+_TRIPLES.setflags(write=False)
 
 #: The methods ``fit_circle`` accepts.
 METHODS = ("kasa", "taubin", "hyper", "geometric")
@@ -53,13 +59,6 @@ class GeometricFit:
     residuals_px: np.ndarray  # (N,)
     rms_residual_px: float
     iterations: int
-
-
-def _median(values: np.ndarray) -> float:
-    # by partition: several times faster than np.median on a few hundred values
-    v = np.ravel(values)
-    k = v.size // 2
-    return float(np.partition(v, k)[k])
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:
@@ -104,16 +103,33 @@ def _circle_from_algebraic(a: np.ndarray, mean: np.ndarray) -> Circle:
 def fit_circle_kasa(points: np.ndarray) -> Circle:
     """The paper's best-fit circle (Section 5, Eq. 12): minimise S = sum (x^2 + y^2 + A x + B y + D)^2.
 
-    S is quadratic in (A, B, D), so the minimum solves a 3x3 linear system (solved here by least
-    squares on centred coordinates, which has the same solution and better conditioning).
-    Centre (-A/2, -B/2), radius sqrt(A^2 + B^2 - 4 D) / 2. Points (N, 2) of (x, y) px.
+    S is quadratic in (A, B, D); with D eliminated the normal equations are a 2x2 system on the
+    centred moments, solved in closed form from one product of the moments (coordinates taken
+    from the first point, for precision). Centre (-A/2, -B/2), radius sqrt(A^2 + B^2 - 4 D) / 2.
+    Points (N, 2) of (x, y) px.
     """
     p = _as_points(points)
-    q, mean = _centred(p)
-    z = q[:, 0] ** 2 + q[:, 1] ** 2
-    m = np.column_stack([q[:, 0], q[:, 1], np.ones(len(q))])
-    sol, *_ = np.linalg.lstsq(m, -z, rcond=None)
-    return _circle_from_algebraic(np.array([1.0, sol[0], sol[1], sol[2]]), mean)
+    n = len(p)
+    ox, oy = float(p[0, 0]), float(p[0, 1])
+    v = np.empty((n, 4))
+    q = np.subtract(p, (ox, oy), out=v[:, :2])
+    np.einsum("ij,ij->i", q, q, out=v[:, 2])
+    v[:, 3] = 1.0
+    (sxx, sxy, sxz, sx), (_, syy, syz, sy), (_, _, _, sz), _ = (v.T @ v).tolist()
+    # centred moments: minimise sum (z + A x + B y + D)^2, D = -(sz + A sx + B sy) / n
+    cxx, cxy, cyy = sxx - sx * sx / n, sxy - sx * sy / n, syy - sy * sy / n
+    bx, by = sxz - sx * sz / n, syz - sy * sz / n
+    det = cxx * cyy - cxy * cxy
+    if not det > 1e-12 * (cxx + cyy) ** 2:
+        raise FitError("points: are collinear or degenerate; the algebraic fit gave no circle")
+    a = -(cyy * bx - cxy * by) / det
+    b = -(cxx * by - cxy * bx) / det
+    d = -(sz + a * sx + b * sy) / n
+    r2 = 0.25 * (a * a + b * b) - d
+    x, y = ox - 0.5 * a, oy - 0.5 * b
+    if not (r2 > 0.0 and math.isfinite(x) and math.isfinite(y)):
+        raise FitError("points: are nearly collinear; the circle's radius is not finite")
+    return Circle(x, y, math.sqrt(r2))
 
 
 def _fit_taubin(p: np.ndarray) -> Circle:
@@ -258,8 +274,8 @@ def fit_circle_robust(
     for _ in range(max_iterations):
         x, y, r = fit.circle
         res = np.hypot(p[:, 0] - x, p[:, 1] - y) - r
-        med = _median(res[inliers])
-        scale = max(1.4826 * _median(np.abs(res[inliers] - med)), min_scale_px)
+        med = median(res[inliers])
+        scale = max(MAD_TO_SD * median(np.abs(res[inliers] - med)), min_scale_px)
         new = np.abs(res - med) <= outlier_sd * scale
         if new.sum() < 3:
             raise FitError("points: fewer than 3 remain after rejecting outliers")
@@ -268,3 +284,56 @@ def fit_circle_robust(
         inliers = new
         fit = fit_circle_geometric(p[inliers], fit.circle)
     return fit, inliers
+
+
+def fit_circle_ransac(
+    points: np.ndarray,
+    tolerance_px: float,
+    radius_range_px: tuple[float, float] = (0.0, math.inf),
+    *,
+    samples: int = 96,
+) -> tuple[Circle, np.ndarray, float]:
+    """The circle through most of ``points`` (N, 2) within ``tolerance_px``, among up to half
+    outliers (a straight structure merged with the mark, the frame's border, specks).
+
+    RANSAC: the circles through ``samples`` fixed pseudo-random triples of points whose radius
+    lies in ``radius_range_px``; the one with the most points within the tolerance wins, and
+    the Kåsa fit to those points (then to the points within the tolerance of that fit) is the
+    answer. Returns the circle, the (N,) inlier mask and the support: the inliers' count over
+    the circle's circumference in units of the points' spacing (about the visible fraction
+    of the circle for a pixel outline). Raises ``FitError`` when no triple gives a circle.
+    """
+    p = _as_points(points)
+    n = len(p)
+    mean = p.mean(axis=0)
+    q = p - mean
+    idx = np.minimum((_TRIPLES[: min(samples, len(_TRIPLES))] * n).astype(np.intp), n - 1)
+    a, b, c = q[idx[:, 0]], q[idx[:, 1]], q[idx[:, 2]]
+    ax, ay, bx, by, cx, cy = a[:, 0], a[:, 1], b[:, 0], b[:, 1], c[:, 0], c[:, 1]
+    d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
+        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
+        r = np.hypot(ax - ux, ay - uy)
+    valid = np.isfinite(r) & (r >= radius_range_px[0]) & (r <= radius_range_px[1])
+    if not valid.any():
+        raise FitError("points: no three of them give a circle of the expected size")
+    ux, uy, r = ux[valid], uy[valid], r[valid]
+    dist = np.abs(np.hypot(q[None, :, 0] - ux[:, None], q[None, :, 1] - uy[:, None]) - r[:, None])
+    best = int(np.argmax(np.count_nonzero(dist <= tolerance_px, axis=1)))
+    inl = dist[best] <= tolerance_px
+    circle = Circle(float(ux[best] + mean[0]), float(uy[best] + mean[1]), float(r[best]))
+    for _ in range(2):
+        if np.count_nonzero(inl) < 3:
+            break
+        try:
+            refit = fit_circle_kasa(p[inl])
+        except FitError:
+            break
+        new = np.abs(np.hypot(p[:, 0] - refit.x_px, p[:, 1] - refit.y_px) - refit.radius_px) <= tolerance_px
+        if np.count_nonzero(new) < np.count_nonzero(inl) // 2:
+            break
+        circle, inl = refit, new
+    support = float(np.count_nonzero(inl)) / max(2.0 * math.pi * circle.radius_px, 1e-9)
+    return circle, inl, support
