@@ -529,7 +529,8 @@ def open_daemon(config: DaemonConfig, session=None, *, stage: StageLink | None =
     ``session=None``, on the given ``stage`` link alone (lock-step runs, replays: no network).
     A corrupt calibration file is refused here with a clear error."""
     cal = config.calibration
-    calibration = CalibrationStore(cal.matrix_file, cal.characterization_file, config.station)
+    # in lock-step (no session) a save is written in the tick: the run stays reproducible
+    calibration = CalibrationStore(cal.matrix_file, cal.characterization_file, config.station, inline=session is None)
     if stage is None:
         from daemon.io.stage_client import StageClient
 

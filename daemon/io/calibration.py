@@ -441,13 +441,16 @@ class CalibrationStore:
     the result only once the file is on disk.
     """
 
-    def __init__(self, matrix_file: str | Path = "", characterization_file: str | Path = "", station: str = ""):
+    def __init__(self, matrix_file: str | Path = "", characterization_file: str | Path = "", station: str = "",
+                 inline: bool = False):
+        """``inline``: write in the caller's thread (lock-step runs, where a worker's timing would
+        make the tick a result is reported on vary from run to run)."""
         from concurrent.futures import ThreadPoolExecutor
 
         self.matrix_file = Path(matrix_file) if matrix_file else None
         self.characterization_file = Path(characterization_file) if characterization_file else None
         self.station = station
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibration-save")
+        self._worker = _Inline() if inline else ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibration-save")
 
     def load_matrix(self) -> CharacteristicMatrix | None:
         if self.matrix_file is None or not self.matrix_file.exists():
@@ -477,3 +480,18 @@ class CalibrationStore:
     def close(self) -> None:
         """Write what is queued, then end the worker."""
         self._worker.shutdown(wait=True)
+
+
+class _Inline:
+    """An executor that runs each job at once in the caller's thread."""
+
+    def submit(self, fn, *args) -> Future:
+        f: Future = Future()
+        try:
+            f.set_result(fn(*args))
+        except Exception as exc:
+            f.set_exception(exc)
+        return f
+
+    def shutdown(self, wait: bool = True) -> None:
+        pass
