@@ -4,7 +4,8 @@
     nanoalign daemon --config FILE      run the control daemon until SIGTERM/SIGINT
     nanoalign ctl OP [--target X Y]     send a request to a daemon (status, home, identify, align, ...)
     nanoalign watch                     follow a daemon's events and status
-    nanoalign stage --config FILE       serve the simulated stage on Zenoh until SIGTERM/SIGINT
+    nanoalign stage --config FILE       serve a station's stage (drivers from the TOML) until SIGTERM/SIGINT
+    nanoalign conformance --station S   check a running stage process against docs/protocol.md
     nanoalign characterize --out F     characterise the motors (Section 3.1), save a Table 1-like file
     nanoalign version
 """
@@ -22,12 +23,9 @@ from daemon.errors import NanoalignError
 
 
 
-def _sim_config(args: argparse.Namespace):
-    from daemon.schema import merge
-    from daemon.io.config import read_toml
-    from daemon.sim.stage import load_sim_config
+def _station_config(args: argparse.Namespace):
+    from daemon.stage.config import load_station_config
 
-    raw = read_toml(args.config) if args.config else {}
     over: dict = {}
     if getattr(args, "station", None):
         over["station"] = args.station
@@ -40,31 +38,37 @@ def _sim_config(args: argparse.Namespace):
         z["connect"] = args.connect
     if z:
         over["zenoh"] = z
-    return load_sim_config(merge(raw, over))
+    return load_station_config(args.config, over)
 
 
 def cmd_stage(args: argparse.Namespace) -> int:
     from daemon.io.zenoh_session import open_session
-    from daemon.sim.process import StageProcess
+    from daemon.stage.station import make_server
 
-    config = _sim_config(args)
+    config = _station_config(args)
     session = open_session(config.zenoh)
-    proc = StageProcess(config, session)
-    done = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        done.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    proc.start()
-    print(f"nanoalign stage: station {config.station!r} up, zenoh {list(config.zenoh.listen) or 'loopback'}",
-          flush=True)
+    try:
+        server = make_server(config, session)
+        done = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: done.set())
+        signal.signal(signal.SIGINT, lambda *_: done.set())
+        server.start()
+    except BaseException:
+        session.close()
+        raise
+    print(f"nanoalign stage: station {config.station!r} up (motion {config.motion.driver}, "
+          f"camera {config.camera.driver}), zenoh {list(config.zenoh.listen) or 'loopback'}", flush=True)
     done.wait()
-    proc.stop()
+    server.stop()
     session.close()
     print("nanoalign stage: stopped at 0 V", flush=True)
     return 0
+
+
+def cmd_conformance(args: argparse.Namespace) -> int:
+    from daemon.stage.conformance import run_conformance_cli
+
+    return run_conformance_cli(args)
 
 
 def cmd_daemon(args: argparse.Namespace) -> int:
@@ -225,17 +229,30 @@ def cmd_characterize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_conformance_parser(sub) -> None:
+    p = sub.add_parser("conformance", help="check a running stage process against docs/protocol.md (small moves)")
+    p.add_argument("--station", default="sim1")
+    p.add_argument("--connect", action="append", help="Zenoh endpoint of the stage (default tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 config (credentials, TLS) applied first")
+    p.add_argument("--repeat", type=int, default=5, help="timed rules are measured this many times (medians)")
+    p.add_argument("--json", type=Path, help="also write the results to this JSON file")
+    p.add_argument("--yes", action="store_true", help="do not ask before moving (the moves are small)")
+    p.set_defaults(func=cmd_conformance)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="nanoalign", description="Nanometre alignment with vision and piezo motors")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("stage", help="serve the simulated stage and camera on Zenoh")
-    p.add_argument("--config", type=Path, help="simulation TOML (default: built-in defaults, as in configs/sim.toml)")
+    p = sub.add_parser("stage", help="serve a station's stage and camera on Zenoh (drivers from the TOML)")
+    p.add_argument("--config", type=Path, help="station TOML (default: the simulator, as in configs/sim.toml)")
     p.add_argument("--station", help="station name (overrides the config)")
     p.add_argument("--seed", type=int, help="random seed (overrides the config)")
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to")
     p.set_defaults(func=cmd_stage)
+
+    _add_conformance_parser(sub)
 
     p = sub.add_parser("demo", help="stage process + daemon: home, identify the matrix, align, over Zenoh")
     p.add_argument("--config", type=Path, help="simulation TOML (default: built-in defaults)")

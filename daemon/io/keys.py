@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from daemon.errors import ConfigError
 
 PREFIX = "nanoalign"
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 
 _FORBIDDEN = set("/*$?#@ ")
 
@@ -56,6 +56,13 @@ class StationKeys:
     @property
     def stage_alive(self) -> str:  # liveliness token of the stage process
         return f"{self.root}/stage/alive"
+
+    @property
+    def stage_claim(self) -> str:  # queryable: claim the stage's lease (JSON claim -> lease)
+        return f"{self.root}/stage/claim"
+
+    def stage_owner(self, src: str = "*") -> str:  # liveliness token of the lease's (would-be) owner
+        return f"{self.root}/stage/owner/{src}"
 
     # camera
     @property

@@ -1,6 +1,6 @@
-"""Wire messages, encoded and decoded in one place (protocol version 1; see docs/protocol.md).
+"""Wire messages, encoded and decoded in one place (protocol version 2; see docs/protocol.md).
 
-Small messages are UTF-8 JSON objects with ``"v": 1`` and a ``"type"``; frames are a 40-byte
+Small messages are UTF-8 JSON objects with ``"v": 2`` and a ``"type"``; frames are a 40-byte
 little-endian header followed by the raw pixels. Every message carries a sequence number and
 ``stamp_ns``, its time of validity (the sender's CLOCK_REALTIME in ns). ``decode_*`` functions
 validate everything and raise ``ProtocolError`` naming the bad field: a malformed message
@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -159,6 +160,7 @@ class StageState:
     cmd_seq: int  # last executed command's seq (-1: none yet)
     pulses: int  # pulses (on-time quanta) executed since start
     fault: str = ""  # non-empty: the stage is in a fault state and holds 0 V
+    owner: str = ""  # src of the sender holding the stage's lease ("" = none)
 
     @property
     def position_um(self) -> tuple[float, float]:
@@ -183,6 +185,9 @@ def decode_state(payload: bytes | str) -> StageState:
     cmd_seq = o.get("cmd_seq")
     if isinstance(cmd_seq, bool) or not isinstance(cmd_seq, int) or cmd_seq < -1:
         raise ProtocolError(f"cmd_seq = {cmd_seq!r}: expected an integer >= -1")
+    owner = o.get("owner", "")
+    if not isinstance(owner, str):
+        raise ProtocolError(f"owner = {owner!r}: expected a string")
     return StageState(
         seq=_int(o, "seq"),
         stamp_ns=_int(o, "stamp_ns"),
@@ -196,11 +201,15 @@ def decode_state(payload: bytes | str) -> StageState:
         cmd_seq=cmd_seq,
         pulses=_int(o, "pulses"),
         fault=fault,
+        owner=owner,
     )
 
 
 # ----------------------------------------------------------------------------------- event
-EVENT_KINDS = ("rejected", "expired", "stale", "deadman", "stopped", "limit", "homed", "fault", "started")
+EVENT_KINDS = ("rejected", "expired", "stale", "cancelled", "deadman", "stopped", "limit", "homed", "fault",
+               "started", "owner", "camera")
+#: why a command was not executed (``reason`` of rejected / stale / expired / cancelled events)
+DROP_REASONS = ("malformed", "not the owner", "queue full", "fault", "stale", "expired", "stopped", "lease released")
 
 
 @dataclass(frozen=True)
@@ -213,6 +222,8 @@ class StageEvent:
     message: str
     cmd_seq: int = -1
     held_s: float = 0.0  # for deadman: how long the output was held since the last refresh
+    src: str = ""  # sender of the command concerned ("" if none)
+    reason: str = ""  # machine-readable cause: one of DROP_REASONS for a command not executed
 
 
 def encode_event(e: StageEvent) -> bytes:
@@ -230,8 +241,62 @@ def decode_event(payload: bytes | str) -> StageEvent:
     cmd_seq = o.get("cmd_seq", -1)
     if isinstance(cmd_seq, bool) or not isinstance(cmd_seq, int) or cmd_seq < -1:
         raise ProtocolError(f"cmd_seq = {cmd_seq!r}: expected an integer >= -1")
+    src, reason = o.get("src", ""), o.get("reason", "")
+    if not isinstance(src, str) or not isinstance(reason, str):
+        raise ProtocolError(f"src = {src!r}, reason = {reason!r}: expected strings")
     return StageEvent(seq=_int(o, "seq"), stamp_ns=_int(o, "stamp_ns"), kind=kind, message=msg,
-                      cmd_seq=cmd_seq, held_s=_num(o, "held_s", 0.0, default=0.0))
+                      cmd_seq=cmd_seq, held_s=_num(o, "held_s", 0.0, default=0.0), src=src, reason=reason)
+
+
+# ----------------------------------------------------------------------------------- lease
+_OWNER_FORBIDDEN = set("/*$?#@ ")
+
+
+def valid_owner(src: str) -> bool:
+    """An owner's ``src`` names its liveliness token: one key chunk of 1-64 characters."""
+    return isinstance(src, str) and 0 < len(src) <= 64 and not (_OWNER_FORBIDDEN & set(src))
+
+
+def owner_text(owner: str, since_ns: int) -> str:
+    """``<src> since <UTC time>`` for messages."""
+    if not owner:
+        return "nobody"
+    t = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(since_ns / 1e9))
+    return f"{owner} since {t}.{since_ns // 1_000_000 % 1000:03d}Z"
+
+
+@dataclass(frozen=True)
+class LeaseReply:
+    """stage -> claimer: the answer to a claim (``granted``), and who holds the lease."""
+
+    granted: bool
+    owner: str
+    since_ns: int
+    message: str = ""
+
+
+def encode_claim(src: str) -> bytes:
+    return _dump({"v": PROTOCOL_VERSION, "type": "claim", "src": src, "stamp_ns": time.time_ns()})
+
+
+def decode_claim(payload: bytes | str) -> str:
+    o = _obj(payload, "claim")
+    src = o.get("src")
+    if not isinstance(src, str) or not valid_owner(src):
+        raise ProtocolError(f"src = {src!r}: expected 1-64 characters without / * $ ? # @ or spaces")
+    return src
+
+
+def encode_lease(r: LeaseReply) -> bytes:
+    return _dump({"v": PROTOCOL_VERSION, "type": "lease", **asdict(r)})
+
+
+def decode_lease(payload: bytes | str) -> LeaseReply:
+    o = _obj(payload, "lease")
+    if not isinstance(o.get("granted"), bool) or not isinstance(o.get("owner"), str):
+        raise ProtocolError(f"lease {o!r}: expected granted (boolean) and owner (string)")
+    return LeaseReply(granted=o["granted"], owner=o["owner"], since_ns=_int(o, "since_ns"),
+                      message=str(o.get("message", "")))
 
 
 # ----------------------------------------------------------------------------------- truth

@@ -1,16 +1,26 @@
-"""The daemon's side of the stage protocol: send commands, keep the newest state and frame.
+"""The daemon's side of the stage protocol: own the stage, send commands, keep the newest state and frame.
 
 Callbacks only decode and store the newest value (and append events); nothing here blocks the
-caller except the explicit ``wait_*`` helpers, which wait on a condition with a deadline.
+caller except ``claim()`` (one query, also made by the first motion command when this client
+does not hold the stage's lease yet) and the explicit ``wait_*`` helpers, which wait on a
+condition with a deadline.
+
+Ownership (protocol version 2): each client has a fresh ``src`` per run
+(``<name>-<pid>-<random>``), so a restarted daemon is never taken for its predecessor. Motion
+(``pulse``, ``jog``, ``home``) needs the stage's lease: ``claim()`` declares the owner's
+liveliness token ``nanoalign/<station>/stage/owner/<src>`` and asks ``stage/claim``; the lease
+lasts as long as the token (``close()`` or the end of the session releases it, and the stage
+goes to 0 V at once). ``stop`` needs no lease. A client that only observes never claims.
 """
 
 from __future__ import annotations
 
 import collections
 import os
+import re
+import secrets
 import threading
 import time
-import uuid
 from collections.abc import Callable
 from typing import Any
 
@@ -21,8 +31,21 @@ from daemon.io import messages as msg
 from daemon.io.keys import StationKeys
 
 
-#: stage events saying a command was not executed
-DROPPED_KINDS = ("expired", "rejected", "stale")
+#: stage events saying a command was not executed (their ``reason`` says why: msg.DROP_REASONS)
+DROPPED_KINDS = ("expired", "rejected", "stale", "cancelled")
+#: commands that need the stage's lease
+MOTION_OPS = ("pulse", "jog", "home")
+
+
+class StageOwnedError(StageError):
+    """Another sender holds the stage's lease: "stage <station> is owned by <src> since <time>"."""
+
+
+def fresh_src(name: str) -> str:
+    """``<name>-<pid>-<8 hex>``: unique per run, a valid key chunk of at most 64 characters."""
+    tail = f"-{os.getpid()}-{secrets.token_hex(4)}"
+    name = re.sub(r"[/*$?#@\s]", "_", name or "nanoalign")[: 64 - len(tail)]
+    return name + tail
 
 
 class StageCommands:
@@ -40,20 +63,34 @@ class StageCommands:
         return self.send("stop")
 
     def dropped(self, cmd_seq: int) -> msg.StageEvent | None:
-        """The stage's event saying it did not execute command ``cmd_seq``, if any."""
+        """The stage's event saying it did not execute this link's command ``cmd_seq``, if any.
+
+        Its ``kind`` is one of DROPPED_KINDS, its ``reason`` the cause (``stale``, ``not the owner``,
+        ``expired``, ``queue full``, ``malformed``, ``fault``, ``stopped``, ``lease released``) and
+        its ``message`` the stage's words.
+        """
+        src = getattr(self, "src", "")
         # list() copies the deque in one step, safe against a callback appending meanwhile
         return next((e for e in reversed(list(self.events))
-                     if e.cmd_seq == cmd_seq and e.kind in DROPPED_KINDS), None)
+                     if e.cmd_seq == cmd_seq and e.kind in DROPPED_KINDS and (not e.src or e.src == src)), None)
 
 
 class StageClient(StageCommands):
     """Command a stage (simulated or hardware) and observe it over a Zenoh session."""
 
     def __init__(self, session: zenoh.Session, station: str, src: str | None = None,
-                 subscribe_frames: bool = True, subscribe_truth: bool = False):
+                 subscribe_frames: bool = True, subscribe_truth: bool = False, auto_claim: bool = True):
+        """``src``: a name for this sender; the wire ``src`` is ``fresh_src(src or station)``.
+        ``auto_claim``: the first motion command claims the lease (StageOwnedError if it is
+        held by another sender); with False, motion without ``claim()`` is refused by the stage."""
         self.session = session
+        self.station = station
         self.keys = StationKeys(station)
-        self.src = src or f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self.src = fresh_src(src or station)
+        self.auto_claim = auto_claim
+        self.lease: msg.LeaseReply | None = None  # the last granted claim
+        self._lease_at = -1e9
+        self._owner_token: Any = None
         self._seq = 0
         self._cond = threading.Condition()
         self.state: msg.StageState | None = None
@@ -77,9 +114,70 @@ class StageClient(StageCommands):
             self._subs.append(session.declare_subscriber(k.sim_truth, self._on_truth))
 
     def close(self) -> None:
+        """Undeclare everything; the owner token's withdrawal releases the lease (0 V on the stage)."""
+        self.release()
         for s in self._subs:
             s.undeclare()
         self._pub.undeclare()
+
+    # ------------------------------------------------------------------ ownership
+    @property
+    def owner(self) -> str:
+        """The lease's owner as the newest state reports it ("" = none, or no state yet)."""
+        st = self.state
+        return st.owner if st is not None else ""
+
+    @property
+    def is_owner(self) -> bool:
+        return self.owner == self.src
+
+    def claim(self, timeout_s: float = 2.0) -> msg.LeaseReply:
+        """Take the stage's lease (or confirm it); StageOwnedError names the owner when it is held.
+
+        Declares the owner token first (the lease lasts as long as it), then asks ``stage/claim``.
+        StageError when no stage answers (not running, or access control denies the query).
+        """
+        if self._owner_token is None:
+            self._owner_token = self.session.liveliness().declare_token(self.keys.stage_owner(self.src))
+        reply: msg.LeaseReply | None = None
+        for r in self.session.get(self.keys.stage_claim, payload=msg.encode_claim(self.src), timeout=timeout_s):
+            if r.ok is not None:
+                reply = msg.decode_lease(r.ok.payload.to_bytes())
+                break
+            text = r.err.payload.to_string()
+            try:
+                text = msg.decode_lease(text).message
+            except ProtocolError:
+                pass
+            self.release()
+            raise StageError(f"claim of stage {self.station} failed: {text}")
+        if reply is None:
+            self.release()
+            raise StageError(f"no stage answered the claim on {self.keys.stage_claim} (not running, or access denied)")
+        if not reply.granted:
+            self.release()
+            if reply.owner:
+                raise StageOwnedError(f"stage {self.station} is owned by {msg.owner_text(reply.owner, reply.since_ns)}")
+            raise StageError(f"claim of stage {self.station} refused: {reply.message}")
+        self.lease = reply
+        self._lease_at = time.monotonic()
+        return reply
+
+    def release(self) -> None:
+        """Give the lease back (withdraw the owner token): the stage goes to 0 V and is free."""
+        token, self._owner_token = self._owner_token, None
+        self.lease = None
+        if token is not None:
+            try:
+                token.undeclare()
+            except Exception:  # the session may be closed already: the lease went with it
+                pass
+
+    def _ensure_lease(self) -> None:
+        # a state naming us, or a grant just now (before any state could say so): no query
+        if self._owner_token is not None and (self.is_owner or time.monotonic() - self._lease_at < 0.5):
+            return
+        self.claim()
 
     # ------------------------------------------------------------------ callbacks
     def _store(self, fn: Callable[[], None]) -> None:
@@ -130,7 +228,13 @@ class StageClient(StageCommands):
 
     # ------------------------------------------------------------------ commands
     def send(self, op: str, vx: float = 0.0, vy: float = 0.0, on_s: float = 0.010, ttl_s: float = 0.1) -> int:
-        """Publish one command; returns its seq. Invalid values raise ProtocolError, nothing sent."""
+        """Publish one command; returns its seq. Invalid values raise ProtocolError, nothing sent.
+
+        A motion command first claims the lease when this client does not hold it (``auto_claim``);
+        StageOwnedError when another sender does, nothing sent. ``stop`` never needs the lease.
+        """
+        if op in MOTION_OPS and self.auto_claim:
+            self._ensure_lease()
         cmd = msg.StageCommand(seq=self._seq + 1, op=op, vx=vx, vy=vy, on_s=on_s, ttl_s=ttl_s,
                                stamp_ns=time.time_ns(), src=self.src)
         self._seq += 1

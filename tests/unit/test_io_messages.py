@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from daemon.errors import ProtocolError
 from daemon.io import messages as m
-from daemon.io.keys import StationKeys, all_stations_alive
+from daemon.io.keys import PROTOCOL_VERSION, StationKeys, all_stations_alive
 from daemon.errors import ConfigError
 
 finite = st.floats(-1.0, 1.0, allow_nan=False)
@@ -26,7 +26,7 @@ def test_command_round_trip(seq, op, vx, vy, on_s, ttl_s, src) -> None:
 
 
 def _cmd(**kw) -> bytes:
-    d = {"v": 1, "type": "cmd", "seq": 1, "op": "pulse", "vx": 0.3, "vy": 0.0, "on_s": 0.01, "ttl_s": 0.1}
+    d = {"v": PROTOCOL_VERSION, "type": "cmd", "seq": 1, "op": "pulse", "vx": 0.3, "vy": 0.0, "on_s": 0.01, "ttl_s": 0.1}
     d.update(kw)
     return json.dumps({k: v for k, v in d.items() if v is not ...}).encode()
 
@@ -36,7 +36,7 @@ def _cmd(**kw) -> bytes:
     [
         (b"not json", "JSON"),
         (b"[1, 2]", "object"),
-        (_cmd(v=2), "v ="),
+        (_cmd(v=PROTOCOL_VERSION + 1), "v ="),
         (_cmd(type="state"), "type ="),
         (_cmd(op="fly"), "op ="),
         (_cmd(seq=-1), "seq ="),
@@ -44,8 +44,8 @@ def _cmd(**kw) -> bytes:
         (_cmd(seq=...), "seq ="),
         (_cmd(vx=1.2), "vx ="),
         (_cmd(vy="0.3"), "vy ="),
-        (b'{"v":1,"type":"cmd","seq":1,"op":"pulse","vx":NaN}', "vx ="),
-        (b'{"v":1,"type":"cmd","seq":1,"op":"pulse","vy":Infinity}', "vy ="),
+        (_cmd(vx=float("nan")), "vx ="),
+        (_cmd(vy=float("inf")), "vy ="),
         (_cmd(on_s=0), "on_s ="),
         (_cmd(on_s=20.0), "on_s ="),
         (_cmd(ttl_s=-1), "ttl_s ="),
