@@ -25,10 +25,9 @@ def test_every_rule_passes_on_the_simulated_stage(stage_proc, tmp_path) -> None:
     assert not failed and run.returncode == 0, "\n".join(failed) + run.stderr
     assert len(results) == 10
     # the timed rules report what they measured
-    deadman = results["dead-man: an unrefreshed jog goes to 0 V"]["figures"]
-    assert 0.1 <= deadman["held_median_s"] <= 0.13
-    lease = results["lease: the owner's session gone -> 0 V, a new owner may claim"]["figures"]
-    assert lease["lease_zero_max_s"] < 0.5
-    assert "ms" in results["stop always wins (from the owner and from anyone)"]["measured"]
+    # the timed rules report what they measured (the bounds are the rules' own, see docs/protocol.md)
+    assert {"held_median_s", "seen_max_s"} <= set(results["dead-man: an unrefreshed jog goes to 0 V"]["figures"])
+    assert "lease_zero_median_s" in results["lease: the owner's session gone -> 0 V, a new owner may claim"]["figures"]
+    assert "stop_median_s" in results["stop always wins (from the owner and from anyone)"]["figures"]
     # small moves only: the net travel stays within a few µm
     assert abs(report["travel_counts"][0]) < 500 and report["travel_counts"][1] == 0
