@@ -171,7 +171,9 @@ def load_sim_config(source: SimConfig | Mapping[str, Any] | str | Path | None = 
         raw = source
     else:
         raise ConfigError(f"config = {source!r}: expected a path, a mapping or None")
-    merged = _resolve_profiles(merge(_DEFAULTS, raw))
+    from daemon.stage.config import sim_view  # a station file also names its drivers
+
+    merged = _resolve_profiles(merge(_DEFAULTS, sim_view(raw)))
     return load_section(SimConfig, merged)
 
 

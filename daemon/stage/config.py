@@ -70,6 +70,17 @@ class StationConfig:
 _SIM_PROCESS_KEYS = ("state_rate_hz", "default_ttl_s", "max_on_s", "publish_truth")
 
 
+def sim_view(raw: Mapping[str, Any]) -> dict[str, Any]:
+    """A station file without what only the stage server reads (driver choices, their option
+    tables, server-only [process] keys): the simulator's own configuration."""
+    out = {k: v for k, v in raw.items() if k != "motion"}
+    if isinstance(out.get("camera"), Mapping):
+        out["camera"] = {k: v for k, v in out["camera"].items() if k != "driver" and not isinstance(v, Mapping)}
+    if isinstance(out.get("process"), Mapping):
+        out["process"] = {k: v for k, v in out["process"].items() if k in _SIM_PROCESS_KEYS}
+    return out
+
+
 def load_station_config(source: str | Path | Mapping[str, Any] | None = None,
                         overrides: Mapping[str, Any] | None = None) -> StationConfig:
     """Load a station from a TOML path or a mapping, with command-line ``overrides`` merged in."""
@@ -98,7 +109,6 @@ def load_station_config(source: str | Path | Mapping[str, Any] | None = None,
     process = load_section(ServerConfig, process_t, "process")
     zenoh = load_section(ZenohConfig, raw.get("zenoh", {}), "zenoh")
     # the simulator reads its own sections; the server-only [process] keys are not its business
-    sim = dict(raw)
-    sim["process"] = {k: v for k, v in process_t.items() if k in _SIM_PROCESS_KEYS}
+    sim = sim_view(raw)
     return StationConfig(station=station, process=process, zenoh=zenoh, motion=motion,
                          camera=DriverChoice(cam_driver, cam_opts), sim=sim)
