@@ -161,6 +161,9 @@ class StageClient(StageCommands):
             raise StageError(f"claim of stage {self.station} refused: {reply.message}")
         self.lease = reply
         self._lease_at = time.monotonic()
+        # from here on the newest state is one that knows us as the owner (its cmd_seq is ours)
+        self.wait_for(lambda c: c.state is not None and c.state.owner == self.src, timeout_s,
+                      f"a state of stage {self.station} naming {self.src} its owner")
         return reply
 
     def release(self) -> None:
@@ -259,11 +262,21 @@ class StageClient(StageCommands):
         self.wait_for(lambda c: c.alive and c.state is not None, timeout_s, "the stage to come up")
 
     def wait_done(self, cmd_seq: int, timeout_s: float = 2.0) -> msg.StageState:
-        """Wait for a state that reports ``cmd_seq`` executed and the output back at 0 V."""
-        return self.wait_for(
-            lambda c: c.state if (c.state is not None and c.state.cmd_seq >= cmd_seq
-                                  and c.state.output_v == (0.0, 0.0)) else None,
-            timeout_s, f"command {cmd_seq} to finish")
+        """Wait for a state that reports ``cmd_seq`` executed and the output back at 0 V.
+
+        ``cmd_seq`` counts the owner's commands: the state must also name this client the owner.
+        A refusal of the command (``dropped``) raises StageError with the stage's reason.
+        """
+        def done(c: "StageClient") -> Any:
+            st = c.state
+            if st is not None and st.owner == c.src and st.cmd_seq >= cmd_seq and st.output_v == (0.0, 0.0):
+                return st
+            return c.dropped(cmd_seq)
+
+        out = self.wait_for(done, timeout_s, f"command {cmd_seq} to finish")
+        if isinstance(out, msg.StageEvent):
+            raise StageError(f"command {cmd_seq} not executed ({out.kind}, {out.reason}): {out.message}")
+        return out
 
     def wait_event(self, kind: str, timeout_s: float, after_seq: int = 0) -> msg.StageEvent:
         return self.wait_for(

@@ -113,7 +113,9 @@ class StageRules:
 
     def _grant(self, src: str, now: float, how: str) -> None:
         self.lease = Lease(owner=src, since_ns=self.wall_ns(), granted_at_s=now, token_seen=src in self.tokens)
-        self.last_seq = -1  # a new owner starts its seq afresh
+        # a new owner starts its seq afresh, and the state's cmd_seq speaks of its commands only
+        self.last_seq = -1
+        self.cmd_seq = -1
         self.event("owner", f"lease {how} by {src}", src=src, reason="granted")
 
     def release(self, why: str, reason: str = "lease released") -> None:

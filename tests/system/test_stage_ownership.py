@@ -58,7 +58,8 @@ def test_sigkilled_owner_releases_the_stage_at_once(client, stage_proc) -> None:
         child.stdout.close()
     # the next sender is not locked out
     assert client.claim().owner == client.src
-    assert client.wait_done(client.pulse(0.0, 0.0), 5.0).owner == client.src
+    done = client.wait_done(client.pulse(0.0, 0.0), 5.0)
+    assert done.owner == client.src, [(e.kind, e.message) for e in client.events][-6:]
 
 
 def test_a_restarted_daemon_takes_the_stage_back_and_others_are_refused(stage_proc, tmp_path) -> None:
