@@ -98,3 +98,43 @@ def test_frames_lost_then_back_when_the_source_returns(opencv_stage, tmp_path) -
     back = client.wait_event("camera", 10.0, after_seq=lost.seq)
     assert "back" in back.message
     assert client.wait_frame(before, timeout_s=5.0).seq > f.seq
+
+
+def test_daemon_faults_when_frames_stop_and_recovers_after_reset(tmp_path) -> None:
+    from daemon.io.ctl import DaemonClient
+    from daemon.io.processes import spawn_daemon
+
+    source = write_folder(tmp_path / "frames", render(6))
+    sp, dp = free_port(), free_port()
+    stage = spawn_stage(station_toml(tmp_path, source), sp, station="cam1")
+    daemon = spawn_daemon(None, sp, dp, station="cam1", cwd=tmp_path)
+    session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}", f"tcp/127.0.0.1:{sp}")))
+    ctl = DaemonClient(session, "cam1")
+    camera = StageClient(session, "cam1", src="test-camera-watch")
+    try:
+        st = ctl.wait_status(lambda s: (s.get("mark") or {}).get("found"), 60.0, "the mark found")
+        assert st["mark"]["center_px"] == pytest.approx(CENTER_PX, abs=0.05)
+        ctl.request("identify")
+        away = source.rename(tmp_path / "away")  # the camera goes
+        st = ctl.wait_status(lambda s: s["mode"] == "fault", 30.0, "a fault")
+        assert "camera frames lost" in st["fault"]
+        seen = camera.wait_frame(0, 5.0).seq
+        away.rename(source)  # it comes back; once frames flow again the operator resets the fault
+        camera.wait_frame(camera.frame.seq, 10.0)
+        assert camera.frame.seq > seen
+        ctl.request("reset")
+        st = ctl.wait_status(lambda s: s["mode"] == "idle", 30.0, "idle after reset")
+        assert st["fault"] == ""
+        # the camera is needed again: with frames back, no "frames lost" for well past its timeout (0.5 s)
+        ctl.request("identify")
+        t = ctl.wait_status(lambda s: s["mode"] == "identifying", 10.0, "identifying again")["tick"]
+        st = ctl.wait_status(lambda s: s["tick"] > t + 50 or s["mode"] == "fault", 30.0, "1.5 s of identifying")
+        assert "camera frames lost" not in st["fault"]
+        assert st["mark"]["found"] and st["mark"]["center_px"] == pytest.approx(CENTER_PX, abs=0.05)
+        ctl.request("stop")
+    finally:
+        camera.close()
+        ctl.close()
+        session.close()
+        for p in (daemon, stage):
+            end_process(p)
