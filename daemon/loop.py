@@ -164,16 +164,15 @@ class Daemon:
         ``result`` (what it had found) and the reason."""
         _quietly(self.stage.stop)  # the link may be gone; the stage's dead-man covers us then
         if self._procedure is not None:
-            self._saving = None
             self._end({"success": False, "reason": reason, **(result or {})}, None)
-        self._supervisor.clear()
+        self._supervisor.clear(self.ports.clock())
         self._fire("fault", reason, reason)
         self._event("error", f"fault: {reason}; stage commanded to 0 V")
 
     def _end(self, result: dict[str, Any], event: tuple[str, str] | None) -> None:
         """End the running procedure with ``result`` (its op the verb, tagged with its request)."""
         self.last_result = {**result, "op": self._procedure.verb, "request": self._procedure_request}  # type: ignore[union-attr]
-        self._procedure = None
+        self._procedure, self._saving = None, None  # a calibration still being written stays unreported
         if event is not None:
             self._fire(*event)
 
@@ -238,9 +237,11 @@ class Daemon:
     def _decide(self, now: float, state, frame, vision: FiducialResult | None):
         """The command (Pulse or Home) to send this tick, or None."""
         try:
-            self._take_requests(state)
+            self._take_requests(state, now)
             if self._saving is not None:
                 self._saved()
+            if self._procedure is None:
+                watch_idle(self, now, state)
             if self._procedure is None or self._saving is not None:
                 return None
             return self._step(now, state, frame, vision)
@@ -251,12 +252,11 @@ class Daemon:
             self.fault(f"internal error while deciding: {type(exc).__name__}: {exc}")
         return None
 
-    def _take_requests(self, state) -> None:
+    def _take_requests(self, state, now: float) -> None:
         for req in self.admission.take():
             if req.op == "stop":
-                self._supervisor.clear()
+                self._supervisor.clear(now)
                 if self._procedure is not None:
-                    self._saving = None
                     self._end({"success": False, "reason": "stopped by the operator"}, ("stop", "stop requested: 0 V"))
                 continue
             why = self.modes.refusal(req.op)
@@ -276,8 +276,7 @@ class Daemon:
             self.target_px = req.target_px
         self._procedure, why = make_procedure(self, req, state.um_per_count if state else paper.ENCODER_UM_PER_COUNT)
         self._procedure_request = req.id
-        self._supervisor.clear()
-        self._supervisor.used_frame_seq = self._last_frame_seq  # only frames from now on
+        self._supervisor.restart(self._last_frame_seq)  # only frames from now on
         self._fire(req.op, why)
 
     def _step(self, now: float, state, frame, vision):
@@ -295,13 +294,13 @@ class Daemon:
         if mark is None and proc.wants_frame and self._supervisor.frame_due(now, self.config.align.wait_for_frame_s):
             return None
         out = proc.next(Observation(state, mark))
+        if isinstance(out, (Pulse, Home)):
+            return out
         if isinstance(out, Done):
             self._finished(out)
-            return None
-        if isinstance(out, Failed):
+        elif isinstance(out, Failed):
             self.fault(out.reason, out.result)
-            return None
-        return out if isinstance(out, (Pulse, Home)) else None
+        return None
 
     def _finished(self, done: Done) -> None:
         """A procedure is done: keep what it found; a calibration is reported once it is on disk."""
@@ -353,6 +352,16 @@ class Daemon:
             if self.counters["record_errors"] == 1:
                 self._event("warn", "recording or status publication failed (counted from now on)")
         return rec
+
+
+def watch_idle(d: Daemon, now: float, state) -> None:
+    """Idle, the stage must stay put: motion nobody here commanded is said, and the last result
+    (an alignment the stage no longer holds) is marked invalid."""
+    moved = d._supervisor.foreign_motion(now, state) if d.stage.alive else None
+    if moved is not None:
+        d._event("warn", moved)
+        if d.last_result:
+            d.last_result = {**d.last_result, "valid": False, "invalidated": moved}
 
 
 def publish(d: Daemon, rec: TickRecord) -> bool:
@@ -522,6 +531,21 @@ def vision_record(frame_seq: int, v: FiducialResult, elapsed_ms: float) -> Visio
                         binary_factor=o.binary_factor)
 
 
+def claim_stage(stage, wait_s: float) -> None:
+    """Take the stage's ownership lease at start when the stage is up (StageOwnedError, naming
+    the owner, when another controller holds it); a stage not up yet is claimed by the first
+    command sent to it."""
+    from daemon.io.stage_client import StageOwnedError
+
+    try:
+        stage.wait_alive(wait_s)
+        stage.claim()
+    except StageOwnedError:
+        raise
+    except NanoalignError:
+        pass
+
+
 def open_daemon(config: DaemonConfig, session=None, *, stage: StageLink | None = None,
                 recorder: RecorderLike | None = None, config_text: str = "",
                 clock: Callable[[], float] = time.monotonic, wall_ns: Callable[[], int] = time.time_ns) -> Daemon:
@@ -538,8 +562,12 @@ def open_daemon(config: DaemonConfig, session=None, *, stage: StageLink | None =
     ports = Ports(stage=stage, calibration=calibration, recorder=recorder, clock=clock, wall_ns=wall_ns)
     try:
         d = Daemon(config, ports, config_text)
+        if session is not None:
+            claim_stage(stage, config.faults.stage_timeout_s * 4)  # a second daemon is refused here
     except BaseException:
         calibration.close()
+        if session is not None:
+            stage.close()
         raise
     if session is not None:
         ports.endpoint = OperatorEndpoint(session, config.station, submit=d.submit, status=d.status,

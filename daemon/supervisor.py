@@ -27,6 +27,7 @@ class Faults(Protocol):
     frame_timeout_s: float
     command_timeout_s: float
     stall_pulses: int
+    foreign_motion_counts: int
 
 
 @dataclass(frozen=True)
@@ -66,16 +67,43 @@ class Supervisor:
     confirmed_at_s: float = float("-inf")  # when the loop saw that confirmation (its clock)
     stalled_pulses: int = 0
     used_frame_seq: int = -1  # the newest frame a decision was taken on
+    rest_counts: tuple[int, int] | None = None  # where the stage came to rest after our last command
+    settle_until_s: float = float("-inf")  # after a stop, a pulse in flight may still finish
     warnings: list[str] = field(default_factory=list)  # said this tick (dropped pulses)
 
     def sent(self, seq: int, now_s: float, counts: tuple[int, int] | None = None, moves: bool = False) -> None:
         """A command went out: wait for its confirmation before the next decision."""
         self.pending = _Sent(seq, now_s, counts, moves)
 
-    def clear(self) -> None:
-        """Stop or fault: nothing is pending any more; a new procedure starts its stall count afresh."""
+    def clear(self, now_s: float | None = None, settle_s: float = 0.1) -> None:
+        """Stop or fault: nothing is pending any more; a new procedure starts its stall count afresh.
+        With ``now_s`` (a stop was sent): motion within ``settle_s`` is a pulse in flight finishing."""
         self.pending = None
         self.stalled_pulses = 0
+        if now_s is not None:
+            self.rest_counts, self.settle_until_s = None, now_s + settle_s
+
+    def restart(self, newest_frame_seq: int) -> None:
+        """A procedure starts: nothing pending, a fresh stall count, only frames after this one."""
+        self.clear()
+        self.used_frame_seq = newest_frame_seq
+
+    def foreign_motion(self, now_s: float, state: Any) -> str | None:
+        """Why the stage moved without a command of ours (None: it did not). Call on ticks with no
+        command pending: the encoder counts must stay where our last command left them."""
+        if state is None or self.pending is not None or now_s < self.settle_until_s:
+            return None
+        counts = tuple(state.counts)
+        if self.rest_counts is None or tuple(state.output_v) != (0.0, 0.0):
+            if tuple(state.output_v) == (0.0, 0.0):
+                self.rest_counts = counts  # type: ignore[assignment]
+            return None
+        dx, dy = counts[0] - self.rest_counts[0], counts[1] - self.rest_counts[1]
+        if max(abs(dx), abs(dy)) <= self.faults.foreign_motion_counts:
+            return None
+        self.rest_counts = counts  # type: ignore[assignment]
+        return (f"the stage moved ({dx:+d}, {dy:+d}) counts without a command from this daemon "
+                f"(another controller on the stage, or someone moving it)")
 
     def evidence(self, frame: Any, vision: Any) -> Any:
         """``vision`` if it may be decided on: a new frame's result, exposed after the state that
@@ -93,11 +121,14 @@ class Supervisor:
 
     def stage_verdict(self, now_wall_ns: int, state: Any, alive: bool) -> Fault | None:
         """Is the stage there at all (its token, and a state not older than ``stage_timeout_s``)?"""
-        if state is None or not alive:
-            return Fault("stage gone (no liveliness token)" if not alive else "stage gone (no state received)")
+        if not alive:
+            return Fault("stage gone (no liveliness token)")
+        if state is None:
+            return Fault("stage not responding (no state received)")
         age_s = (now_wall_ns - state.stamp_ns) * 1e-9
         if age_s > self.faults.stage_timeout_s:
-            return Fault(f"stage gone (no state for {age_s:.2f} s)")
+            return Fault(f"stage not responding (no state for {age_s:.2f} s while its liveliness token is "
+                         f"still there: the stage process is hung or overloaded)")
         return None
 
     def check(self, now_s: float, now_wall_ns: int, state: Any, alive: bool, frame_age_s: float | None,
@@ -120,6 +151,7 @@ class Supervisor:
             if state.cmd_seq >= p.seq and tuple(state.output_v) == (0.0, 0.0):
                 self.pending = None
                 self.confirmed_stamp_ns, self.confirmed_at_s = state.stamp_ns, now_s
+                self.rest_counts = tuple(state.counts)  # type: ignore[assignment]
                 confirmed = True
                 stall = self._account_motion(p, tuple(state.counts))
                 if stall is not None:
@@ -127,10 +159,12 @@ class Supervisor:
             elif drop is not None:
                 if drop.kind not in _BENIGN_DROPS:
                     # refused for a reason the daemon cannot fix by pulsing again (not the owner,
-                    # stale sequence, queue full, malformed): say what the stage said
-                    return Fault(f"stage refused command {p.seq} ({drop.kind}: {drop.message})")
+                    # stale sequence, queue full, malformed, stopped by someone else): say so
+                    why = getattr(drop, "reason", "") or drop.kind
+                    return Fault(f"stage refused command {p.seq} ({why}: {drop.message})")
                 self.pending = None
                 self.confirmed_stamp_ns, self.confirmed_at_s = state.stamp_ns, now_s
+                self.rest_counts = tuple(state.counts)  # type: ignore[assignment]
                 confirmed = True
                 self.warnings.append(f"pulse {p.seq} not executed by the stage ({drop.kind}: {drop.message})")
             elif now_s - p.sent_at_s > self.faults.command_timeout_s:
@@ -138,6 +172,10 @@ class Supervisor:
                              f"(its state says cmd_seq {state.cmd_seq}, output {list(state.output_v)} V)")
             else:
                 return Pending()
+        else:
+            moved = self.foreign_motion(now_s, state)
+            if moved is not None:
+                return Fault(moved)
         if state.fault:
             return Fault(f"stage fault: {state.fault}")
         if any(state.at_min) or any(state.at_max):

@@ -77,6 +77,9 @@ class FaultConfig:
     #: this many consecutive non-zero pulses without a count of motion on any axis: "stall"
     #: (the compensating voltage has had its chance by then)
     stall_pulses: int = rule(25, min=2, max=100000)
+    #: encoder motion beyond this many counts while no command of the daemon's is pending: the
+    #: stage was moved by someone else (a fault while a procedure runs, a warning when idle)
+    foreign_motion_counts: int = rule(2, min=1, max=1000000)
 
     def __post_init__(self) -> None:
         check_rules(self, "faults")

@@ -158,3 +158,28 @@ def test_every_accepted_request_ends_in_a_result(tmp_path) -> None:
     run_lockstep(d, link, 30, until=lambda d: d.mode == "fault")
     assert d.last_result["request"] == home.id and not d.last_result["success"]
     assert "stage gone" in d.last_result["reason"]
+
+
+def test_motion_nobody_here_commanded_is_said_and_invalidates_the_last_result(tmp_path) -> None:
+    d, link, rec = _daemon(tmp_path)
+    d.submit("align", b'{"target_px": [400.0, 250.0]}')
+    run_lockstep(d, link, 400, until=lambda d: d.mode != "aligning")
+    assert d.mode == "idle" and d.last_result["success"]
+    x, y = link.stage.truth().position_um
+    link.stage.set_true_position(x + 0.5, y)  # someone moves the stage: 25 counts
+    run_lockstep(d, link, 3)
+    assert d.mode == "idle"
+    assert d.last_result["valid"] is False and "without a command from this daemon" in d.last_result["invalidated"]
+    assert any("moved (+25, +0) counts without a command" in e for e in _events(rec))
+
+
+def test_motion_nobody_here_commanded_during_an_alignment_is_a_fault(tmp_path) -> None:
+    d, link, rec = _daemon(tmp_path)
+    d.submit("align", b'{"target_px": [430.0, 260.0]}')
+    # a tick of the alignment that sent nothing (waiting for a frame of its last, confirmed pulse)
+    run_lockstep(d, link, 200, until=lambda d: d.mode == "aligning" and d.stage.state.cmd_seq > 2
+                 and rec.ticks[-1].command is None and rec.ticks[-2].command is None)
+    x, y = link.stage.truth().position_um
+    link.stage.set_true_position(x, y - 1.0)
+    run_lockstep(d, link, 30, until=lambda d: d.mode == "fault")
+    assert d.mode == "fault" and "without a command from this daemon" in d.fault_reason

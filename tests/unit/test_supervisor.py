@@ -39,7 +39,7 @@ def _check(sup, state=State(), now=10.0, alive=True, frame_age=None, dropped=_no
 
 def test_no_state_or_no_token_is_stage_gone() -> None:
     sup = Supervisor(FaultConfig())
-    assert "stage gone" in _check(sup, state=None).reason
+    assert "not responding" in _check(sup, state=None).reason
     assert _check(sup, alive=False) == Fault("stage gone (no liveliness token)")
     assert "no state for 0.60 s" in _check(sup, state=State(stamp_ns=int(9.4 * NS))).reason
 
@@ -51,7 +51,19 @@ def test_a_pulse_counts_once_a_state_confirms_it() -> None:
     assert _check(sup, State(cmd_seq=5, output_v=(0.4, 0.0))) == Pending()  # still driving
     assert _check(sup, State(cmd_seq=5, counts=(12, 0), stamp_ns=10 * NS + 5), now=10.02) == Ready(confirmed=True)
     assert sup.confirmed_stamp_ns == 10 * NS + 5 and sup.confirmed_at_s == 10.02
-    assert _check(sup, State(cmd_seq=5)) == Ready(confirmed=False)
+    assert _check(sup, State(cmd_seq=5, counts=(12, 0))) == Ready(confirmed=False)
+
+
+def test_motion_without_a_command_of_ours_is_foreign() -> None:
+    sup = Supervisor(FaultConfig(foreign_motion_counts=2))
+    assert _check(sup, State(counts=(100, 0))) == Ready()  # the first state at rest arms the watch
+    assert _check(sup, State(counts=(102, -1))) == Ready()  # within the scale's own noise
+    f = _check(sup, State(counts=(140, 0)))
+    assert isinstance(f, Fault) and "moved (+40, +0) counts without a command from this daemon" in f.reason
+    sup.clear(now_s=10.0)  # a stop: the pulse in flight may still finish
+    assert sup.foreign_motion(10.05, State(counts=(160, 0))) is None
+    assert sup.foreign_motion(10.2, State(counts=(160, 0))) is None  # re-armed at rest
+    assert "moved (+9, +0)" in sup.foreign_motion(10.3, State(counts=(169, 0)))
 
 
 def test_an_unconfirmed_command_faults_after_the_timeout_and_says_what_the_stage_reported() -> None:
