@@ -39,6 +39,7 @@ from daemon.control.alignment import (
     IdentificationStepper,
     MarkResult,
 )
+from daemon.control.characteristic import CharacteristicMatrix
 from daemon.control.characterize import CharacterizationPlanner, CharacterizationResult, paper_plan
 from daemon.control.positioning import LockstepStage, PulseCommand
 from daemon.errors import CalibrationError, NanoalignError
@@ -278,13 +279,54 @@ class IdentifyProcedure:
                     message=f"characteristic matrix identified in {out.pulses} pulses: {m.round(5).tolist()}")
 
 
+class CalibrationCheck:
+    """Does the characteristic matrix describe this stage? Each measurement at rest is compared
+    with the first of the alignment: the matrix predicts the mark's image motion from the
+    encoder's motion (Δc = A·Δs); a disagreement beyond the uncertainty of both sides (the two
+    centres' covariances, two readings of the scale's quantisation, and ``rel_error`` of the
+    prediction for the matrix's own error and lens distortion) at ``sigmas`` is a wrong matrix —
+    one from another station, or a scale off — which would otherwise report a false success."""
+
+    def __init__(self, matrix: CharacteristicMatrix, um_per_count: float, sigmas: float = 6.0,
+                 rel_error: float = 0.02):
+        self.a = np.asarray(matrix.matrix, dtype=float)
+        self.var_s_um2 = 2 * um_per_count**2 / 12.0  # two readings, each uniform in one count
+        self.um_per_count, self.sigmas, self.rel_error = um_per_count, sigmas, rel_error
+        self._first: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def check(self, counts: Any, mark: MarkResult | None) -> str | None:
+        """None while they agree, else why not (for the fault)."""
+        if mark is None or not mark.found:
+            return None
+        s = np.asarray(counts, dtype=float) * self.um_per_count
+        c = np.asarray(mark.center_px, dtype=float)
+        cov = np.asarray(mark.covariance_px2, dtype=float) if mark.covariance_px2 is not None else np.zeros((2, 2))
+        if not np.all(np.isfinite(cov)):
+            cov = np.zeros((2, 2))
+        if self._first is None:
+            self._first = (s, c, cov)
+            return None
+        s0, c0, cov0 = self._first
+        predicted = self.a @ (s - s0)
+        r = (c - c0) - predicted
+        var = cov + cov0 + self.var_s_um2 * (self.a @ self.a.T) + (self.rel_error**2 * float(predicted @ predicted)
+                                                                   + 1e-6) * np.eye(2)
+        if float(r @ np.linalg.solve(var, r)) <= self.sigmas**2:
+            return None
+        return (f"calibration does not match this stage: the encoder moved ({(s - s0)[0]:+.3f}, {(s - s0)[1]:+.3f}) µm "
+                f"and the mark ({(c - c0)[0]:+.3f}, {(c - c0)[1]:+.3f}) px, where the characteristic matrix predicts "
+                f"({predicted[0]:+.3f}, {predicted[1]:+.3f}) px; identify the matrix on this stage")
+
+
 class AlignProcedure:
-    """Measure → move → re-measure until the camera says the mark is within tolerance."""
+    """Measure → move → re-measure until the camera says the mark is within tolerance; every
+    measurement is also checked against the matrix (``CalibrationCheck``)."""
 
     verb = "align"
 
-    def __init__(self, stepper: AlignmentStepper):
+    def __init__(self, stepper: AlignmentStepper, check: CalibrationCheck | None = None):
         self._stepper = stepper
+        self._check = check if check is not None else CalibrationCheck(stepper.matrix, stepper.um_per_count)
 
     @property
     def wants_frame(self) -> bool:
@@ -300,6 +342,9 @@ class AlignProcedure:
         return self._stepper
 
     def next(self, obs: Observation) -> Step:
+        wrong = self._check.check(obs.state.counts, obs.mark)
+        if wrong is not None:
+            return Failed(wrong, {"op": self.verb, "success": False})
         if any(obs.state.at_min) or any(obs.state.at_max):
             out = self._stepper.abort("travel limit")
         else:
@@ -344,7 +389,7 @@ def run_procedure(stage: LockstepStage, procedure: Procedure, locate: Callable[[
 
 
 __all__ = [
-    "AlignProcedure", "CharacterizeProcedure", "Done", "EVENTS", "Failed", "Home", "HomeProcedure",
+    "AlignProcedure", "CalibrationCheck", "CharacterizeProcedure", "Done", "EVENTS", "Failed", "Home", "HomeProcedure",
     "IdentifyProcedure", "Mode", "ModeMachine", "Observation", "PROCEDURE_MODE", "Procedure", "Pulse",
     "Refusal", "Refused", "Step", "TRANSITIONS", "Wait", "run_procedure",
 ]

@@ -455,12 +455,24 @@ class CalibrationStore:
     def load_matrix(self) -> CharacteristicMatrix | None:
         if self.matrix_file is None or not self.matrix_file.exists():
             return None
-        return load_characteristic_matrix(self.matrix_file)
+        matrix = load_characteristic_matrix(self.matrix_file)
+        self._check_station(self.matrix_file)
+        return matrix
 
     def load_characterization(self) -> CharacterizationResult | None:
         if self.characterization_file is None or not self.characterization_file.exists():
             return None
-        return load_characterization(self.characterization_file)
+        result = load_characterization(self.characterization_file)
+        self._check_station(self.characterization_file)
+        return result
+
+    def _check_station(self, path: Path) -> None:
+        """A calibration made on another station describes other motors and another camera: refused."""
+        _, meta = read_calibration_kind(path)
+        made_on = meta.get("station")
+        if self.station and made_on and made_on != self.station:
+            raise CalibrationError(f"{path}: made on station {made_on!r}, not on {self.station!r}; calibrate this "
+                                   f"station (identify, characterize) or point the config at its own files")
 
     def save_matrix(self, matrix: CharacteristicMatrix, meta: Mapping[str, Any] | None = None) -> "Future[Path | None]":
         """Save the matrix (a Future of None when no matrix file is configured: nothing is written)."""

@@ -15,7 +15,7 @@ from daemon.control.alignment import (
     IdentificationStepper,
     paper_positioner_factory,
 )
-from daemon.procedures import AlignProcedure, Failed, IdentifyProcedure, run_procedure
+from daemon.procedures import AlignProcedure, CalibrationCheck, Done, Failed, IdentifyProcedure, run_procedure
 from daemon.control.characteristic import CharacteristicMatrix, default_move_pattern
 from daemon.control.policy import make_controller
 from daemon.control.positioning import Positioner
@@ -158,9 +158,32 @@ def test_alignment_stops_after_bounded_iterations() -> None:
         paper_positioner_factory(),
         AlignmentConfig(max_iterations=1),
     )
-    result = run_procedure(stage, AlignProcedure(stepper), _truth_locate(stage)).artifact
+    unchecked = CalibrationCheck(stepper.matrix, stage.um_per_count, sigmas=float("inf"))  # the bound alone
+    result = run_procedure(stage, AlignProcedure(stepper, unchecked), _truth_locate(stage)).artifact
     assert not result.success and result.reason == "max iterations"
     assert result.iterations == 2
+
+
+@pytest.mark.parametrize("scale", [10.0, 3.0, 0.1])
+def test_a_matrix_that_does_not_describe_the_stage_is_caught_not_a_false_success(scale: float) -> None:
+    stage = _stage(12)
+    stage.set_true_position(0.4, -0.3)
+    stepper = AlignmentStepper(CharacteristicMatrix.from_matrix(A_I * scale), stage.camera.center_px_for((0, 0)),
+                               paper_positioner_factory(0.020, stop_on="estimate"), AlignmentConfig(margin_um=0.003))
+    out = run_procedure(stage, AlignProcedure(stepper), find_fiducial)
+    assert isinstance(out, Failed) and out.reason.startswith("calibration does not match this stage"), out
+
+
+def test_the_right_matrix_passes_the_check_on_every_alignment() -> None:
+    stage = _stage(13)
+    matrix = CharacteristicMatrix.from_matrix(A_I)
+    rng = np.random.default_rng(13)
+    for _ in range(10):
+        stage.set_true_position(*rng.uniform(-0.5, 0.5, 2))
+        stepper = AlignmentStepper(matrix, stage.camera.center_px_for((0, 0)),
+                                   paper_positioner_factory(0.020, stop_on="estimate"), AlignmentConfig(margin_um=0.003))
+        out = run_procedure(stage, AlignProcedure(stepper), find_fiducial)
+        assert isinstance(out, Done), out.reason
 
 
 def test_stepper_protocol_measure_first() -> None:

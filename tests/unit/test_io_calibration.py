@@ -205,3 +205,26 @@ def test_run_characterize_on_simulator(tmp_path: Path) -> None:
     assert kind == cal.KIND_CHARACTERIZATION and meta["seed"] == 4 and meta["repetitions"] == 20
     for name in ("characterization_histograms.png", "characterization_voltage.png"):
         assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_store_refuses_a_calibration_from_another_station(tmp_path: Path) -> None:
+    moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0]])
+    path = tmp_path / "m.json"
+    cal.save_characteristic_matrix(path, identify_characteristic_matrix(moves, moves @ np.asarray(TABLE4_CASE_I).T),
+                                   {"station": "line-a"})
+    assert cal.CalibrationStore(path, "", "line-a", inline=True).load_matrix() is not None
+    with pytest.raises(CalibrationError, match="made on station 'line-a', not on 'line-b'"):
+        cal.CalibrationStore(path, "", "line-b", inline=True).load_matrix()
+
+
+def test_a_singular_matrix_with_a_valid_checksum_is_refused_clearly(tmp_path: Path) -> None:
+    moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0]])
+    path = tmp_path / "m.json"
+    cal.save_characteristic_matrix(path, identify_characteristic_matrix(moves, moves @ np.asarray(TABLE4_CASE_I).T))
+    d = json.loads(path.read_text())
+    d["data"]["image_from_stage_px_per_um"] = [[1.0, 2.0], [2.0, 4.0]]
+    d["data"]["condition_number"] = 1e300
+    d["sha256"] = hashlib.sha256(cal._canonical({k: d[k] for k in ("format", "version", "kind", "meta", "data")})).hexdigest()
+    path.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError):
+        cal.load_characteristic_matrix(path)
