@@ -38,6 +38,7 @@ from daemon.control.factory import make_positioner_factory
 from daemon.admission import Admission, image_size
 from daemon.errors import NanoalignError
 from daemon.io.api import Endpoint, LocalEndpoint, OperatorEndpoint
+from daemon.io.audit import AuditLog
 from daemon.io.calibration import CalibrationStore
 from daemon.io.clock import Deadlines
 from daemon.io.daemon_config import DaemonConfig
@@ -570,8 +571,10 @@ def open_daemon(config: DaemonConfig, session=None, *, stage: StageLink | None =
             stage.close()
         raise
     if session is not None:
+        a = config.audit
         ports.endpoint = OperatorEndpoint(session, config.station, submit=d.submit, status=d.status,
-                                          refused=lambda: d.counters.update(["requests_refused"]))
+                                          refused=lambda: d.counters.update(["requests_refused"]),
+                                          audit=AuditLog(a.file, a.max_bytes, a.backups) if a.file else None)
     return d
 
 

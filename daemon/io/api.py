@@ -12,6 +12,7 @@ keeps the newest status and the recent events in memory.
 from __future__ import annotations
 
 import collections
+import json
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -19,6 +20,7 @@ import zenoh
 
 from daemon.io.keys import StationKeys
 from daemon.errors import NanoalignError
+from daemon.io.audit import AuditLog, sender
 from daemon.io.messages import Status, encode_reply, encode_status, short
 
 #: queue a request (op, payload, sender) -> the accepted request (its ``.id``), or raise NanoalignError
@@ -40,8 +42,8 @@ class OperatorEndpoint:
     status (``api/status``), the accepted request's id, or the reason it was refused."""
 
     def __init__(self, session: zenoh.Session, station: str, submit: Submit, status: Callable[[], Status],
-                 refused: Callable[[], None] = lambda: None):
-        self._submit, self._status, self._refused = submit, status, refused
+                 refused: Callable[[], None] = lambda: None, audit: AuditLog | None = None):
+        self._submit, self._status, self._refused, self._audit = submit, status, refused, audit
         keys = StationKeys(station)
         self._pub_status = session.declare_publisher(keys.daemon_status)
         self._pub_event = session.declare_publisher(keys.daemon_event)
@@ -51,18 +53,25 @@ class OperatorEndpoint:
     def _on_query(self, query: zenoh.Query) -> None:
         op = str(query.key_expr).rsplit("/", 1)[-1]
         with query:
+            payload = b""
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
-                ok, body = self._handle(op, payload, _sender(query))
+                who = _sender(query)
+                ok, body = self._handle(op, payload, who.get("user", "") or who.get("zid", ""))
             except NanoalignError as exc:
                 self._refused()
                 ok, body = False, encode_reply(False, error=str(exc))
             except Exception as exc:  # never leave a query without a reply
-                ok, body = False, encode_reply(False, error=f"internal error: {short(str(exc), 120)}")
+                who, ok, body = {}, False, encode_reply(False, error=f"internal error: {short(str(exc), 120)}")
             if ok:
                 query.reply(query.key_expr, body)
             else:
                 query.reply_err(body)
+            if self._audit is not None and op != "status":
+                try:
+                    self._audit.record(who, op, payload, ok, json.loads(body))
+                except Exception:  # a full disk must not cost the operator its reply
+                    pass
 
     def _handle(self, op: str, payload: bytes, who: str) -> tuple[bool, bytes]:
         if op == "status":
@@ -82,13 +91,16 @@ class OperatorEndpoint:
                 thing.undeclare()
             except Exception:  # the session may already be closed
                 pass
+        if self._audit is not None:
+            self._audit.close()
 
 
-def _sender(query: zenoh.Query) -> str:
-    """Who sent the query, as far as Zenoh tells (its source session id), else ''."""
-    info = getattr(query, "source_info", None)
-    zid = getattr(info, "source_id", None) if info is not None else None
-    return str(zid) if zid is not None else ""
+def _sender(query: zenoh.Query) -> dict[str, str]:
+    """Who sent the query: the user its client claims, its session id where Zenoh says it."""
+    info = query.source_info
+    zid = str(info.source_id.zid) if info is not None else ""
+    attachment = query.attachment.to_bytes() if query.attachment is not None else None
+    return sender(attachment, zid)
 
 
 class LocalEndpoint:

@@ -95,6 +95,19 @@ class CalibrationConfig:
 
 
 @dataclass(frozen=True)
+class AuditConfig:
+    """The audit log of operator requests (JSON lines): empty file = no audit log."""
+
+    file: str = "nanoalign-audit.jsonl"
+    #: rotated at this size, keeping ``backups`` older files
+    max_bytes: int = rule(10_000_000, min=10_000, max=10_000_000_000)
+    backups: int = rule(5, min=0, max=1000)
+
+    def __post_init__(self) -> None:
+        check_rules(self, "audit")
+
+
+@dataclass(frozen=True)
 class DaemonConfig:
     station: str = rule("sim1")
     #: the control period: one pulse per tick at most (the paper's 30 ms driving time)
@@ -109,6 +122,7 @@ class DaemonConfig:
     align: AlignConfig = AlignConfig()
     faults: FaultConfig = FaultConfig()
     calibration: CalibrationConfig = CalibrationConfig()
+    audit: AuditConfig = AuditConfig()
     vision: VisionConfig = VisionConfig()
     recording: RerunConfig = RerunConfig()
 
