@@ -55,6 +55,10 @@ __all__ = ["FiducialResult", "Intermediates", "SpokePass", "find_fiducial", "fit
 _PASS1_HALF_WINDOW_PX = 10.0
 # Widest edge width (px) the first pass can measure; wider edges are clipped to it.
 _MAX_SIGMA_PX = 6.0
+# A model pass is repeated (at most this many times) when it moved the circle by more than
+# this many edge widths: its linearisation about the predicted edge was too far off.
+_MAX_MOVE_SIGMAS = 0.3
+_MAX_EXTRA_PASSES = 2
 # A spoke whose profile misfit exceeds this multiple of the median misfit is not a clean edge.
 _MISFIT_FACTOR = 3.0
 
@@ -75,9 +79,12 @@ def find_fiducial(
     if img is None:
         return FiducialResult(False, reason, mark=cfg.mark)
     try:
-        if cfg.mark == "cross":
-            return find_cross(img, cfg, keep_intermediates=keep_intermediates)
-        return _find_circle(img, cfg, keep_intermediates)
+        # degenerate frames meet divisions by zero and the like: their results are checked for
+        # being finite, the warnings say nothing more
+        with np.errstate(all="ignore"):
+            if cfg.mark == "cross":
+                return find_cross(img, cfg, keep_intermediates=keep_intermediates)
+            return _find_circle(img, cfg, keep_intermediates)
     except Exception as exc:  # noqa: BLE001 - a frame never ends the caller's loop
         return FiducialResult(False, f"internal error on this frame ({type(exc).__name__}: {exc})", mark=cfg.mark)
 
@@ -124,8 +131,10 @@ def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialR
     # -- model passes, each from the previous circle; the last with the full number of spokes
     rel_step = relative_step(coarse)
     circle = fit.circle
-    for k in range(cfg.refinements):
-        last = k == cfg.refinements - 1
+    extra = 0
+    k = 0
+    while k < cfg.refinements + extra:
+        last = k >= cfg.refinements - 1
         n = n_final if last else n_early
         half = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, 0.5 * circle.radius_px)
         out = _model_pass(img, circle, n, half, sigma, rel_step, coarse, cfg, 2 if k == 0 else 1)
@@ -138,7 +147,15 @@ def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialR
             )
         if out.fit is None:
             return miss(out.reason, out.coverage)
+        moved = math.hypot(out.fit.circle.x_px - circle.x_px, out.fit.circle.y_px - circle.y_px)
+        moved = max(moved, abs(out.fit.circle.radius_px - circle.radius_px))
         circle, sigma, fit = out.fit.circle, out.model.sigma_px, out.fit
+        k += 1
+        # the edge model is linearised about the predicted edge: when the pass moved the circle
+        # by more than a fraction of the edge width (its start was pulled by a cover or specks),
+        # measure again from where it ended
+        if k == cfg.refinements + extra and moved > _MAX_MOVE_SIGMAS * sigma and extra < _MAX_EXTRA_PASSES:
+            extra += 1
     n_seen = int(np.count_nonzero(out.record.spokes.inside))
     inliers = out.record.inliers
     n_used = int(np.count_nonzero(inliers))
@@ -191,36 +208,39 @@ _OUTLINE_TOLERANCE_PX = 1.5
 _MIN_SUPPORT = 0.3
 
 
-def _outline_circle(outline: np.ndarray, cfg: VisionConfig, d: int) -> tuple[Circle, float] | str:
-    """The circle of a region's outline (shrunk px) and its support, or a reason."""
+def _outline_circle(outline: np.ndarray, cfg: VisionConfig, d: int) -> tuple[Circle, float, int] | str:
+    """The circle of a region's outline (shrunk px), its support (the fraction of its
+    circumference the outline follows) and the count of outline pixels on it, or a reason."""
     try:
         c = fit_circle_kasa(outline)
         res = np.abs(np.hypot(outline[:, 0] - c.x_px, outline[:, 1] - c.y_px) - c.radius_px)
         if float(res.max()) <= _OUTLINE_TOLERANCE_PX:
-            return c, float(len(outline)) / max(2.0 * math.pi * c.radius_px, 1e-9)
+            return c, float(len(outline)) / max(2.0 * math.pi * c.radius_px, 1e-9), len(outline)
         limits = (0.5 * cfg.min_radius_px / d, 1.5 * cfg.max_radius_px / d)
-        c, _, support = fit_circle_ransac(outline, _OUTLINE_TOLERANCE_PX, limits)
-        return c, support
+        c, inl, support = fit_circle_ransac(outline, _OUTLINE_TOLERANCE_PX, limits)
+        return c, support, int(np.count_nonzero(inl))
     except FitError as exc:
         return f"the mark's outline is not a circle ({exc})"
 
 
 def _pick_circle_region(coarse: CoarseSearch, cfg: VisionConfig) -> CoarseSearch:
-    """When several regions stand out, the one circular region among them (a straight
-    structure or the frame's dark corners are not circles); else ``coarse`` unchanged."""
+    """When several regions stand out, the one with by far the longest circular outline (a
+    straight structure's pieces or the frame's dark corners follow no circle for long); else
+    ``coarse`` unchanged (two marks stay two marks)."""
     shape = coarse.decimated.shape
     big = [r for r in coarse.regions if r.area_px >= cfg.second_mark_area_fraction * coarse.regions[0].area_px]
-    circular = []
+    scored = []
     for region in big:
         outline = region_outline(region, shape)
         if len(outline) < 6:
             continue
         got = _outline_circle(outline, cfg, coarse.factor)
         if not isinstance(got, str) and got[1] >= _MIN_SUPPORT:
-            circular.append(region)
-    if len(circular) != 1:
+            scored.append((got[2], region))
+    scored.sort(key=lambda t: -t[0])
+    if not scored or (len(scored) > 1 and scored[1][0] > 0.5 * scored[0][0]):
         return coarse
-    return dataclasses.replace(coarse, region=circular[0], reason="")
+    return dataclasses.replace(coarse, region=scored[0][1], reason="")
 
 
 def _seed_circle(coarse: CoarseSearch, cfg: VisionConfig) -> Circle | str:
@@ -570,9 +590,29 @@ def _model_pass(
     centre_t = median(t0[ok])
     spread = MAD_TO_SD * median(np.abs(t0[ok] - centre_t))
     ok &= np.abs(t0 - centre_t) <= 2.0 * cfg.outlier_sd * spread + 0.3
+    # next to a covered stretch of the edge the cover's own blurred edge leans into the
+    # profiles before they look wrong: leave a guard band of spokes on either side
+    ok = _guard_band(ok, spokes.inside, circle.radius_px, 2.0 + 3.0 * model.sigma_px)
+    if np.count_nonzero(ok) < cfg.min_edge_points:
+        return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
     try:
         fit, inliers = fit_spoke_circle(spokes, model.radius_px, ok, cfg.outlier_sd)
     except FitError as exc:
         return give_up(f"the circle fit failed ({exc})")
     used = float(np.count_nonzero(inliers)) / n_spokes
     return _PassOutcome(SpokePass(spokes, model, inliers, fit.circle), model, fit, frame_coverage, used, "")
+
+
+def _guard_band(ok: np.ndarray, inside: np.ndarray, radius_px: float, arc_px: float) -> np.ndarray:
+    """``ok`` without the spokes within ``arc_px`` (along the edge) of a run of at least three
+    rejected spokes in the frame (a covered stretch, not a single noisy spoke)."""
+    n = len(ok)
+    bad = inside & ~ok
+    run = bad & np.roll(bad, 1) & np.roll(bad, -1)
+    if not run.any():
+        return ok
+    k = int(math.ceil(arc_px / max(2.0 * math.pi * radius_px / n, 1e-9))) + 1
+    near = run.copy()
+    for lag in range(1, k + 1):
+        near |= np.roll(run, lag) | np.roll(run, -lag)
+    return ok & ~near

@@ -24,10 +24,20 @@ import numpy as np
 from daemon.errors import FitError
 from daemon.vision.robust import MAD_TO_SD, median
 
-# Random triples (as fractions of the point count) for ``fit_circle_ransac``: fixed, so that a
-# fit is a pure function of its points.
-_TRIPLES = np.random.default_rng(20081).random((128, 3))
-_TRIPLES.setflags(write=False)
+
+def _ransac_triples() -> np.ndarray:
+    """Triples of positions along an ordered outline, as fractions of its length: 24 starts
+    times gaps from 1.5 % to a third of the outline (short gaps keep all three points on one
+    feature of a long outline, long ones make well-conditioned circles). Fixed, so that a
+    fit is a pure function of its points. Read-only."""
+    starts = (np.arange(24) + 0.5) / 24.0
+    gaps = np.array([0.015, 0.03, 0.05, 0.1, 1.0 / 3.0])
+    t = np.array([[a, a + g, a + 2.0 * g] for g in gaps for a in starts]) % 1.0
+    t.setflags(write=False)
+    return t
+
+
+_TRIPLES = _ransac_triples()
 
 #: The methods ``fit_circle`` accepts.
 METHODS = ("kasa", "taubin", "hyper", "geometric")
@@ -291,12 +301,13 @@ def fit_circle_ransac(
     tolerance_px: float,
     radius_range_px: tuple[float, float] = (0.0, math.inf),
     *,
-    samples: int = 96,
+    samples: int = 120,
 ) -> tuple[Circle, np.ndarray, float]:
     """The circle through most of ``points`` (N, 2) within ``tolerance_px``, among up to half
     outliers (a straight structure merged with the mark, the frame's border, specks).
 
-    RANSAC: the circles through ``samples`` fixed pseudo-random triples of points whose radius
+    RANSAC: the circles through ``samples`` fixed triples of points (``points`` in outline order;
+    near and far apart along it, see ``_ransac_triples``) whose radius
     lies in ``radius_range_px``; the one with the most points within the tolerance wins, and
     the Kåsa fit to those points (then to the points within the tolerance of that fit) is the
     answer. Returns the circle, the (N,) inlier mask and the support: the inliers' count over

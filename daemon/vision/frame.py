@@ -9,7 +9,8 @@ units), so other frames are brought to that scale, as float32 to keep their prec
   largest value (a 12-bit camera in uint16 gives 12);
 - bool: 0 and 255;
 - float: values within [0, 1] are taken as a fraction of full scale (times 255), within
-  [0, 255] as grey levels, larger ones as integer codes (as above); NaN and infinite pixels
+  [0, 255] as grey levels, larger ones as codes of ``bit_depth`` bits (when 0: the frame's
+  maximum is full scale); NaN and infinite pixels
   are replaced by the median of the finite ones (their spokes then show no edge and are left
   out); a frame with no finite pixel is refused;
 - (rows, cols, 1) is squeezed; (rows, cols, 3) and (rows, cols, 4) are taken as BGR(A), the
@@ -51,18 +52,19 @@ def as_grey(image: object, bit_depth: int = 0, decimation: int = 4) -> tuple[np.
     if kind == "b":
         grey = img.astype(np.float32) * np.float32(255.0)
     elif kind == "f":
-        grey = img.astype(np.float32)
-        finite = np.isfinite(grey)
+        f = img.astype(np.float64)
+        finite = np.isfinite(f)
         if not finite.all():
             if not finite.any():
                 return None, "image: no finite pixel"
-            grey = np.where(finite, grey, np.float32(np.median(grey[finite])))
-        top = float(grey.max()) if grey.size else 0.0
-        low = float(grey.min()) if grey.size else 0.0
+            f = np.where(finite, f, np.median(f[finite]))
+        top, low = float(f.max()), float(f.min())
         if top <= 1.0 and low >= 0.0:
-            grey *= np.float32(255.0)
+            f = f * 255.0
         elif top > 255.0:
-            grey *= np.float32(_scale(top, bit_depth))
+            # codes of an unknown depth: the configured one, else the frame's own maximum
+            f = f * (255.0 / (2.0**bit_depth - 1.0) if bit_depth > 0 else 255.0 / top)
+        grey = np.clip(f, -1e30, 1e30).astype(np.float32)
     else:
         top = float(img.max())
         grey = img.astype(np.float32)
@@ -71,8 +73,6 @@ def as_grey(image: object, bit_depth: int = 0, decimation: int = 4) -> tuple[np.
     if grey.ndim == 3:
         code = cv2.COLOR_BGR2GRAY if grey.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
         grey = cv2.cvtColor(np.ascontiguousarray(grey), code)
-    if not np.isfinite(grey).all():  # float32 overflow of huge values
-        return None, "image: pixel values beyond float32's range"
     return np.ascontiguousarray(grey, dtype=np.float32), ""
 
 
