@@ -55,7 +55,7 @@ class VisionConfig:
     #: an edge point further than this many robust SDs from the circle is an outlier.
     outlier_sd: float = rule(3.5, gt=1.0)
     #: give up when more than this fraction of the seen edge points are outliers.
-    max_outlier_fraction: float = rule(0.4, gt=0.0, max=1.0)
+    max_outlier_fraction: float = rule(0.45, gt=0.0, max=1.0)
     #: give up when less than this fraction of the circumference is inside the frame.
     min_coverage: float = rule(0.5, gt=0.0, max=1.0)
     #: give up when the inliers' RMS distance from the circle exceeds this (px).

@@ -592,7 +592,7 @@ def _model_pass(
     ok &= np.abs(t0 - centre_t) <= 2.0 * cfg.outlier_sd * spread + 0.3
     # next to a covered stretch of the edge the cover's own blurred edge leans into the
     # profiles before they look wrong: leave a guard band of spokes on either side
-    ok = _guard_band(ok, spokes.inside, circle.radius_px, 2.0 + 3.0 * model.sigma_px)
+    ok = _guard_band(ok, spokes.inside, circle.radius_px, 1.0 + 2.0 * model.sigma_px)
     if np.count_nonzero(ok) < cfg.min_edge_points:
         return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
     try:
@@ -603,16 +603,24 @@ def _model_pass(
     return _PassOutcome(SpokePass(spokes, model, inliers, fit.circle), model, fit, frame_coverage, used, "")
 
 
-def _guard_band(ok: np.ndarray, inside: np.ndarray, radius_px: float, arc_px: float) -> np.ndarray:
-    """``ok`` without the spokes within ``arc_px`` (along the edge) of a run of at least three
-    rejected spokes in the frame (a covered stretch, not a single noisy spoke)."""
+def _guard_band(ok: np.ndarray, inside: np.ndarray, radius_px: float, arc_px: float, min_run_px: float = 12.0) -> np.ndarray:
+    """``ok`` without the spokes within ``arc_px`` (along the edge) of a run of rejected spokes
+    in the frame at least ``min_run_px`` long (a covered stretch; not a speck, not a noisy
+    spoke)."""
     n = len(ok)
-    bad = inside & ~ok
-    run = bad & np.roll(bad, 1) & np.roll(bad, -1)
-    if not run.any():
+    spacing = max(2.0 * math.pi * radius_px / n, 1e-9)
+    length = max(int(math.ceil(min_run_px / spacing)), 3)
+    if length >= n:
         return ok
-    k = int(math.ceil(arc_px / max(2.0 * math.pi * radius_px / n, 1e-9))) + 1
-    near = run.copy()
-    for lag in range(1, k + 1):
-        near |= np.roll(run, lag) | np.roll(run, -lag)
+    bad = (inside & ~ok).astype(np.int32)
+    # the spokes that start a run of ``length`` rejected ones: a circular running sum
+    ext = np.concatenate([bad, bad[: length - 1]])
+    csum = np.concatenate([[0], np.cumsum(ext)])
+    starts = (csum[length : length + n] - csum[:n]) == length
+    if not starts.any():
+        return ok
+    k = int(math.ceil(arc_px / spacing))
+    near = np.zeros(n, bool)
+    for lag in range(-k, length + k):
+        near |= np.roll(starts, lag)
     return ok & ~near
