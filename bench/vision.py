@@ -94,6 +94,30 @@ def _scene(rng: np.random.Generator, radius: tuple[float, float] = (60.0, 200.0)
     return s
 
 
+def _cross_scene(rng: np.random.Generator, how: str = "full", **kw: object) -> imagemodel.Scene:
+    """A dark cross (bars 2 x 51.7 px long, 17.2 px wide, as the simulated camera's, at a
+    random angle within 3 degrees of the pixel axes): whole, with one arm 20-50 % outside the
+    frame ("cut"), or with a bright strip 12-25 px wide across one arm ("covered")."""
+    half = 51.7
+    s = imagemodel.Scene(center_px=(0.0, 0.0), mark="cross", radius_px=half,
+                         cross_angle_rad=float(rng.uniform(-0.05, 0.05)), **kw)  # type: ignore[arg-type]
+    if how == "cut":
+        f = float(rng.uniform(0.2, 0.5))
+        d = half * (1.0 - f)
+        side = int(rng.integers(4))
+        w, h = s.width_px - 1, s.height_px - 1
+        ax, ay = float(rng.uniform(120, w - 120)), float(rng.uniform(120, h - 120))
+        c = [(d, ay), (w - d, ay), (ax, d), (ax, h - d)][side]
+    else:
+        c = imagemodel.place_full(rng, s, 20.0)
+    s = dataclasses.replace(s, center_px=c)
+    if how == "covered":
+        arm = float(rng.integers(4)) * 0.5 * math.pi + s.cross_angle_rad
+        dist = float(rng.uniform(0.35, 0.7)) * half
+        s = dataclasses.replace(s, occluder=(arm, dist, 230.0, float(rng.uniform(12.0, 25.0))))
+    return s
+
+
 # name -> scene maker; the independent model's conditions (radius 60-200 px unless named)
 MODEL_CONDITIONS = {
     "R 53 (paper's hole)": lambda rng: _scene(rng, radius=(53.3, 53.3)),
@@ -111,6 +135,9 @@ MODEL_CONDITIONS = {
     "partial 40-45 %": lambda rng: _scene(rng, how="partial", fraction_out=(0.4, 0.45)),
     "occluded 10-25 %": lambda rng: _scene(rng, occluded=(0.1, 0.25)),
     "12-bit (uint16)": lambda rng: _scene(rng, bits=12),
+    "cross": lambda rng: _cross_scene(rng),
+    "cross cut by the frame (20-50 % of an arm)": lambda rng: _cross_scene(rng, "cut"),
+    "cross, an arm covered": lambda rng: _cross_scene(rng, "covered"),
 }
 #: conditions where less than half the circumference is visible: a clear refusal is right
 MODEL_REFUSALS = {

@@ -47,7 +47,7 @@ class VisionConfig:
     #: sample step along a spoke (px).
     spoke_step_px: float = rule(1.0, gt=0.0, max=4.0)
     #: half-width of the sub-pixel edge window: ``edge_window_px + edge_window_sigmas * blur``.
-    edge_window_px: float = rule(8.0, min=0.0, max=40.0)
+    edge_window_px: float = rule(14.0, min=0.0, max=40.0)
     edge_window_sigmas: float = rule(5.0, min=1.0, max=10.0)
     #: spoke passes with model fits, each from the previous pass's circle; all but the last
     #: use a quarter of the spokes (they only have to predict the edges for the last).

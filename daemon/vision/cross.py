@@ -40,6 +40,11 @@ _SHIFT_BINS = 32
 _PIXEL_TAN_MAX = 0.2
 # Widest edge width (px) the first pass's estimate is clipped to.
 _MAX_SIGMA_PX = 6.0
+# A profile's bar contrast must lie within these factors of the bar's median (a cover over
+# the arm removes the bar from the profile, or dims it).
+_CONTRAST_RANGE = (0.7, 1.5)
+# A bar needs at least this many profiles across it.
+_MIN_PROFILES = 8
 # A profile whose misfit exceeds this multiple of the median misfit is not a clean bar.
 _MISFIT_FACTOR = 3.0
 
@@ -151,13 +156,15 @@ class _PixelProfiles:
     """Pixels across one bar: ``pixels`` (n, m) grey levels, one profile per pixel column (or
     row, whichever runs across the bar). Pixel i of profile j lies at the signed distance
     ``grid_px[i] + phase_px[j]`` from the guess line along its unit ``normal``; ``line_px``
-    (n, 2) is the guess line's point on each profile (roi coordinates)."""
+    (n, 2) is the guess line's point on each profile (roi coordinates); ``n_planned`` the
+    profiles there would be if none left the frame."""
 
     pixels: np.ndarray
     grid_px: np.ndarray
     phase_px: np.ndarray
     line_px: np.ndarray
     normal: np.ndarray
+    n_planned: int
 
 
 def _pixel_profiles(
@@ -166,8 +173,8 @@ def _pixel_profiles(
 ) -> _PixelProfiles | None:
     """The pixel columns (for a bar closer to horizontal; rows otherwise) that cross the guess
     line c + s u + (a + b s) v at near <= |s| <= far, each ``m_half`` pixels either side of
-    it. No interpolation: the pixels' own values, independent noise. None when
-    a profile would leave ``roi``."""
+    it. No interpolation: the pixels' own values, independent noise. Profiles that would leave
+    ``roi`` are left out; None when fewer than ``_MIN_PROFILES`` remain."""
     d = u + b * v
     nrm = math.hypot(float(d[0]), float(d[1]))
     normal = np.array([-d[1], d[0]]) / nrm
@@ -185,10 +192,12 @@ def _pixel_profiles(
     across = l0[cx] + s * d[cx]
     k = np.rint(across)[:, None] + np.arange(-m_half, m_half + 1, dtype=np.float64)[None, :]
     shape = roi.shape  # (rows, cols): index 0 is y
-    if along.size == 0 or along[0] < 0 or along[-1] > shape[1 - ax] - 1:
+    planned = len(along)
+    # profiles that would leave the frame are left out (an arm cut by the frame's edge)
+    keep = (along >= 0) & (along <= shape[1 - ax] - 1) & (k[:, 0] >= 0) & (k[:, -1] <= shape[1 - cx] - 1)
+    if np.count_nonzero(keep) < _MIN_PROFILES:
         return None
-    if k[:, 0].min() < 0 or k[:, -1].max() > shape[1 - cx] - 1:
-        return None
+    along, across, k = along[keep], across[keep], k[keep]
     ia = along.astype(np.intp)[:, None]
     ik = k.astype(np.intp)
     pixels = (roi[ik, ia] if ax == 0 else roi[ia, ik]).astype(np.float64)
@@ -196,7 +205,7 @@ def _pixel_profiles(
     line = np.empty((len(along), 2))
     line[:, ax], line[:, cx] = along, across
     grid = nc * np.arange(-m_half, m_half + 1, dtype=np.float64)
-    return _PixelProfiles(pixels, grid, nc * (k[:, 0] + m_half - across), line, normal)
+    return _PixelProfiles(pixels, grid, nc * (k[:, 0] + m_half - across), line, normal, planned)
 
 
 def _interp_profiles(
@@ -206,7 +215,8 @@ def _interp_profiles(
     """Profiles along the normal of the guess line c + s u + (a + b s) v at near <= |s| <= far
     (``step`` px apart along it), sampled ``step`` px apart, ``m_half`` samples either side, by
     bilinear interpolation (one ``cv2.remap``): for a bar far from the pixel axes, where a pixel
-    column would cut it obliquely. None when a profile would leave ``roi``."""
+    column would cut it obliquely. Profiles that would leave ``roi`` are left out; None when
+    fewer than ``_MIN_PROFILES`` remain."""
     d = u + b * v
     normal = np.array([-d[1], d[0]]) / math.hypot(float(d[0]), float(d[1]))
     if float(normal @ v) < 0:
@@ -218,12 +228,14 @@ def _interp_profiles(
     xs = line[:, 0:1] + grid[None, :] * normal[0]
     ys = line[:, 1:2] + grid[None, :] * normal[1]
     h, w = roi.shape
-    if min(xs[:, 0].min(), xs[:, -1].min()) < 0 or max(xs[:, 0].max(), xs[:, -1].max()) > w - 1:
+    planned = len(s)
+    keep = (np.minimum(xs[:, 0], xs[:, -1]) >= 0) & (np.maximum(xs[:, 0], xs[:, -1]) <= w - 1)
+    keep &= (np.minimum(ys[:, 0], ys[:, -1]) >= 0) & (np.maximum(ys[:, 0], ys[:, -1]) <= h - 1)
+    if np.count_nonzero(keep) < _MIN_PROFILES:
         return None
-    if min(ys[:, 0].min(), ys[:, -1].min()) < 0 or max(ys[:, 0].max(), ys[:, -1].max()) > h - 1:
-        return None
+    xs, ys, line = xs[keep], ys[keep], line[keep]
     pixels = cv2.remap(roi, xs.astype(np.float32), ys.astype(np.float32), cv2.INTER_LINEAR).astype(np.float64)
-    return _PixelProfiles(pixels, grid, np.zeros(len(s)), line, normal)
+    return _PixelProfiles(pixels, grid, np.zeros(len(line)), line, normal, planned)
 
 
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
@@ -317,7 +329,10 @@ def _fit_bars(
             dt = dmat.transpose(0, 2, 1)
             normal_inv = np.linalg.inv(dt @ dmat)
             # every profile against every design in one product, then its own
-            rhs = (p @ dmat.transpose(1, 0, 2).reshape(m, 6 * nu)).reshape(-1, nu, 6)[rows, which]
+            if nu <= 8:
+                rhs = (p @ dmat.transpose(1, 0, 2).reshape(m, 6 * nu)).reshape(-1, nu, 6)[rows, which]
+            else:  # a bar off the pixel axes: many shifts, each profile against its own design only
+                rhs = np.einsum("jm,jmk->jk", p, dmat[which])
             coef = np.einsum("jk,jkl->jl", rhs, normal_inv[which])
             gam = coef[:, 2]
             # the model's bar sits at -e from the rounded shift: centre = phase - shift + e
@@ -404,12 +419,15 @@ def _cross_geometry(image: np.ndarray, coarse: CoarseSearch, cfg: VisionConfig) 
     region: Region = coarse.region
     d = coarse.factor
     outline = small_to_full_px(region.outline_px, d)
-    if len(region_outline(region, coarse.decimated.shape)) < len(region.outline_px):
-        return "the cross touches the frame's border; its arms cannot all be measured"
     if len(outline) < 12:
         return "the mark's outline is too short for a cross"
     psi = cross_orientation(outline)
-    c0 = small_to_full_px(np.array(region.centroid_px), d)
+    if region.touches_border:
+        # cut by the frame: the centroid slides along the cut arm; the crossing is where the
+        # region is widest (farthest from its own boundary)
+        c0 = small_to_full_px(_crossing_from_region(coarse, region), d)
+    else:
+        c0 = small_to_full_px(np.array(region.centroid_px), d)
     axes = np.array([[math.cos(psi), math.sin(psi)], [-math.sin(psi), math.cos(psi)]])  # rows: bar directions
     normals = np.array([[-axes[i][1], axes[i][0]] for i in (0, 1)])
     half_len = float(np.max(np.abs((outline - c0) @ axes.T)))
@@ -428,6 +446,17 @@ def _cross_geometry(image: np.ndarray, coarse: CoarseSearch, cfg: VisionConfig) 
     sign = -1.0 if coarse.polarity == "dark" else 1.0
     roi = image[y0:y1, x0:x1].astype(np.float32)
     return _CrossGeometry(c0, psi, axes, normals, half_len, hw, roi, origin, c0 - origin, sign)
+
+
+def _crossing_from_region(coarse: CoarseSearch, region: Region) -> np.ndarray:
+    """(x, y) on the shrunk frame where ``region`` is farthest from its boundary: the crossing
+    of a cross's bars (the middle of the near-maximal pixels)."""
+    mask = np.zeros(coarse.decimated.shape, np.uint8)
+    cv2.drawContours(mask, [region.outline_px.astype(np.int32).reshape(-1, 1, 2)], -1, 1, thickness=-1)
+    dist = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
+    top = float(dist.max())
+    ys, xs = np.nonzero(dist >= top - 0.5)
+    return np.array([float(xs.mean()), float(ys.mean())])
 
 
 def _first_pass(geo: _CrossGeometry, cfg: VisionConfig) -> list[tuple[float, float, float, float]] | str:
@@ -495,6 +524,10 @@ def _bar_lines(
         ok = np.isfinite(off) & (gam * contrast > 0) & (np.abs(off) < 0.5 * fit.half_width_px[bar])
         if ok.sum() < 8:
             return f"bar {bar}: only {int(ok.sum())} usable profiles across it"
+        # a cover over the arm leaves no bar, or a fainter one, in its profiles
+        height = np.abs(gam)
+        typical = median(height[ok])
+        ok &= (height >= _CONTRAST_RANGE[0] * typical) & (height <= _CONTRAST_RANGE[1] * typical)
         # dust and scratches bend the profile even where they barely move the centre
         ok &= misfit <= _MISFIT_FACTOR * max(median(misfit[ok]), 1e-3)
         if ok.sum() < 8:
@@ -509,7 +542,7 @@ def _bar_lines(
         used = idx[keep]
         res = t_pt[keep] - a - b * s_pt[keep]
         lines.append(_BarLine(
-            a, b, s_pt[keep], var_unit[keep], z[keep], len(used), len(prof.pixels),
+            a, b, s_pt[keep], var_unit[keep], z[keep], len(used), prof.n_planned,
             float(np.sqrt(np.mean(res * res))), float(fit.sigma_px[bar]), fit.rho,
             float(fit.rss[sl][used].sum()), float(fit.rss_unit[sl][used].sum()),
         ))

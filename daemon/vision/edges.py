@@ -182,6 +182,8 @@ class EdgeEstimates:
     sigma_px: np.ndarray
     misfit: np.ndarray
     ok: np.ndarray
+    #: the inner end level (n,) (grey levels), when the estimator has one
+    inner: np.ndarray | None = None
 
 
 def edges_by_area(spokes: Spokes, end_samples: int = 3) -> EdgeEstimates:
@@ -211,7 +213,7 @@ def edges_by_area(spokes: Spokes, end_samples: int = 3) -> EdgeEstimates:
     near = np.abs(p - mid[:, None]) < half[:, None]
     sigma = (0.5 * dt) * np.count_nonzero(near, axis=1)
     ok = spokes.inside & (radius > r[0]) & (radius < r[-1])  # NaN compares False
-    return EdgeEstimates(radius, contrast, sigma, np.zeros(len(p)), ok)
+    return EdgeEstimates(radius, contrast, sigma, np.zeros(len(p)), ok, inner)
 
 
 @lru_cache(maxsize=16)

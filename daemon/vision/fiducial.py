@@ -129,7 +129,7 @@ def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialR
     fit = first.fit
 
     # -- model passes, each from the previous circle; the last with the full number of spokes
-    rel_step = relative_step(coarse)
+    rel_step = _relative_step(first, coarse)
     circle = fit.circle
     extra = 0
     k = 0
@@ -168,11 +168,6 @@ def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialR
         )
     if n_used < cfg.min_edge_points:
         return miss(_reason_few(n_used, n_final, cfg), out.coverage)
-    if out.coverage < cfg.min_coverage:
-        return miss(
-            f"only {out.coverage:.0%} of the circumference gave clean edge points (min_coverage {cfg.min_coverage})",
-            out.coverage,
-        )
     if fit.rms_residual_px > cfg.max_rms_residual_px:
         return miss(
             f"edge points scatter {fit.rms_residual_px:.3f} px RMS about the circle "
@@ -332,6 +327,18 @@ def _search_pass(img: np.ndarray, c0: Circle, n: int, coarse: CoarseSearch, cfg:
     except FitError as exc:
         return _FirstPass(SpokePass(sp, edges, ok, None), None, math.nan, False, f"the edge search failed ({exc})")
     return _FirstPass(SpokePass(sp, edges, inl, fit.circle), fit, math.nan, True)
+
+
+def _relative_step(first: _FirstPass, coarse: CoarseSearch) -> float:
+    """Outer level / inner level - 1 at the edge: the median over the first pass's edge points
+    (the levels at the ends of its windows, on the mark's own edge), else the coarse search's
+    (a percentile of the whole region, which an illumination field shifts)."""
+    e = first.record.edges
+    if isinstance(e, EdgeEstimates) and e.inner is not None:
+        use = first.record.inliers & (e.inner > 1.0)
+        if np.count_nonzero(use) >= 8:
+            return median(e.contrast[use] / e.inner[use])
+    return relative_step(coarse)
 
 
 # Random triples of spokes for the least-median start (fractions of the count; fixed, so that
