@@ -412,8 +412,8 @@ def fit_spoke_circle(
         solved, x = cv2.solve(normal[:3, :3], normal[:3, 3:], flags=cv2.DECOMP_CHOLESKY)
         sol = x[:, 0] if solved else np.linalg.solve(normal[:3, :3], normal[:3, 3])
         res = rho - design @ sol
-        dev = np.abs(res - (median(res[inl]) if n_inl < len(idx) else median(res)))
-        scale = max(MAD_TO_SD * (median(dev[inl]) if n_inl < len(idx) else median(dev)), 1e-4)
+        dev = np.abs(res - (median(res[inl], overwrite=True) if n_inl < len(idx) else median(res)))
+        scale = max(MAD_TO_SD * (median(dev[inl], overwrite=True) if n_inl < len(idx) else median(dev)), 1e-4)
         new = dev <= outlier_sd * scale
         n_new = int(np.count_nonzero(new))
         if n_new < 4:

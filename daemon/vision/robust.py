@@ -8,10 +8,12 @@ import numpy as np
 MAD_TO_SD = 1.4826
 
 
-def median(values: np.ndarray) -> float:
+def median(values: np.ndarray, *, overwrite: bool = False) -> float:
     """Median by partition (several times faster than ``np.median`` on a few hundred values;
     for an even count the upper of the two middle values, which is fine for robust scales).
-    Any shape; ``values`` is not modified."""
-    v = np.ravel(values)
+    Any shape; ``values`` is left as it was unless ``overwrite`` (then it is partitioned in
+    place, which saves a copy of a temporary)."""
+    v = values.reshape(-1) if overwrite and values.flags.c_contiguous else np.array(values, dtype=None).reshape(-1)
     k = v.size // 2
-    return float(np.partition(v, k)[k])
+    v.partition(k)
+    return float(v[k])

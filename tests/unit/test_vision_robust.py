@@ -196,3 +196,30 @@ def test_constant_and_noise_frames_are_refused(image: np.ndarray) -> None:
     for mark in ("circle", "cross"):
         r = find_fiducial(image, VisionConfig(mark=mark))
         assert not r.found and r.reason and "internal error" not in r.reason
+
+
+def _cross(rng: np.random.Generator, centre: tuple[float, float], **kw: object) -> M.Scene:
+    return M.Scene(center_px=centre, mark="cross", radius_px=51.7, cross_angle_rad=float(rng.uniform(-0.04, 0.04)), **kw)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("side", ["left", "right", "top", "bottom"])
+def test_cross_cut_by_the_frame(side: str) -> None:
+    rng = np.random.default_rng(21)
+    d = 51.7 * 0.65  # 35 % of one arm outside
+    centre = {"left": (d, 247.2), "right": (767.0 - d, 247.2), "top": (383.3, d), "bottom": (383.3, 493.0 - d)}[side]
+    s = _cross(rng, centre)
+    r = find_fiducial(shot(s, 22), VisionConfig(mark="cross"))
+    assert r.found, r.reason
+    assert err(r, s) < BOUND_PX
+    assert r.coverage < 0.95  # the cut arm's missing profiles
+
+
+def test_cross_with_an_arm_covered() -> None:
+    rng = np.random.default_rng(23)
+    for k in range(3):
+        s = _cross(rng, (rng.uniform(150, 600), rng.uniform(120, 370)))
+        arm = float(k) * 0.5 * math.pi + s.cross_angle_rad
+        s = dataclasses.replace(s, occluder=(arm, 0.6 * 51.7, 230.0, 15.0))
+        r = find_fiducial(shot(s, 24 + k), VisionConfig(mark="cross"))
+        assert r.found, r.reason
+        assert err(r, s) < BOUND_PX
