@@ -1,26 +1,31 @@
-"""Benchmark of the vision pipeline on simulated frames with exact ground truth.
+"""Benchmark of the vision pipeline on frames with exact ground truth from two image models.
 
-For each condition (noise, blur, low contrast, dust, partial marks, polarity, uneven
-illumination, crosses) it renders frames with random sub-pixel centres and reports, for
+``--models sim``: the simulated camera (``daemon/sim/camera.py``: Gaussian blur, Gaussian read +
+shot noise, ring light); ``--models model``: the independent image model (``bench/imagemodel.py``:
+defocus-disk blur, Poisson shot noise at a full well, vignetting, straight strips over the mark,
+dust, a scratch, marks of radius 8-250 px, crosses cut by the frame or covered). Both by default,
+side by side, so that tuning to one shows in the other.
+
+For each condition it renders frames with random sub-pixel centres and reports, for
 ``daemon.vision.find_fiducial``: RMS and maximum centre error, RMS radius error, failures
-(found=False, or an error above 1 px), the median time per frame on one thread, the ratio of
-the RMS error to the Cramér-Rao lower bound, and the mean normalised error e^T Sigma^-1 e
-(2 when the reported covariance is honest). On the same frames, in the same process, it runs
-cv2.HoughCircles (HOUGH_GRADIENT and HOUGH_GRADIENT_ALT, given the true radius +-30 %),
-Otsu + moments centroid, Otsu + minEnclosingCircle and Otsu + fitEllipse. Times are medians
-over the frames, repeated ``--reps`` times (the fastest repetition, the least disturbed by other load on the
-shared machine, for every method alike), and reported as ratios
-to HOUGH_GRADIENT measured in the same run, because the machine is shared and noisy.
+(found=False, or an error above 1 px; for the refusal condition a refusal is right), the time
+per frame on one thread, the ratio of the RMS error to the model's own Cramér-Rao bound, and
+the mean normalised error e^T Sigma^-1 e (2 when the reported covariance is honest). On the
+same frames, in the same process, it runs cv2.HoughCircles (HOUGH_GRADIENT and
+HOUGH_GRADIENT_ALT, given the true radius +-30 %), Otsu + moments centroid, Otsu +
+minEnclosingCircle and Otsu + fitEllipse. Times: each repetition's median over the frames
+(the first repetition all frames, the others 30), ``--reps`` repetitions; reported as the
+median of the repetitions with their range, and as ratios to HOUGH_GRADIENT per repetition,
+because the machine is shared and noisy.
 
-Cramér-Rao bound: the Fisher information of the camera's own noise-free image model
-(``Camera.expected_signal``) with its Gaussian noise (per-pixel variance read^2 + gain * signal
-+ 1/12 for the 8-bit rounding), I = sum_pixels (d mu / d theta)(d mu / d theta)^T / var, by
-central differences, for theta = (cx, cy, r) (circle) or (cx, cy) (cross); the bound on the
-centre's RMS error is sqrt(trace of the (cx, cy) block of I^-1), averaged over frames. It takes
-the levels and the illumination as known, so it is optimistic; for "clean" the only noise is the
-rounding, which is not Gaussian, so the ratio there says little.
+Cramér-Rao bounds: for the simulated camera the Fisher information of its noise-free image
+(``Camera.expected_signal``) with its Gaussian noise (read^2 + gain * signal + 1/12), for
+(cx, cy, r) (circle) or (cx, cy) (cross), levels and illumination known; for the independent
+model ``imagemodel.crlb_px`` (x, y, radius, both levels). The bound on the centre's RMS error
+is sqrt(trace of the (cx, cy) block of I^-1), RMS over the first 8 frames of a condition. For
+"clean" the only noise is the 8-bit rounding, which is not Gaussian, so the ratio says little.
 
-    .venv/bin/python bench/vision.py [--n 100] [--reps 3] [--write-docs]
+    .venv/bin/python bench/vision.py [--n 100] [--reps 5] [--models sim,model] [--only NAME ...] [--write-docs]
 """
 
 from __future__ import annotations
@@ -474,17 +479,26 @@ SECTION_HEAD = """## Vision
 ### Finding the fiducial's centre (Section 5) — `bench/vision.py`
 
 ```
-.venv/bin/python bench/vision.py --write-docs --reps 5   # 100 frames per condition, ~1.5 min
+.venv/bin/python bench/vision.py --write-docs --n 100 --reps 5   # both image models, ~6 min idle
 ```
 
-Frames from the simulated camera (768 × 494, 8 bit, mark radius 53.3 px, blur 1 px, read noise 2,
-shot-noise gain 0.02, ring-light fall-off 15 % unless the condition says otherwise), random
-sub-pixel centres; `find_fiducial` with the default `VisionConfig` (only `mark` set for crosses).
-A failure is `found=False` or an answer more than 1 px off. "e·Σ⁻¹·e" is the mean normalised
-error with the reported covariance (2 when it is honest). The Cramér–Rao bound assumes the
-levels and illumination known (optimistic); for "clean" the only noise is the 8-bit rounding.
-Times on one thread (`cv2.setNumThreads(1)`), shared 2-core VM; each method's time is the
-fastest of the repetitions' medians over the frames (the least disturbed by other load).
+Two image models, side by side, so that tuning to one shows in the other. The simulated camera
+(`daemon/sim/camera.py`: 768 × 494, 8 bit, mark radius 53.3 px, Gaussian blur 1 px, read noise 2,
+shot-noise gain 0.02, ring-light fall-off 15 % unless the condition says otherwise) and the
+independent image model (`bench/imagemodel.py`, written separately: 768 × 494, a defocus-disk
+point spread of radius 1.5 px integrated over each pixel, Poisson shot noise at 6000 e⁻ full well
+plus 12 e⁻ read noise, vignetting 25 % about an off-centre axis times a 6 %/4 % gradient,
+background 170 and mark 35 grey levels, mark radius 60–200 px unless the condition says
+otherwise; "partial" = that fraction of the circumference outside the frame, "occluded" = an
+opaque straight strip over that fraction, at the mark's level, a middle level or brighter than
+the mask). Random sub-pixel centres; `find_fiducial` with the default `VisionConfig` (only
+`mark` set for crosses). A failure is `found=False` or an answer more than 1 px off; on the
+"mostly outside" condition a refusal is the right answer. "e·Σ⁻¹·e" is the mean normalised
+error with the reported covariance (2 when it is honest). Each model's Cramér–Rao bound is its
+own (Fisher information of its expected image and noise). Times on one thread
+(`cv2.setNumThreads(1)`) on a shared 2-core VM: the median of the repetitions (each a median over
+the frames) with their range; "time / Hough" is the ratio to HOUGH_GRADIENT on the same frames,
+per repetition, then the median (range in brackets).
 
 """
 
