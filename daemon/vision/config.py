@@ -43,7 +43,7 @@ class VisionConfig:
     #: arc length between neighbouring spokes at the edge (px); sets the number of spokes.
     spoke_spacing_px: float = rule(1.25, gt=0.0, max=20.0)
     min_spokes: int = rule(64, min=8, max=4096)
-    max_spokes: int = rule(720, min=8, max=8192)
+    max_spokes: int = rule(1100, min=8, max=8192)
     #: sample step along a spoke (px).
     spoke_step_px: float = rule(1.0, gt=0.0, max=4.0)
     #: half-width of the sub-pixel edge window: ``edge_window_px + edge_window_sigmas * blur``.

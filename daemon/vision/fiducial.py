@@ -55,6 +55,8 @@ __all__ = ["FiducialResult", "Intermediates", "SpokePass", "find_fiducial", "fit
 _PASS1_HALF_WINDOW_PX = 10.0
 # Widest edge width (px) the first pass can measure; wider edges are clipped to it.
 _MAX_SIGMA_PX = 6.0
+# The model pass's windows reach at most this fraction of the radius inwards (a small mark).
+_WINDOW_RADIUS_FRACTION = 0.8
 # A model pass is repeated (at most this many times) when it moved the circle by more than
 # this many edge widths: its linearisation about the predicted edge was too far off.
 _MAX_MOVE_SIGMAS = 0.3
@@ -136,7 +138,7 @@ def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialR
     while k < cfg.refinements + extra:
         last = k >= cfg.refinements - 1
         n = n_final if last else n_early
-        half = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, 0.5 * circle.radius_px)
+        half = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, _WINDOW_RADIUS_FRACTION * circle.radius_px)
         out = _model_pass(img, circle, n, half, sigma, rel_step, coarse, cfg, 2 if k == 0 else 1)
         passes.append(out.record)
         if out.frame_coverage < cfg.min_coverage:
