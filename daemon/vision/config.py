@@ -43,11 +43,11 @@ class VisionConfig:
     #: arc length between neighbouring spokes at the edge (px); sets the number of spokes.
     spoke_spacing_px: float = rule(1.25, gt=0.0, max=20.0)
     min_spokes: int = rule(64, min=8, max=4096)
-    max_spokes: int = rule(720, min=8, max=8192)
+    max_spokes: int = rule(1100, min=8, max=8192)
     #: sample step along a spoke (px).
     spoke_step_px: float = rule(1.0, gt=0.0, max=4.0)
     #: half-width of the sub-pixel edge window: ``edge_window_px + edge_window_sigmas * blur``.
-    edge_window_px: float = rule(8.0, min=0.0, max=40.0)
+    edge_window_px: float = rule(14.0, min=0.0, max=40.0)
     edge_window_sigmas: float = rule(5.0, min=1.0, max=10.0)
     #: spoke passes with model fits, each from the previous pass's circle; all but the last
     #: use a quarter of the spokes (they only have to predict the edges for the last).
@@ -55,7 +55,7 @@ class VisionConfig:
     #: an edge point further than this many robust SDs from the circle is an outlier.
     outlier_sd: float = rule(3.5, gt=1.0)
     #: give up when more than this fraction of the seen edge points are outliers.
-    max_outlier_fraction: float = rule(0.4, gt=0.0, max=1.0)
+    max_outlier_fraction: float = rule(0.45, gt=0.0, max=1.0)
     #: give up when less than this fraction of the circumference is inside the frame.
     min_coverage: float = rule(0.5, gt=0.0, max=1.0)
     #: give up when the inliers' RMS distance from the circle exceeds this (px).

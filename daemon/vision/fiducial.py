@@ -55,6 +55,12 @@ __all__ = ["FiducialResult", "Intermediates", "SpokePass", "find_fiducial", "fit
 _PASS1_HALF_WINDOW_PX = 10.0
 # Widest edge width (px) the first pass can measure; wider edges are clipped to it.
 _MAX_SIGMA_PX = 6.0
+# The model pass's windows reach at most this fraction of the radius inwards (a small mark).
+_WINDOW_RADIUS_FRACTION = 0.8
+# A model pass is repeated (at most this many times) when it moved the circle by more than
+# this many edge widths: its linearisation about the predicted edge was too far off.
+_MAX_MOVE_SIGMAS = 0.3
+_MAX_EXTRA_PASSES = 2
 # A spoke whose profile misfit exceeds this multiple of the median misfit is not a clean edge.
 _MISFIT_FACTOR = 3.0
 
@@ -75,9 +81,12 @@ def find_fiducial(
     if img is None:
         return FiducialResult(False, reason, mark=cfg.mark)
     try:
-        if cfg.mark == "cross":
-            return find_cross(img, cfg, keep_intermediates=keep_intermediates)
-        return _find_circle(img, cfg, keep_intermediates)
+        # degenerate frames meet divisions by zero and the like: their results are checked for
+        # being finite, the warnings say nothing more
+        with np.errstate(all="ignore"):
+            if cfg.mark == "cross":
+                return find_cross(img, cfg, keep_intermediates=keep_intermediates)
+            return _find_circle(img, cfg, keep_intermediates)
     except Exception as exc:  # noqa: BLE001 - a frame never ends the caller's loop
         return FiducialResult(False, f"internal error on this frame ({type(exc).__name__}: {exc})", mark=cfg.mark)
 
@@ -122,12 +131,14 @@ def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialR
     fit = first.fit
 
     # -- model passes, each from the previous circle; the last with the full number of spokes
-    rel_step = relative_step(coarse)
+    rel_step = _relative_step(first, coarse)
     circle = fit.circle
-    for k in range(cfg.refinements):
-        last = k == cfg.refinements - 1
+    extra = 0
+    k = 0
+    while k < cfg.refinements + extra:
+        last = k >= cfg.refinements - 1
         n = n_final if last else n_early
-        half = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, 0.5 * circle.radius_px)
+        half = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, _WINDOW_RADIUS_FRACTION * circle.radius_px)
         out = _model_pass(img, circle, n, half, sigma, rel_step, coarse, cfg, 2 if k == 0 else 1)
         passes.append(out.record)
         if out.frame_coverage < cfg.min_coverage:
@@ -138,7 +149,15 @@ def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialR
             )
         if out.fit is None:
             return miss(out.reason, out.coverage)
+        moved = math.hypot(out.fit.circle.x_px - circle.x_px, out.fit.circle.y_px - circle.y_px)
+        moved = max(moved, abs(out.fit.circle.radius_px - circle.radius_px))
         circle, sigma, fit = out.fit.circle, out.model.sigma_px, out.fit
+        k += 1
+        # the edge model is linearised about the predicted edge: when the pass moved the circle
+        # by more than a fraction of the edge width (its start was pulled by a cover or specks),
+        # measure again from where it ended
+        if k == cfg.refinements + extra and moved > _MAX_MOVE_SIGMAS * sigma and extra < _MAX_EXTRA_PASSES:
+            extra += 1
     n_seen = int(np.count_nonzero(out.record.spokes.inside))
     inliers = out.record.inliers
     n_used = int(np.count_nonzero(inliers))
@@ -151,11 +170,6 @@ def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialR
         )
     if n_used < cfg.min_edge_points:
         return miss(_reason_few(n_used, n_final, cfg), out.coverage)
-    if out.coverage < cfg.min_coverage:
-        return miss(
-            f"only {out.coverage:.0%} of the circumference gave clean edge points (min_coverage {cfg.min_coverage})",
-            out.coverage,
-        )
     if fit.rms_residual_px > cfg.max_rms_residual_px:
         return miss(
             f"edge points scatter {fit.rms_residual_px:.3f} px RMS about the circle "
@@ -191,36 +205,39 @@ _OUTLINE_TOLERANCE_PX = 1.5
 _MIN_SUPPORT = 0.3
 
 
-def _outline_circle(outline: np.ndarray, cfg: VisionConfig, d: int) -> tuple[Circle, float] | str:
-    """The circle of a region's outline (shrunk px) and its support, or a reason."""
+def _outline_circle(outline: np.ndarray, cfg: VisionConfig, d: int) -> tuple[Circle, float, int] | str:
+    """The circle of a region's outline (shrunk px), its support (the fraction of its
+    circumference the outline follows) and the count of outline pixels on it, or a reason."""
     try:
         c = fit_circle_kasa(outline)
         res = np.abs(np.hypot(outline[:, 0] - c.x_px, outline[:, 1] - c.y_px) - c.radius_px)
         if float(res.max()) <= _OUTLINE_TOLERANCE_PX:
-            return c, float(len(outline)) / max(2.0 * math.pi * c.radius_px, 1e-9)
+            return c, float(len(outline)) / max(2.0 * math.pi * c.radius_px, 1e-9), len(outline)
         limits = (0.5 * cfg.min_radius_px / d, 1.5 * cfg.max_radius_px / d)
-        c, _, support = fit_circle_ransac(outline, _OUTLINE_TOLERANCE_PX, limits)
-        return c, support
+        c, inl, support = fit_circle_ransac(outline, _OUTLINE_TOLERANCE_PX, limits)
+        return c, support, int(np.count_nonzero(inl))
     except FitError as exc:
         return f"the mark's outline is not a circle ({exc})"
 
 
 def _pick_circle_region(coarse: CoarseSearch, cfg: VisionConfig) -> CoarseSearch:
-    """When several regions stand out, the one circular region among them (a straight
-    structure or the frame's dark corners are not circles); else ``coarse`` unchanged."""
+    """When several regions stand out, the one with by far the longest circular outline (a
+    straight structure's pieces or the frame's dark corners follow no circle for long); else
+    ``coarse`` unchanged (two marks stay two marks)."""
     shape = coarse.decimated.shape
     big = [r for r in coarse.regions if r.area_px >= cfg.second_mark_area_fraction * coarse.regions[0].area_px]
-    circular = []
+    scored = []
     for region in big:
         outline = region_outline(region, shape)
         if len(outline) < 6:
             continue
         got = _outline_circle(outline, cfg, coarse.factor)
         if not isinstance(got, str) and got[1] >= _MIN_SUPPORT:
-            circular.append(region)
-    if len(circular) != 1:
+            scored.append((got[2], region))
+    scored.sort(key=lambda t: -t[0])
+    if not scored or (len(scored) > 1 and scored[1][0] > 0.5 * scored[0][0]):
         return coarse
-    return dataclasses.replace(coarse, region=circular[0], reason="")
+    return dataclasses.replace(coarse, region=scored[0][1], reason="")
 
 
 def _seed_circle(coarse: CoarseSearch, cfg: VisionConfig) -> Circle | str:
@@ -314,6 +331,18 @@ def _search_pass(img: np.ndarray, c0: Circle, n: int, coarse: CoarseSearch, cfg:
     return _FirstPass(SpokePass(sp, edges, inl, fit.circle), fit, math.nan, True)
 
 
+def _relative_step(first: _FirstPass, coarse: CoarseSearch) -> float:
+    """Outer level / inner level - 1 at the edge: the median over the first pass's edge points
+    (the levels at the ends of its windows, on the mark's own edge), else the coarse search's
+    (a percentile of the whole region, which an illumination field shifts)."""
+    e = first.record.edges
+    if isinstance(e, EdgeEstimates) and e.inner is not None:
+        use = first.record.inliers & (e.inner > 1.0)
+        if np.count_nonzero(use) >= 8:
+            return median(e.contrast[use] / e.inner[use])
+    return relative_step(coarse)
+
+
 # Random triples of spokes for the least-median start (fractions of the count; fixed, so that
 # a fit is a pure function of its input).
 _LMEDS_TRIPLES = np.random.default_rng(2008).random((64, 3))
@@ -385,8 +414,8 @@ def fit_spoke_circle(
         solved, x = cv2.solve(normal[:3, :3], normal[:3, 3:], flags=cv2.DECOMP_CHOLESKY)
         sol = x[:, 0] if solved else np.linalg.solve(normal[:3, :3], normal[:3, 3])
         res = rho - design @ sol
-        dev = np.abs(res - (median(res[inl]) if n_inl < len(idx) else median(res)))
-        scale = max(MAD_TO_SD * (median(dev[inl]) if n_inl < len(idx) else median(dev)), 1e-4)
+        dev = np.abs(res - (median(res[inl], overwrite=True) if n_inl < len(idx) else median(res)))
+        scale = max(MAD_TO_SD * (median(dev[inl], overwrite=True) if n_inl < len(idx) else median(dev)), 1e-4)
         new = dev <= outlier_sd * scale
         n_new = int(np.count_nonzero(new))
         if n_new < 4:
@@ -570,9 +599,37 @@ def _model_pass(
     centre_t = median(t0[ok])
     spread = MAD_TO_SD * median(np.abs(t0[ok] - centre_t))
     ok &= np.abs(t0 - centre_t) <= 2.0 * cfg.outlier_sd * spread + 0.3
+    # next to a covered stretch of the edge the cover's own blurred edge leans into the
+    # profiles before they look wrong: leave a guard band of spokes on either side
+    ok = _guard_band(ok, spokes.inside, circle.radius_px, 1.0 + 2.0 * model.sigma_px)
+    if np.count_nonzero(ok) < cfg.min_edge_points:
+        return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
     try:
         fit, inliers = fit_spoke_circle(spokes, model.radius_px, ok, cfg.outlier_sd)
     except FitError as exc:
         return give_up(f"the circle fit failed ({exc})")
     used = float(np.count_nonzero(inliers)) / n_spokes
     return _PassOutcome(SpokePass(spokes, model, inliers, fit.circle), model, fit, frame_coverage, used, "")
+
+
+def _guard_band(ok: np.ndarray, inside: np.ndarray, radius_px: float, arc_px: float, min_run_px: float = 12.0) -> np.ndarray:
+    """``ok`` without the spokes within ``arc_px`` (along the edge) of a run of rejected spokes
+    in the frame at least ``min_run_px`` long (a covered stretch; not a speck, not a noisy
+    spoke)."""
+    n = len(ok)
+    spacing = max(2.0 * math.pi * radius_px / n, 1e-9)
+    length = max(int(math.ceil(min_run_px / spacing)), 3)
+    if length >= n:
+        return ok
+    bad = (inside & ~ok).astype(np.int32)
+    # the spokes that start a run of ``length`` rejected ones: a circular running sum
+    ext = np.concatenate([bad, bad[: length - 1]])
+    csum = np.concatenate([[0], np.cumsum(ext)])
+    starts = (csum[length : length + n] - csum[:n]) == length
+    if not starts.any():
+        return ok
+    k = int(math.ceil(arc_px / spacing))
+    near = np.zeros(n, bool)
+    for lag in range(-k, length + k):
+        near |= np.roll(starts, lag)
+    return ok & ~near
