@@ -193,7 +193,9 @@ class Conformance:
         self._put(self._cmd(s + 5, "pulse", vx=JOG_V))  # repeated: stale
         ev1 = self._event_after(e0, lambda e: e.kind == "stale" and e.cmd_seq == s + 2, 2.0, "stale for an older seq")
         ev2 = self._event_after(e0, lambda e: e.kind == "stale" and e.cmd_seq == s + 5, 2.0, "stale for a repeated seq")
-        st = self.c.wait_done(s + 5, 2.0)
+        # (not wait_done: the repeated seq's stale event names the same seq as the accepted one)
+        st = self.c.wait_for(lambda c: c.state if c.state.cmd_seq >= s + 5 and c.state.output_v == ZERO else None,
+                             2.0, f"command {s + 5} to finish")
         after = self._quiet()
         ok = after.pulses == base.pulses + 1 and ev1.reason == "stale" and ev2.reason == "stale"
         return RuleResult("order: old or repeated seq is stale", ok,
