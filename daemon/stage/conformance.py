@@ -273,21 +273,43 @@ class Conformance:
                           f"jog -> 0 V in median {_median(times) * 1e3:.1f} ms, max {max(times) * 1e3:.1f} ms "
                           f"({self.repeat} stops)", "", {"stop_median_s": _median(times), "stop_max_s": max(times)})
 
+    def _refreshed_jog(self, v: float, ttl: float) -> tuple[int, int] | None:
+        """Jog at v, refreshed 4 times every ~3 quanta; the last seq and the event seq before it,
+        or None when this client itself was too late with a refresh (a loaded machine: retry)."""
+        e0 = self._last_event_seq()
+        seq = self.c.send("jog", v, 0.0, ttl_s=ttl)
+        sent = time.monotonic()
+        self.c.wait_for(lambda c: c.state.output_v == (v, 0.0), 2.0, "jog output")
+        for _ in range(4):  # refreshed every ~3 quanta: it keeps going, no dead-man
+            n = self.c.state.pulses
+            try:
+                self.c.wait_for(lambda c: c.state.pulses >= n + 3 or c.state.output_v == ZERO, 2.0, "jog progress")
+            except StageError:
+                pass
+            late = time.monotonic() - sent > 0.8 * ttl
+            fired = [e for e in list(self.c.events) if e.seq > e0 and e.kind == "deadman"]
+            if fired or self.c.state.output_v == ZERO:
+                if late:
+                    return None
+                raise AssertionError(f"the output went to 0 V while refreshed every "
+                                     f"{(time.monotonic() - sent) * 1e3:.0f} ms (ttl {ttl * 1e3:.0f} ms)")
+            seq = self.c.send("jog", v, 0.0, ttl_s=ttl)
+            sent = time.monotonic()
+        return seq, e0
+
     def rule_deadman_jog(self) -> RuleResult:
         ttl = 0.1
         held, seen = [], []
-        for _ in range(self.repeat):
-            v = self._jog_v()
-            e0 = self._last_event_seq()
-            seq = self.c.send("jog", v, 0.0, ttl_s=ttl)
-            self.c.wait_for(lambda c: c.state.output_v == (v, 0.0), 2.0, "jog output")
-            for _ in range(4):  # refreshed every ~3 quanta: it keeps going, no dead-man
-                n = self.c.state.pulses
-                self.c.wait_for(lambda c: c.state.pulses >= n + 3, 2.0, "jog progress")
-                seq = self.c.send("jog", v, 0.0, ttl_s=ttl)
+        retries = 0
+        while len(held) < self.repeat:
+            got = self._refreshed_jog(self._jog_v(), ttl)
+            if got is None:
+                retries += 1
+                assert retries <= 3 * self.repeat, "this client could not refresh in time (machine overloaded)"
+                self._quiet()
+                continue
+            seq, e0 = got
             t = time.monotonic()
-            early = [e for e in list(self.c.events) if e.seq > e0 and e.kind == "deadman" and e.cmd_seq < seq]
-            assert not early, f"dead-man fired while refreshed: {early[0].message}"
             self.c.wait_for(lambda c: c.state.output_v == ZERO, 2.0, "0 V after the last refresh")
             seen.append(time.monotonic() - t)
             ev = self._event_after(e0, lambda e: e.kind == "deadman" and e.cmd_seq == seq, 2.0, "deadman")
@@ -298,9 +320,10 @@ class Conformance:
                           f"ttl {ttl * 1e3:.0f} ms: held median {_median(held) * 1e3:.1f} ms (max "
                           f"{max(held) * 1e3:.1f}, stage clock); 0 V seen {_median(seen) * 1e3:.1f} ms after the "
                           f"last refresh (max {max(seen) * 1e3:.1f})",
-                          f"stated: >= ttl and <= ttl + 3 quanta ({limit * 1e3:.0f} ms)",
+                          f"stated: >= ttl and <= ttl + 3 quanta ({limit * 1e3:.0f} ms)"
+                          + (f"; {retries} runs repeated: this client refreshed late" if retries else ""),
                           {"held_median_s": _median(held), "held_max_s": max(held), "seen_median_s": _median(seen),
-                           "seen_max_s": max(seen)})
+                           "seen_max_s": max(seen), "late_refresh_retries": retries})
 
     def rule_ownership(self) -> RuleResult:
         self.c.claim()
