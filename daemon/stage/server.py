@@ -53,6 +53,7 @@ class StageServer:
         self._state_seq = 0
         self._frame_seq = 0
         self._reading: MotionReading | None = None
+        self._driver_fault = ""
         self.motion_info: MotionInfo | None = None
         self.camera_info: CameraInfo | None = None
         self.rules: StageRules | None = None
@@ -105,11 +106,12 @@ class StageServer:
             t.join(timeout=2.0)
         try:
             self.motion.zero()
-        finally:
-            if self.rules is not None:
-                with self._lock:
-                    self.rules._cancel_all("stopped", "stage process shutting down")
-                    self.rules.event("stopped", "stage process shutting down: 0 V", reason="stopped")
+        except Exception:  # nothing more can be done from here; the driver's own timing ends the pulse
+            pass
+        if self.rules is not None:
+            with self._lock:
+                self.rules._cancel_all("stopped", "stage process shutting down")
+                self.rules.event("stopped", "stage process shutting down: 0 V", reason="stopped")
         try:
             self._publish_events()
             self._publish_state()
@@ -243,7 +245,9 @@ class StageServer:
             with self._lock:
                 while self._inbox:
                     rules.command(*self._inbox.popleft())
-                rules.set_fault(self._reading.fault)
+                # a driver that raised latches its fault for the life of the process; what the
+                # hardware reports in read().fault clears when the hardware clears it
+                rules.set_fault(self._driver_fault or self._reading.fault)
                 plan = rules.tick(now)
             try:
                 if plan.home_seq is not None:
@@ -268,8 +272,9 @@ class StageServer:
                 except Exception:
                     pass
                 driven = False
+                self._driver_fault = f"motion driver failed: {exc or type(exc).__name__} (restart the stage process)"
                 with self._lock:
-                    rules.set_fault(f"motion driver: {exc}")
+                    rules.set_fault(self._driver_fault)
             with self._lock:
                 rules.limits(self._reading.at_min, self._reading.at_max)
             self._publish_events()

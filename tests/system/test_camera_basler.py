@@ -54,7 +54,7 @@ def test_driver_serves_the_folder_scaled_to_8_bits(folder, pixel_format) -> None
 def test_stage_with_the_emulated_basler_camera_shows_the_mark_where_it_was_rendered(folder, tmp_path) -> None:
     toml = tmp_path / "basler.toml"
     toml.write_text(f'station = "bas1"\n[motion]\ndriver = "sim"\n[camera]\ndriver = "basler"\n[camera.basler]\n'
-                    f'pixel_format = "Mono12"\nwidth = 768\nheight = 494\nimage_folder = "{folder}"\n')
+                    f'serial = "0815-0000"\npixel_format = "Mono12"\nwidth = 768\nheight = 494\nimage_folder = "{folder}"\n')
     port = free_port()
     proc = spawn_stage(toml, port, station="bas1")
     session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
@@ -70,3 +70,10 @@ def test_stage_with_the_emulated_basler_camera_shows_the_mark_where_it_was_rende
         client.close()
         session.close()
         end_process(proc)
+
+
+def test_a_serial_number_that_is_not_there_is_refused_naming_what_is(folder) -> None:
+    from daemon.stage.drivers import DriverError
+
+    with pytest.raises(DriverError, match="no Basler camera with serial 12345678 .found: .*0815-0000"):
+        BaslerCamera(BaslerOptions(serial="12345678")).open()

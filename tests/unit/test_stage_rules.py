@@ -132,3 +132,11 @@ def test_station_config_names_drivers_and_refuses_unknown_ones(tmp_path) -> None
         motion_factory("stepper")
     with pytest.raises(ConfigError, match="camera.driver"):
         camera_factory("nosuch.module:make")
+
+
+def test_the_analog_skeleton_refuses_to_start() -> None:
+    from daemon.stage.analog_motion import AnalogMotion
+    from daemon.stage.drivers import DriverError
+
+    with pytest.raises(DriverError, match="skeleton that has never run on hardware"):
+        AnalogMotion({}).open()

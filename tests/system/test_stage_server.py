@@ -1,0 +1,88 @@
+"""The stage server in this process over real Zenoh on loopback, with a small motion driver written
+here: what a driver's failures do (latched fault, 0 V, motion refused) and a stage without a camera."""
+
+from __future__ import annotations
+
+import pytest
+
+from daemon.io.config import ZenohConfig
+from daemon.io.stage_client import StageClient
+from daemon.io.zenoh_session import free_port, open_session
+from daemon.stage.config import ServerConfig
+from daemon.stage.drivers import DriverError, MotionDriver, MotionInfo, MotionReading
+from daemon.stage.server import StageServer
+
+pytestmark = pytest.mark.system
+
+
+class CountingMotion(MotionDriver):
+    """Counts one step per quantum of positive drive; fails on drive number ``fail_at``."""
+
+    def __init__(self, fail_at: int = 0):
+        self.fail_at, self.drives, self.x, self.hw_fault = fail_at, 0, 0, ""
+
+    def open(self) -> MotionInfo:
+        return MotionInfo(kind="hardware", model="counting test driver", um_per_count=0.02, quantum_s=0.01)
+
+    def drive(self, vx: float, vy: float, on_s: float) -> None:
+        self.drives += 1
+        if self.drives == self.fail_at:
+            raise DriverError("amplifier does not answer")
+        self.x += 1 if vx > 0 else -1 if vx < 0 else 0
+
+    def zero(self) -> None:
+        pass
+
+    def read(self) -> MotionReading:
+        return MotionReading(counts=(self.x, 0), at_min=(False, False), at_max=(False, False), homed=True,
+                             fault=self.hw_fault)
+
+    def home(self) -> None:
+        self.x = 0
+
+
+@pytest.fixture()
+def served():
+    def start(motion: MotionDriver):
+        port = free_port()
+        s1 = open_session(ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+        s2 = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+        server = StageServer(s1, "srv1", motion, None, ServerConfig())
+        server.start()
+        client = StageClient(s2, "srv1", subscribe_frames=False)
+        client.wait_alive(10.0)
+        opened.append((server, client, s1, s2))
+        return server, client
+
+    opened: list = []
+    yield start
+    for server, client, s1, s2 in opened:
+        client.close()
+        server.stop()
+        s2.close()
+        s1.close()
+
+
+def test_a_driver_that_raises_latches_a_fault_at_zero_volts(served) -> None:
+    server, c = served(CountingMotion(fail_at=3))
+    assert c.query_info()["camera"] is None and c.query_info()["kind"] == "hardware"
+    seq = c.pulse(0.5, 0.0, on_s=0.05)
+    ev = c.wait_event("fault", 5.0)
+    assert "amplifier does not answer" in ev.message
+    st = c.wait_for(lambda k: k.state if k.state.fault else None, 5.0, "a state with the fault")
+    assert st.output_v == (0.0, 0.0) and st.counts == (2, 0) and "restart" in st.fault
+    later = c.pulse(0.5, 0.0)
+    refused = c.wait_for(lambda k: k.dropped(later), 5.0, "the refusal")
+    assert refused.reason == "fault" and c.dropped(seq) is None  # the failing pulse had started
+
+
+def test_a_fault_the_hardware_reports_holds_motion_until_it_clears(served) -> None:
+    motion = CountingMotion()
+    server, c = served(motion)
+    motion.hw_fault = "E-stop pressed"
+    c.wait_for(lambda k: k.state.fault == "E-stop pressed", 5.0, "the fault in the state")
+    seq = c.pulse(0.5, 0.0)
+    assert c.wait_for(lambda k: k.dropped(seq), 5.0, "the refusal").reason == "fault"
+    motion.hw_fault = ""
+    c.wait_for(lambda k: k.state.fault == "", 5.0, "the fault cleared")
+    assert c.wait_done(c.pulse(0.5, 0.0), 5.0).counts == (1, 0)
