@@ -56,6 +56,10 @@ class StageCommands:
     def send(self, op: str, vx: float = 0.0, vy: float = 0.0, on_s: float = 0.010, ttl_s: float = 0.1) -> int:
         raise NotImplementedError
 
+    def claim(self, timeout_s: float = 2.0) -> Any:
+        """Take the stage's lease before moving it; an in-process link has none (no-op)."""
+        return None
+
     def pulse(self, vx: float, vy: float, on_s: float = 0.010, ttl_s: float = 0.1) -> int:
         return self.send("pulse", vx, vy, on_s, ttl_s)
 
