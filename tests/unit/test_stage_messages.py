@@ -1,0 +1,37 @@
+"""Protocol 2's new wire parts: the lease's claim and reply, the state's owner, the event's src and reason."""
+
+from __future__ import annotations
+
+import pytest
+
+from daemon.errors import ProtocolError
+from daemon.io import messages as m
+from daemon.io.keys import StationKeys
+from daemon.io.stage_client import fresh_src
+
+
+def test_claim_lease_state_and_event_round_trip() -> None:
+    assert m.decode_claim(m.encode_claim("d-1-ab")) == "d-1-ab"
+    r = m.LeaseReply(granted=False, owner="d-1-ab", since_ns=1_765_000_000_123_000_000, message="owned by …")
+    assert m.decode_lease(m.encode_lease(r)) == r
+    s = m.StageState(seq=1, stamp_ns=2, t_s=0.1, counts=(1, 2), um_per_count=0.02, at_min=(False, False),
+                     at_max=(False, False), homed=False, output_v=(0.0, 0.0), cmd_seq=-1, pulses=0, owner="d-1-ab")
+    assert m.decode_state(m.encode_state(s)).owner == "d-1-ab"
+    e = m.StageEvent(seq=1, stamp_ns=5, kind="rejected", message="not the owner: …", cmd_seq=4, src="x",
+                     reason="not the owner")
+    assert m.decode_event(m.encode_event(e)) == e
+
+
+@pytest.mark.parametrize("src", ["", "a/b", "a b", "x*", "n" * 65])
+def test_a_claim_needs_a_src_that_names_a_token(src: str) -> None:
+    with pytest.raises(ProtocolError, match="src ="):
+        m.decode_claim(m.encode_claim(src))
+
+
+def test_fresh_src_is_unique_per_client_and_a_valid_key_chunk() -> None:
+    a, b = fresh_src("nanoalign-daemon-sim1"), fresh_src("nanoalign-daemon-sim1")
+    assert a != b and a.startswith(f"nanoalign-daemon-sim1-{__import__('os').getpid()}-")
+    long = fresh_src("x y/z" * 30)
+    assert m.valid_owner(long) and len(long) <= 64
+    assert StationKeys("sim1").stage_owner(a) == f"nanoalign/sim1/stage/owner/{a}"
+    assert m.owner_text("d-1", 1_765_000_000_123_000_000) == "d-1 since 2025-12-06T05:46:40.123Z"
