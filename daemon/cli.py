@@ -5,8 +5,8 @@
     nanoalign ctl OP [--target X Y]     send a request to a daemon (status, home, identify, align, ...)
     nanoalign watch                     follow a daemon's events and status
     nanoalign stage --config FILE       serve the simulated stage on Zenoh until SIGTERM/SIGINT
-    nanoalign characterize --out F     characterise the motors (Section 3.1), save a Table 1-like file
-    nanoalign version
+    nanoalign characterize --out F     characterise the motors on the simulator, save a Table 1-like file
+    nanoalign version | --version
 """
 
 from __future__ import annotations
@@ -67,8 +67,23 @@ def cmd_stage(args: argparse.Namespace) -> int:
     return 0
 
 
+def _describe_matrix(path: str) -> str:
+    import time as _time
+
+    if not path:
+        return "none (calibration.matrix_file is empty: identify keeps it in memory only)"
+    p = Path(path)
+    if not p.exists():
+        return f"{p} (none yet: run `nanoalign ctl identify`)"
+    age_s = max(0.0, _time.time() - p.stat().st_mtime)
+    age = (f"{age_s / 86400:.1f} days" if age_s >= 2 * 86400 else f"{age_s / 3600:.1f} h" if age_s >= 3600
+           else f"{age_s / 60:.0f} min")
+    return f"{p} (identified {age} ago)"
+
+
 def cmd_daemon(args: argparse.Namespace) -> int:
-    from daemon.io.daemon_config import load_daemon_config
+    from daemon.io.daemon_config import load_daemon_config, resolve_state_paths
+    from daemon.io.systemd import log_line
     from daemon.io.zenoh_session import open_session
     from daemon.loop import Daemon
 
@@ -80,12 +95,15 @@ def cmd_daemon(args: argparse.Namespace) -> int:
         over["zenoh"] = zen
     rec: dict = {}
     if args.record:
-        rec["path"] = str(args.record)
+        rec["path"] = str(Path(args.record).absolute())
     if args.serve_rerun:
         rec.update(serve_grpc=True, grpc_port=args.serve_rerun)
     if rec:
         over["recording"] = rec
+    if args.state_dir:
+        over["calibration"] = {"state_dir": str(args.state_dir)}
     config, text = load_daemon_config(args.config, over)
+    config = resolve_state_paths(config)
     sys.setswitchinterval(config.switch_interval_s)
     session = open_session(config.zenoh)
     recorder = None
@@ -104,14 +122,31 @@ def cmd_daemon(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    print(f"nanoalign daemon: station {config.station!r}, period {config.period_s * 1e3:.0f} ms, "
-          f"controller {config.align.controller}", flush=True)
+    cal = config.calibration
+    z = config.zenoh
+    log_line("info", f"nanoalign daemon {__version__}: station {config.station!r}, period {config.period_s * 1e3:.0f} ms, "
+                     f"controller {config.align.controller}")
+    log_line("info", f"  operators: listening on {', '.join(z.listen) or 'loopback, an ephemeral port'}"
+                     f"{' (Zenoh config ' + str(Path(z.config_file).absolute()) + ')' if z.config_file else ''}; "
+                     f"stage at {', '.join(z.connect) or '(scouting)'}")
+    if recorder is not None:
+        where = [f"file {recorder.path}"] if recorder.path else []
+        if recorder.grpc_uri:
+            where.append(f"live viewer: rerun --connect {recorder.grpc_uri}")
+        log_line("info", "  recording: " + "; ".join(where))
+    else:
+        log_line("info", "  recording: off (--record FILE or [recording] path)")
+    log_line("info", f"  state:     {cal.state_dir}")
+    log_line("info", f"  matrix:    {_describe_matrix(cal.matrix_file)}")
+    ch = cal.characterization_file
+    log_line("info", f"  steps:     {ch + ' (characterised)' if ch and Path(ch).exists() else 'Table 1 of the paper (run `nanoalign ctl characterize` to measure this stage)'}")
     try:
         d.run()
     finally:
         d.shutdown()
         session.close()
-    print("nanoalign daemon: stopped, stage commanded to 0 V" + (", recording closed" if recorder else ""), flush=True)
+    log_line("info", "nanoalign daemon: stopped, stage commanded to 0 V"
+             + (f", recording closed: {recorder.path}" if recorder and recorder.path else ""))
     return 0
 
 
@@ -122,80 +157,114 @@ def _make_recorder(config):
     return rec if rec.active else None
 
 
+def _station(args: argparse.Namespace):
+    from daemon.client import Station
+
+    return Station.connect(args.station, args.connect or ["tcp/127.0.0.1:7448"], zenoh_config=args.zenoh_config,
+                           client_mode=args.client)
+
+
 def cmd_ctl(args: argparse.Namespace) -> int:
     import json
 
-    from daemon.io.config import ZenohConfig
-    from daemon.io.ctl import DaemonClient
-    from daemon.io.zenoh_session import open_session
+    from daemon.io.ctl import ProgressPrinter, format_result, format_status
 
-    session = open_session(ZenohConfig(mode="client" if args.client else "peer", listen=(),
-                                       connect=tuple(args.connect or ["tcp/127.0.0.1:7448"]),
-                                       config_file=str(args.zenoh_config or "")))
-    client = DaemonClient(session, args.station)
+    station = _station(args)
     try:
-        body = {"target_px": list(args.target)} if args.target else None
+        if args.op == "status":
+            st = station.status_raw(timeout_s=args.timeout)
+            print(json.dumps(st, indent=2) if args.json else "\n".join(format_status(st)))
+            return 0
+        body = None
+        if args.target:
+            body = {"target_px": list(args.target)}
         if args.repetitions is not None:
             body = {"repetitions": args.repetitions}
-        reply = client.request(args.op, body, timeout_s=args.timeout)
-        print(json.dumps(reply, indent=2))
-        if args.wait and args.op in ("home", "identify", "characterize", "align"):
-            st = client.wait_result(reply["request"], timeout_s=args.wait)
-            print(json.dumps({"mode": st["mode"], "fault": st["fault"], "last_result": st["last_result"]}, indent=2))
-            return 0 if st["last_result"].get("success") else 1
+        reply = station.request(args.op, body, timeout_s=args.timeout)
+        procedure = args.op in ("home", "identify", "characterize", "align")
+        if not (args.wait and procedure):
+            if args.json:
+                print(json.dumps(reply, indent=2))
+            else:
+                what = {"stop": "stopped: 0 V", "reset": "fault cleared", "target": f"target set to {body and body.get('target_px')} px"}
+                print(f"{args.op}: accepted (request {reply.get('request')})"
+                      + (f"; {what[args.op]}" if args.op in what else
+                         f"; follow it with `nanoalign watch --station {args.station}` or add --wait SECONDS"))
+            return 0
+        printer = None if args.json or args.quiet else ProgressPrinter(sys.stderr)
+        if printer is not None:
+            print(f"{args.op}: accepted (request {reply['request']}), waiting up to {args.wait:g} s", file=sys.stderr)
+        try:
+            result = station.wait_result(reply["request"], timeout_s=args.wait, op=args.op,
+                                         on_progress=printer, progress_every_s=1.0)
+        finally:
+            if printer is not None:
+                printer.end()
+        if args.json:
+            st = station._status or {}
+            print(json.dumps({"mode": st.get("mode"), "fault": st.get("fault"), "last_result": result.raw}, indent=2))
+        else:
+            print("\n".join(format_result(result)))
+            st = station._status or {}
+            if st.get("mode") == "fault":
+                print(f"daemon in fault: {st.get('fault')} (clear it with `nanoalign ctl reset`)")
+        return 0 if result.success else 1
     finally:
-        client.close()
-        session.close()
-    return 0
+        station.close()
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
     """Print the daemon's events (and a status line per second) until Ctrl-C."""
     import json
-    import threading
+    import time
 
-    from daemon.io.config import ZenohConfig
-    from daemon.io.keys import StationKeys
-    from daemon.io.zenoh_session import open_session
+    from daemon.client import parse_event
+    from daemon.io.ctl import format_event, format_status
 
-    session = open_session(ZenohConfig(mode="client" if args.client else "peer", listen=(),
-                                       connect=tuple(args.connect or ["tcp/127.0.0.1:7448"]),
-                                       config_file=str(args.zenoh_config or "")))
-    root = StationKeys(args.station).root
+    station = _station(args)
     done = threading.Event()
     last = {"t": 0.0}
+    heard = threading.Event()
 
     def on_event(sample) -> None:
         try:
-            e = json.loads(sample.payload.to_bytes())
-            print(f"[{e.get('level', '?'):5}] tick {e.get('tick')}: {e.get('message')}", flush=True)
-        except ValueError:
+            print(format_event(parse_event(json.loads(sample.payload.to_bytes()))), flush=True)
+        except (ValueError, TypeError):
             pass
 
     def on_status(sample) -> None:
-        import time
-
+        heard.set()
         now = time.monotonic()
-        if now - last["t"] < 1.0:
+        if now - last["t"] < args.every:
             return
         last["t"] = now
         try:
             st = json.loads(sample.payload.to_bytes())
         except ValueError:
             return
-        mark = st.get("mark") or {}
-        centre = mark.get("center_px")
-        print(f"        mode {st['mode']}{' (' + st['fault'] + ')' if st.get('fault') else ''}, counts {st['counts']}, "
-              f"mark {'%.3f, %.3f' % tuple(centre) if centre else mark.get('reason', '-')}", flush=True)
+        lines = format_status(st)
+        print("        " + lines[0] + ("  |" + lines[2].strip()[4:].strip() if len(lines) > 2 else ""), flush=True)
 
-    subs = [session.declare_subscriber(f"{root}/daemon/event", on_event),
-            session.declare_subscriber(f"{root}/daemon/status", on_status)]
+    root = station.keys.root
+    subs = [station.session.declare_subscriber(f"{root}/daemon/event", on_event),
+            station.session.declare_subscriber(f"{root}/daemon/status", on_status)]
     signal.signal(signal.SIGINT, lambda *_: done.set())
     signal.signal(signal.SIGTERM, lambda *_: done.set())
-    done.wait(args.seconds if args.seconds > 0 else None)
-    for sub_ in subs:
-        sub_.undeclare()
-    session.close()
+    try:
+        if not heard.wait(args.timeout):
+            try:  # a daemon that publishes its status rarely still answers a query
+                station.status_raw(timeout_s=1.0)
+            except NanoalignError:
+                print(f"nanoalign watch: no daemon on station {args.station!r} at "
+                      f"{', '.join(args.connect or ['tcp/127.0.0.1:7448'])} (nothing heard for {args.timeout:g} s): "
+                      f"is it running (`systemctl status nanoalign`), with this station name and port?",
+                      file=sys.stderr)
+                return 2
+        done.wait(args.seconds if args.seconds > 0 else None)
+    finally:
+        for sub_ in subs:
+            sub_.undeclare()
+        station.close()
     return 0
 
 
@@ -212,6 +281,7 @@ def cmd_characterize(args: argparse.Namespace) -> int:
                               plots_dir=args.plots)
     from daemon import paper
 
+    print("displacement per pulse, measured here and in the paper's Table 1 (µm per 30 ms pulse):")
     print(f"  {'axis':4} {'V':>6} {'n':>4} {'mean µm':>9} {'SD µm':>7} {'95 % range µm':>18} {'stall':>6}"
           f"   {'Table 1 mean':>12} {'SD':>6}")
     for axis in result.axes:
@@ -221,12 +291,63 @@ def cmd_characterize(args: argparse.Namespace) -> int:
             lo, hi = r.mean_um - 1.96 * r.sd_um, r.mean_um + 1.96 * r.sd_um
             print(f"  {axis:4} {r.voltage:+6.2f} {r.n:4d} {r.mean_um:+9.3f} {r.sd_um:7.3f} "
                   f"{lo:+8.3f} … {hi:+7.3f} {r.stall_fraction:6.2f}   {ref_s}")
+    for line in rule_table_lines(result):
+        print(line)
     print(f"nanoalign characterize: saved {args.out}" + (f", plots in {args.plots}" if args.plots else ""))
     return 0
 
 
+def rule_table_lines(result) -> list[str]:
+    """The rule table derived from a characterisation, next to the paper's Table 2."""
+    from daemon import paper
+    from daemon.errors import ConfigError
+
+    lines = ["rule table derived from these steps (thresholds P µm, voltages V), next to the paper's Table 2:"]
+    for axis in result.axes:
+        try:
+            t = result.to_rule_table(axis)
+        except (ConfigError, KeyError) as exc:
+            lines.append(f"  {axis}: no rule table ({exc})")
+            continue
+        ref_p, ref_v = paper.TABLE2_THRESHOLDS_UM.get(axis), paper.TABLE2_VOLTAGES.get(axis)
+        lines.append(f"  {axis}  {'':9}" + "".join(f"{f'P{i}':>8}" for i in range(1, 9)))
+        lines.append(f"     {'derived':9}" + "".join(f"{p:+8.3f}" for p in t.thresholds_um))
+        if ref_p:
+            lines.append(f"     {'Table 2':9}" + "".join(f"{p:+8.3f}" for p in ref_p))
+        lines.append(f"     {'':9}" + "".join(f"{f'V{i}':>8}" for i in range(1, 9)) + f"   below P1 / above P8")
+        lines.append(f"     {'derived':9}" + "".join(f"{v:+8.2f}" for v in t.voltages)
+                     + f"   {t.below_v:+.2f} / {t.above_v:+.2f} V")
+        if ref_v:
+            lines.append(f"     {'Table 2':9}" + "".join(f"{v:+8.2f}" for v in ref_v)
+                         + f"   {paper.TABLE2_BELOW_P1_V:+.2f} / {paper.TABLE2_ABOVE_P8_V:+.2f} V")
+    return lines
+
+
+def _friendly(exc: NanoalignError) -> tuple[str, int]:
+    """The message and exit code for an error (a busy port: which one and what to do)."""
+    import re
+
+    from daemon.errors import ConfigError
+    from daemon.io.systemd import EXIT_CONFIG, EXIT_TEMPFAIL
+
+    text = str(exc)
+    m = re.search(r"bound to (\S+?):? \[.*?Address already in use", text) or re.search(
+        r"(\S+:\d+)\S*: Address already in use", text)
+    if "Address already in use" in text:
+        where = m.group(1) if m else "its port"
+        return (f"cannot listen on {where}: the address is already in use. Another nanoalign process (or another "
+                f"program) listens there: stop it (see `ss -ltnp | grep {where.rsplit(':', 1)[-1]}`), or choose "
+                f"another port with --listen tcp/127.0.0.1:PORT (operators then use --connect with that port)",
+                EXIT_TEMPFAIL)
+    # Zenoh's messages carry the Rust source locations of the library: not for people
+    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", text)
+    text = re.sub(r"with ZenohConfig\(.*?\): ", "", text)
+    return text, EXIT_CONFIG if isinstance(exc, ConfigError) else 2
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="nanoalign", description="Nanometre alignment with vision and piezo motors")
+    parser.add_argument("--version", action="version", version=f"nanoalign {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("stage", help="serve the simulated stage and camera on Zenoh")
@@ -251,6 +372,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--record", type=Path, help="write the Rerun recording to this .rrd file")
     p.add_argument("--serve-rerun", type=int, metavar="PORT",
                    help="serve the recording live on 127.0.0.1:PORT (rerun --connect rerun+http://127.0.0.1:PORT/proxy)")
+    p.add_argument("--state-dir", type=Path,
+                   help="where the calibration files live (default: $STATE_DIRECTORY, else ~/.local/state/nanoalign/STATION)")
     p.set_defaults(func=cmd_daemon)
 
     p = sub.add_parser("ctl", help="send a request to a running daemon")
@@ -262,7 +385,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--client", action="store_true", help="connect as a Zenoh client (through a router)")
     p.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 config (credentials, TLS) applied first")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the reply")
-    p.add_argument("--wait", type=float, default=0.0, help="for home/identify/align: wait up to this many s for the end")
+    p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                   help="home/identify/characterize/align: wait up to this long for the end, showing progress")
+    p.add_argument("--json", action="store_true", help="print the daemon's JSON (for scripts) instead of text")
+    p.add_argument("--quiet", action="store_true", help="with --wait: no progress lines, only the result")
     p.set_defaults(func=cmd_ctl)
 
     p = sub.add_parser("watch", help="follow a daemon's events and status")
@@ -271,9 +397,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--client", action="store_true", help="connect as a Zenoh client (through a router)")
     p.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 config (credentials, TLS) applied first")
     p.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0: until Ctrl-C)")
+    p.add_argument("--timeout", type=float, default=5.0, help="give up when no daemon is heard for this long (s)")
+    p.add_argument("--every", type=float, default=1.0, help="seconds between status lines")
     p.set_defaults(func=cmd_watch)
 
-    p = sub.add_parser("characterize", help="characterise the piezo motors and save the result")
+    p = sub.add_parser("characterize", help="characterise the simulated piezo motors in-process and save the result")
     p.add_argument("--config", type=Path, help="simulation TOML (default: built-in defaults)")
     p.add_argument("--out", type=Path, required=True, help="where to save the characterisation (JSON)")
     p.add_argument("--repetitions", type=int, default=50, help="pulses per voltage and axis (paper: 50, 200)")
@@ -288,8 +416,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except NanoalignError as exc:
-        print(f"nanoalign: error: {exc}", file=sys.stderr)
-        return 2
+        text, code = _friendly(exc)
+        print(f"nanoalign {args.command}: error: {text}", file=sys.stderr)
+        return code
+    except KeyboardInterrupt:
+        print(f"nanoalign {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

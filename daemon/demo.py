@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -19,9 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from daemon import paper
+from daemon.client import Station
 from daemon.errors import NanoalignError
 from daemon.io.config import ZenohConfig
-from daemon.io.ctl import DaemonClient
+from daemon.io.ctl import ProgressPrinter, format_matrix
 from daemon.io.stage_client import StageClient
 from daemon.io.processes import end_process, spawn_daemon, spawn_stage
 from daemon.io.zenoh_session import free_port, open_session
@@ -34,23 +36,37 @@ def _true_error_nm(truth_client: StageClient, target_px: tuple[float, float], a:
     return np.linalg.solve(a, b) * 1e3
 
 
-def _wait_up(ctl: DaemonClient, daemon: subprocess.Popen, stage: subprocess.Popen, timeout_s: float) -> dict:
+def _wait_up(station: Station, daemon: subprocess.Popen, stage: subprocess.Popen, timeout_s: float):
     """Wait for the daemon's first idle status, failing early when a process has died."""
     deadline = time.monotonic() + timeout_s
     while True:
         for name, proc in (("daemon", daemon), ("stage", stage)):
             if proc.poll() is not None:
-                raise NanoalignError(f"the {name} process exited early (code {proc.returncode})")
+                out = proc.output.text().strip().splitlines()
+                raise NanoalignError(f"the {name} process exited early (code {proc.returncode})"
+                                     + (f": {out[-1]}" if out else ""))
         try:
-            return ctl.wait_mode(("idle",), timeout_s=min(1.0, max(0.01, deadline - time.monotonic())))
+            return station.wait_status(lambda s: s.mode == "idle",
+                                       timeout_s=min(1.0, max(0.01, deadline - time.monotonic())))
         except NanoalignError:
             if time.monotonic() > deadline:
                 raise
 
 
+def _check_config(config_path: Path | None) -> None:
+    """Refuse a missing or invalid simulation config before starting anything."""
+    if config_path is None:
+        return
+    from daemon.io.config import read_toml
+    from daemon.sim.stage import load_sim_config
+
+    load_sim_config(read_toml(config_path))
+
+
 def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, float]] | None = None,
-             workdir: Path | None = None, record: bool = True) -> int:
-    work = Path(workdir or tempfile.mkdtemp(prefix="nanoalign-demo-"))
+             workdir: Path | None = None, record: bool = True, progress=None) -> int:
+    _check_config(config_path)
+    work = Path(workdir or tempfile.mkdtemp(prefix="nanoalign-demo-")).absolute()
     work.mkdir(parents=True, exist_ok=True)
     rrd = work / "demo.rrd" if record else None
     stage_port, daemon_port = free_port(), free_port()
@@ -58,54 +74,64 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
     stage = spawn_stage(config_path, stage_port)
     daemon = spawn_daemon(None, stage_port, daemon_port, record=rrd, cwd=work)
     print(f"demo: stage PID {stage.pid} (tcp/127.0.0.1:{stage_port}), daemon PID {daemon.pid} "
-          f"(tcp/127.0.0.1:{daemon_port}), working in {work}")
+          f"(tcp/127.0.0.1:{daemon_port}), working in {work}", flush=True)
     session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{daemon_port}", f"tcp/127.0.0.1:{stage_port}")))
-    ctl = DaemonClient(session, "sim1")
+    ctl = Station(session, "sim1", f"tcp/127.0.0.1:{daemon_port}")
     truth = StageClient(session, "sim1", src="demo-observer", subscribe_frames=False, subscribe_truth=True)
+    printer = progress if progress is not None else ProgressPrinter(sys.stdout)
     a_true = np.asarray(paper.TABLE4_CASE_I)
     rc = 1
     try:
         st = _wait_up(ctl, daemon, stage, 60.0)
-        print(f"demo: daemon up in {time.monotonic() - t_start:.1f} s, mode {st['mode']}")
-        req = ctl.request("home")
-        st = ctl.wait_result(req["request"], 30.0)
-        print(f"demo: homed, counts {st['counts']}")
-        req = ctl.request("identify")
-        st = ctl.wait_result(req["request"], 120.0)
-        if st["mode"] == "fault":
-            raise NanoalignError(f"identification: {st['fault']}")
-        m = np.asarray(st["matrix"])
+        print(f"demo: daemon up in {time.monotonic() - t_start:.1f} s, mode {st.mode}", flush=True)
+        r = ctl.home(wait=30.0, on_progress=printer)
+        _end(printer)
+        print(f"demo: homed at encoder counts {r.counts}", flush=True)
+        print("demo: identifying the characteristic matrix (about 15 s: a search pattern around the start)",
+              flush=True)
+        r = ctl.identify(wait=120.0, on_progress=printer)
+        _end(printer)
+        if not r.success:
+            raise NanoalignError(f"identification: {r.reason}")
+        m = np.asarray(r.matrix_px_per_um)
         err = np.abs(m - a_true) / np.abs(a_true).max() * 100
-        print(f"demo: characteristic matrix in {st['last_result']['pulses']} pulses: {m.round(5).tolist()} "
-              f"(true {a_true.tolist()}; worst element error {err.max():.3f} % of |A|max)")
+        print(f"demo: identified in {r.pulses} pulses;", "\n      ".join(format_matrix(m)), flush=True)
+        print(f"      the simulator's true matrix: {a_true.tolist()}; worst element error {err.max():.3f} % of "
+              f"the largest", flush=True)
         centre = np.array([383.5, 246.5])
         targets = targets_px or [tuple(float(v) for v in centre + d)
                                  for d in ((20.25, -10.5), (-35.0, 14.75), (0.4, 0.7))]
-        print("demo: alignments (the daemon's vision-measured residual, and the simulator's TRUE error):")
-        print(f"  {'target px':>18} {'pulses':>6} {'iters':>5} {'measured nm':>15} {'TRUE nm':>15}  within ±20 nm")
+        rows = []
         ok = True
         for tgt in targets:
             label = f"({tgt[0]:.2f}, {tgt[1]:.2f})"
-            req = ctl.request("align", {"target_px": [float(tgt[0]), float(tgt[1])]})
-            st = ctl.wait_result(req["request"], 120.0)
-            r = st["last_result"]
-            if st["mode"] == "fault":
-                print(f"  {label:>18}  fault: {st['fault']}")
+            print(f"demo: aligning the mark to {label} px", flush=True)
+            r = ctl.align((float(tgt[0]), float(tgt[1])), wait=120.0, on_progress=printer)
+            _end(printer)
+            if not r.success:
+                rows.append(f"  {label:>18}  FAILED: {r.reason}")
                 ok = False
-                ctl.request("reset")
+                ctl.reset()
                 continue
             # a frame exposed after the alignment ended
             truth.truth.pop("frame", None)
             e = _true_error_nm(truth, tgt, a_true)
             inside = bool(np.all(np.abs(e) <= 20.0))
             ok &= inside
-            meas = np.asarray(r["residual_um"]) * 1e3
-            print(f"  {label:>18} {r['pulses']:6d} {r['iterations']:5d} "
-                  f"{meas[0]:+7.1f} {meas[1]:+7.1f} {e[0]:+7.1f} {e[1]:+7.1f}  {'yes' if inside else 'NO'}")
-        lat = st.get("lateness_ms") or {}
-        print(f"demo: loop lateness p50 {lat.get('p50', float('nan')):.2f} ms, p99 {lat.get('p99', float('nan')):.2f} ms,"
-              f" overruns {st['overruns']}")
+            meas = r.residual_nm
+            rows.append(f"  {label:>18} {r.pulses:6d} {r.iterations:5d} "
+                        f"{meas[0]:+7.1f} {meas[1]:+7.1f} {e[0]:+7.1f} {e[1]:+7.1f}  {'yes' if inside else 'NO'}")
+        print("demo: alignments (the daemon's camera-measured residual, and the simulator's TRUE error):")
+        print(f"  {'target px':>18} {'pulses':>6} {'iters':>5} {'measured nm':>15} {'TRUE nm':>15}  within ±20 nm")
+        print("\n".join(rows))
+        st = ctl.status()
+        print(f"demo: loop lateness p50 {st.lateness_p50_ms or float('nan'):.2f} ms, "
+              f"p99 {st.lateness_p99_ms or float('nan'):.2f} ms, overruns {st.overruns}")
         rc = 0 if ok else 1
+    except KeyboardInterrupt:
+        _end(printer)
+        print("\ndemo: interrupted: stopping the daemon (0 V) and the stage", flush=True)
+        rc = 130
     finally:
         ctl.close()
         truth.close()
@@ -114,11 +140,28 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
             code = end_process(proc)
             out = proc.output.text()
             last = out.strip().splitlines()[-1] if out.strip() else ""
-            print(f"demo: {name} ended (exit {code}): {last}")
-            if code != 0:
+            # a Ctrl-C in the terminal reaches the children too: they stop cleanly on SIGINT
+            print(f"demo: {name} stopped{'' if code == 0 else f' (exit {code})'}: {last}")
+            if code != 0 and rc != 130:
                 rc = 1
                 print(out[-3000:])
-    if rrd is not None and rrd.exists():
-        print(f"demo: Rerun recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB): rerun {rrd}")
-    print(f"demo: done in {time.monotonic() - t_start:.1f} s")
+        if rrd is not None and rrd.exists():
+            print(f"demo: Rerun recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB); open it with "
+                  f"`rerun {rrd}` (viewer {_viewer_version()}, as in the README)")
+        print(f"demo: done in {time.monotonic() - t_start:.1f} s")
     return rc
+
+
+def _end(printer) -> None:
+    end = getattr(printer, "end", None)
+    if end is not None:
+        end()
+
+
+def _viewer_version() -> str:
+    try:
+        import rerun
+
+        return ".".join(rerun.__version__.split(".")[:2]) + ".x"
+    except ImportError:  # pragma: no cover - rerun is a dependency
+        return "of the installed rerun-sdk"

@@ -84,3 +84,145 @@ class DaemonClient:
         """Wait until the published mode is one of ``modes`` at a tick after ``after_tick``."""
         return self.wait_status(lambda st: st["mode"] in modes and st["tick"] > after_tick, timeout_s,
                                 f"mode {modes}")
+
+
+# ---------------------------------------------------------------------- text for people
+# What `nanoalign ctl` and `nanoalign watch` print: units on every number (nm for errors, µm
+# for moves, V for voltages, px for image points), short lines, --json for scripts.
+
+
+def _xy(v, fmt: str = "{:+.1f}", unit: str = "") -> str:
+    if v is None:
+        return "-"
+    return f"({fmt.format(v[0])}, {fmt.format(v[1])})" + (f" {unit}" if unit else "")
+
+
+def format_matrix(m) -> list[str]:
+    """The characteristic matrix A, labelled: image px per stage µm (B = A·Z)."""
+    return ["characteristic matrix A (image px per µm of stage motion; image offset = A × stage move):",
+            f"    {'':10} {'stage x':>10} {'stage y':>10}",
+            f"    {'image x':10} {m[0][0]:10.5f} {m[0][1]:10.5f}",
+            f"    {'image y':10} {m[1][0]:10.5f} {m[1][1]:10.5f}"]
+
+
+def format_result(r) -> list[str]:
+    """A typed procedure result (daemon.client.Result) as lines of text."""
+    from daemon.client import AlignResult, CharacterizeResult, HomeResult, IdentifyResult
+
+    head = f"{r.op} (request {r.request}): {'done' if r.success else 'FAILED'}"
+    if r.reason and not (r.success and r.reason == "within tolerance" and isinstance(r, AlignResult)):
+        head += f", {r.reason}"
+    if r.pulses is not None:
+        head += f", {r.pulses} pulses"
+    lines = [head]
+    if isinstance(r, AlignResult):
+        if r.iterations is not None:
+            lines[0] += f", {r.iterations} measure-move iterations"
+        if r.residual_nm is not None:
+            lines.append(f"  residual {_xy(r.residual_nm, unit='nm')} (camera-measured, target - mark)"
+                         + (f" = {_xy(r.residual_px, '{:+.3f}', 'px')}" if r.residual_px else ""))
+    elif isinstance(r, IdentifyResult) and r.matrix_px_per_um:
+        lines += ["  " + s for s in format_matrix(r.matrix_px_per_um)]
+        extra = []
+        if r.residual_rms_px is not None:
+            extra.append(f"fit residual {r.residual_rms_px:.4f} px RMS")
+        if r.condition_number is not None:
+            extra.append(f"condition number {r.condition_number:.2f}")
+        if extra:
+            lines.append("  " + ", ".join(extra))
+    elif isinstance(r, CharacterizeResult):
+        from daemon import paper
+
+        if r.file:
+            lines.append(f"  saved {r.file}; its step models drive the controllers from now on")
+        lines.append(f"  {'axis':4} {'V':>6} {'n':>5} {'mean µm':>9} {'SD µm':>7} {'stall':>6}   "
+                     f"{'paper mean µm':>13} {'SD µm':>6}")
+        for axis, rows in r.table.items():
+            for row in rows:
+                ref = paper.TABLE1.get(axis, {}).get(round(row.voltage_v, 6))
+                ref_s = f"{ref[0]:+13.3f} {ref[1]:6.3f}" if ref else ""
+                lines.append(f"  {axis:4} {row.voltage_v:+6.2f} {row.n:5d} {row.mean_um:+9.3f} {row.sd_um:7.3f} "
+                             f"{row.stall_fraction:6.2f}   {ref_s}")
+    elif isinstance(r, HomeResult) and r.counts is not None:
+        lines.append(f"  at the reference mark, encoder counts {_xy(r.counts, '{:d}')}")
+    return lines
+
+
+def format_status(st: dict[str, Any]) -> list[str]:
+    """A daemon status (raw JSON) as a short summary."""
+    from daemon.client import error_nm, parse_result
+
+    mode = st.get("mode", "?") + (f" ({st['fault']})" if st.get("fault") else "")
+    lines = [f"station {st.get('station', '?')}: {mode}; stage {'up' if st.get('stage_alive') else 'GONE'}"
+             f"{', homed' if st.get('homed') else ', not homed'}   [{st.get('software', '')}, tick {st.get('tick')}]"]
+    if st.get("counts") is not None:
+        lines.append(f"  encoder    counts {_xy(st['counts'], '{:d}')}")
+    mark = st.get("mark") or {}
+    t = st.get("target_px")
+    if mark.get("found"):
+        s = f"  mark       at {_xy(mark.get('center_px'), '{:.3f}', 'px')}"
+    elif mark:
+        s = f"  mark       not found ({mark.get('reason') or 'no reason given'})"
+    else:
+        s = "  mark       no frame yet"
+    if t is not None:
+        s += f"; target {_xy(t, '{:.3f}', 'px')}"
+    e = error_nm(st)
+    if e is not None:
+        s += f"; error {_xy(e, unit='nm')}"
+    lines.append(s)
+    m = st.get("matrix")
+    lines.append(f"  matrix     {'A = ' + str([[round(v, 5) for v in row] for row in m]) + ' px/µm' if m else 'none: run identify'}"
+                 f"; step models {st.get('step_models', '?')}")
+    r = parse_result(st.get("last_result"))
+    if r is not None:
+        lines.append("  last       " + "\n             ".join(format_result(r)))
+    lat = st.get("lateness_ms") or {}
+    if lat:
+        lines.append(f"  loop       lateness p50 {lat.get('p50', 0):.2f} ms, p99 {lat.get('p99', 0):.2f} ms, "
+                     f"{st.get('overruns', 0)} overruns")
+    return lines
+
+
+def format_progress(p) -> str:
+    """One line of a running procedure (daemon.client.Progress)."""
+    s = f"{p.op or p.mode}: {p.mode:14} {p.elapsed_s:5.0f} s"
+    if p.phase:
+        s += f"  {p.phase}"
+    if p.pulses is not None:
+        s += f"  {p.pulses} pulses"
+    if p.counts is not None:
+        s += f"  counts {_xy(p.counts, '{:d}')}"
+    if p.error_nm is not None:
+        s += f"  error {_xy(p.error_nm, unit='nm')}"
+    return s
+
+
+class ProgressPrinter:
+    """Prints progress: on a terminal one line rewritten in place, else a line each call."""
+
+    def __init__(self, stream, tty: bool | None = None) -> None:
+        self.stream = stream
+        self.tty = stream.isatty() if tty is None else tty
+        self._width = 0
+
+    def __call__(self, p) -> None:
+        line = format_progress(p)
+        if self.tty:
+            pad = max(0, self._width - len(line))
+            self.stream.write("\r" + line + " " * pad)
+            self._width = len(line)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def end(self) -> None:
+        if self.tty and self._width:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._width = 0
+
+
+def format_event(e) -> str:
+    """One daemon event (daemon.client.Event)."""
+    return f"[{e.level:5}] tick {e.tick}: {e.message}"

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+import os
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -77,6 +78,11 @@ class FaultConfig:
 
 @dataclass(frozen=True)
 class CalibrationConfig:
+    """Where the daemon keeps what it measured. Relative file names are in ``state_dir``."""
+
+    #: the daemon's state directory; "" = ``$STATE_DIRECTORY`` (set by systemd's
+    #: ``StateDirectory=``), else ``~/.local/state/nanoalign/<station>/``
+    state_dir: str = ""
     #: characteristic matrix file (written by identification, read at start if it exists)
     matrix_file: str = "nanoalign-matrix.json"
     #: characterisation file (written by characterize, read at start when it exists); without
@@ -105,6 +111,38 @@ class DaemonConfig:
     def __post_init__(self) -> None:
         check_rules(self, "")
         check_station(self.station)
+
+
+def state_directory(config: DaemonConfig, environ: Mapping[str, str] | None = None) -> Path:
+    """The daemon's state directory (absolute): ``calibration.state_dir``, else
+    ``$STATE_DIRECTORY`` (systemd; the first of a colon-separated list), else
+    ``$XDG_STATE_HOME/nanoalign/<station>`` (default ``~/.local/state/nanoalign/<station>``)."""
+    env = os.environ if environ is None else environ
+    if config.calibration.state_dir:
+        return Path(config.calibration.state_dir).expanduser().absolute()
+    if env.get("STATE_DIRECTORY"):
+        return Path(env["STATE_DIRECTORY"].split(":")[0]).absolute()
+    base = Path(env["XDG_STATE_HOME"]) if env.get("XDG_STATE_HOME") else Path.home() / ".local" / "state"
+    return (base / "nanoalign" / config.station).absolute()
+
+
+def resolve_state_paths(config: DaemonConfig, environ: Mapping[str, str] | None = None,
+                        create: bool = True) -> DaemonConfig:
+    """The config with its calibration files as absolute paths in the state directory
+    (absolute names stay as they are; an empty name stays empty). Creates the directory."""
+    d = state_directory(config, environ)
+    if create:
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"calibration.state_dir: cannot create {d} ({exc.strerror})") from exc
+    cal = config.calibration
+
+    def place(name: str) -> str:
+        return str(name and (Path(name).expanduser() if Path(name).expanduser().is_absolute() else d / name))
+
+    return replace(config, calibration=replace(cal, state_dir=str(d), matrix_file=place(cal.matrix_file),
+                                               characterization_file=place(cal.characterization_file)))
 
 
 def load_daemon_config(source: Mapping[str, Any] | str | Path | None = None,

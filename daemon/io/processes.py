@@ -88,6 +88,9 @@ def spawn_daemon(config_path: Path | None, stage_port: int, port: int, station: 
         args += ["--config", str(config_path)]
     if record is not None:
         args += ["--record", str(record)]
+    if cwd is not None and "STATE_DIRECTORY" not in (env or {}):
+        # its calibration files in its working directory, never in the user's state directory
+        env = {**(env or {}), "STATE_DIRECTORY": str(Path(cwd).absolute())}
     return _spawn(args, cwd=cwd, env=env)
 
 

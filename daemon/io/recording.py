@@ -2,54 +2,60 @@
 
 The loop hands one ``TickRecord`` per tick to ``Recorder.log_tick``, which only appends it to a
 bounded queue (about a microsecond, never blocks, does not even wake the background thread); a
-background thread, polling the queue every ``flush_tick_s``, makes every Rerun call:
-it sets the tick's time (``tick`` sequence, ``time`` wall-clock timestamp from ``stamp_ns``,
-``loop_s`` the tick's deadline on the daemon's clock) and logs the tick's values. When the
-queue is full the *oldest* queued tick is dropped and counted (``Recorder.dropped``, also
+background thread takes the ticks from the queue every 0.1 s and makes every Rerun call. When
+the queue is full the *oldest* queued tick is dropped and counted (``Recorder.dropped``, also
 logged as ``recorder/dropped``): the recording loses history, the loop never waits.
 
-Entity paths mirror the modules (all scalars are ``rr.Scalars``)::
+Size and memory. The numeric series are buffered in the background thread and written with
+``send_columns`` every ``flush_tick_s`` (default 2 s): one chunk per series per write, instead of
+one per series per 0.2 s batcher flush. The number of chunks is what a file's footer (its chunk
+manifest, kept in memory until the file is closed) grows with: about 2.8 KB of memory per chunk,
+so the old one-row-per-call recording (~160 chunks a second) grew by ~21 MB per minute. The x and y of a pair are one
+series with two instances (half the chunks, one colour each). ``rotate_mb`` / ``rotate_minutes``
+close the file (with its footer) and open the next, each a complete recording with its static
+data, under the same recording id (open them together and the viewer joins them); only the
+newest ``keep_files`` files this recorder wrote are kept.
 
-    config/toml                 static TextDocument: the effective configuration
-    config/summary              static TextDocument (markdown): station, period, calibration, ...
-    calibration/stage_from_image  static Tensor 2x2 (µm per px), when calibrated
-    camera/image                EncodedImage (JPEG) or Image (raw mono8), every n-th new frame
-    camera/image/bounds         static Boxes2D: the frame's outline (width x height px)
-    camera/image/center         Points2D: the mark's centre (cleared when not found)
-    camera/image/circle         Ellipses2D: the fitted circle (cleared when not found)
-    camera/image/target         Points2D: the target point, on change
-    camera/frame_seq            newest frame's sequence number, on change
-    stage/counts/{x,y}          encoder counts
-    stage/position_um/{x,y}     µm
-    stage/output_v/{x,y}        drive units (±1.0 V)
-    stage/state_age_ms          age of the newest stage state
-    vision/found                1 or 0, per processed frame
-    vision/reason               TextLog (WARN) when not found
-    vision/center_px/{x,y}      px (x = column, y = row, pixel centres at integers)
-    vision/sd_px/{x,y}          sqrt of the covariance's diagonal, px
-    vision/radius_px, vision/rms_residual_px, vision/coverage, vision/n_edge_points,
-    vision/elapsed_ms
-    control/error_um/{x,y}      target - mark through stage_from_image, µm
-    control/estimate_um/{x,y}   Kalman estimate of the stage position, µm
-    control/estimate_sd_um/{x,y}
-    control/command/{vx,vy}     the pulse's voltages (drive units)
-    control/command/on_s        the pulse's on-time, s
-    loop/lateness_ms, loop/busy_ms, loop/overruns
-    loop/mode                   TextLog on change
-    events                      TextLog; a "level: message" event gets that level
-                                (error -> ERROR, warn -> WARN, info -> INFO, debug -> DEBUG)
-    recorder/dropped            cumulative ticks dropped because the queue was full
+Timelines: ``tick`` (sequence), ``time`` (wall clock, from ``stamp_ns``) and ``loop_s`` (time
+since the daemon's first tick, on its monotonic clock).
+
+Entity paths (all numeric series are ``rr.Scalars``; a pair is two instances named x and y)::
+
+    config/toml, config/summary     static TextDocuments: the effective configuration, a summary
+    calibration/stage_from_image    static Tensor 2x2 (µm per px), when calibrated
+    camera/image                    EncodedImage (JPEG) or Image (mono8), every n-th new frame
+    camera/image/bounds             static Boxes2D: the frame's outline
+    camera/image/{center,circle,target,edges}  the mark's centre, fitted circle, target, edge points
+    camera/zoom                     a 64 x 64 px crop around the mark (raw); .../marks: mark and target
+    camera/frame_seq                newest frame's sequence number, on change
+    stage/position_um               [x, y] encoder position, µm
+    stage/output_v                  [x, y] what the stage reports it applies, V (±1 V full scale)
+    stage/state_age_ms              age of the newest stage state
+    vision/found                    1 or 0, per processed frame; vision/reason TextLog on change
+    vision/center_px                [x, y] px (x = column, y = row, pixel centres at integers)
+    vision/sd_px                    [x, y] sqrt of the covariance's diagonal, px
+    vision/{radius_px,rms_residual_px,coverage,n_edge_points,elapsed_ms}
+    control/error_nm                [x, y] target - mark through stage_from_image, nm
+    control/tolerance_nm            [+tol, -tol] the success band, nm
+    control/estimate_um             [x, y] Kalman estimate of the stage position, µm
+    control/estimate_sd_nm          [x, y]
+    control/command_v               [x, y] the pulse's voltages, V; control/pulses: pulses sent
+    loop/{lateness_ms,busy_ms}, loop/overruns (on change)
+    loop/mode                       StateChange on change (a state timeline)
+    events                          TextLog; a "level: message" event gets that level
+    recorder/dropped                cumulative ticks dropped because the queue was full
+    calibration/characterize/...    steps per pulse against voltage, histograms (while characterising)
+    calibration/identify/...        the search pattern and the fit's residuals (while identifying)
 
 Pixel coordinates: nanoalign puts pixel *centres* at integers (OpenCV); Rerun draws pixel
 (i, j) over [i, i + 1] x [j, j + 1], so overlays on ``camera/image`` are shifted by +0.5 px to
 land on the right spot. The scalars under ``vision/`` are in nanoalign's convention.
 
-Shutdown: ``close()`` drains the queue, flushes and disconnects, so the file gets its RRD
-footer and ``rerun rrd verify`` passes. It is idempotent and re-entrant (safe to call again
-from a SIGTERM-triggered shutdown path, or from a signal handler that interrupted
-``log_tick``). A process killed without ``close`` keeps what was flushed, up to about
-2 x ``flush_tick_s`` before the kill (the thread's poll plus Rerun's batcher), but the file lacks
-its footer.
+Shutdown: ``close()`` drains the queue, writes the buffered series, flushes and disconnects, so
+the file gets its RRD footer and ``rerun rrd verify`` passes. It is idempotent and re-entrant
+(safe to call again from a SIGTERM-triggered shutdown path, or from a signal handler that
+interrupted ``log_tick``). A process killed without ``close`` keeps what was written, up to
+about ``flush_tick_s`` before the kill, but the file lacks its footer.
 """
 
 from __future__ import annotations
@@ -57,6 +63,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import os
 import socket
 import threading
 import time
@@ -68,8 +75,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from daemon.errors import ConfigError
-from daemon.schema import load_section, rule
 from daemon.records import StaticRecord, TickRecord, VisionRecord
+from daemon.schema import load_section, rule
 
 _log = logging.getLogger(__name__)
 
@@ -77,10 +84,18 @@ _log = logging.getLogger(__name__)
 _LEVELS = {"error": "ERROR", "fault": "ERROR", "critical": "CRITICAL", "warn": "WARN",
            "warning": "WARN", "info": "INFO", "debug": "DEBUG", "trace": "TRACE"}
 
+#: x is blue and y is orange in every panel; the Kalman estimate in lighter shades of the same
+X_COLOR, Y_COLOR = (31, 119, 180), (255, 127, 14)
+X_LIGHT, Y_LIGHT = (120, 180, 230), (255, 190, 120)
+_TOL_COLOR = (150, 150, 150)
 _CENTER_COLOR = (255, 64, 32)
 _CIRCLE_COLOR = (255, 200, 0)
 _TARGET_COLOR = (32, 220, 64)
 _BOUNDS_COLOR = (128, 128, 128)
+_MODE_COLORS = {"idle": (140, 140, 140), "homing": (148, 103, 189), "characterizing": (23, 190, 207),
+                "identifying": (188, 189, 34), "aligning": (44, 160, 44), "fault": (214, 39, 40)}
+_ZOOM_PX = 64  # side of the crop around the mark
+_POLL_S = 0.1  # how often the background thread takes ticks from the queue
 
 
 @dataclass(frozen=True)
@@ -88,9 +103,10 @@ class RerunConfig:
     """The ``[recording]`` section: where the recording goes and what it holds.
 
     ``path`` is an .rrd file path; ``{station}`` and ``{time}`` (UTC, ``YYYYmmddTHHMMSSZ``) are
-    filled in at start; empty = no file. ``serve_grpc`` hosts a gRPC server a viewer connects to
-    (``rerun --connect rerun+http://127.0.0.1:PORT/proxy``), bound to loopback unless
-    ``grpc_bind`` says otherwise. With neither a file nor a server the recorder is inactive.
+    filled in at start (and again at each rotation); empty = no file. ``serve_grpc`` hosts a
+    gRPC server a viewer connects to (``rerun --connect rerun+http://127.0.0.1:PORT/proxy``),
+    bound to loopback unless ``grpc_bind`` says otherwise. With neither a file nor a server the
+    recorder is inactive.
     """
 
     enabled: bool = True
@@ -100,20 +116,30 @@ class RerunConfig:
     grpc_port: int = rule(9876, min=1, max=65535)
     #: memory the gRPC server keeps for late-joining viewers (Rerun size string, e.g. "256MiB")
     grpc_memory_limit: str = "256MiB"
-    #: log every n-th new frame (0 = no images); the overlays are logged for every frame
+    #: while a procedure runs, log every n-th new frame (0 = no images)
     image_every_n: int = rule(10, min=0, max=1_000_000)
+    #: while idle or in fault, log every n-th new frame (0 = no images): 30 = one a second at 30 Hz
+    idle_image_every_n: int = rule(30, min=0, max=1_000_000)
     image_format: str = rule("jpeg", choices=("jpeg", "raw"))
-    jpeg_quality: int = rule(85, min=1, max=100)
-    #: Rerun's chunk batcher flush period and the recorder thread's poll period (s): a crash
-    #: loses about twice this much; every flush writes one chunk per entity, so a short period
-    #: makes large files (at 33 Hz: 0.05 s ~62 MB/min, 0.2 s ~24, 1 s ~8; docs/benchmarks.md)
-    flush_tick_s: float = rule(0.2, gt=0.0, max=10.0)
+    jpeg_quality: int = rule(75, min=1, max=100)
+    #: how often the buffered series are written (s): one chunk per series per write. A crash
+    #: loses about this much; a short period makes larger files and a footer (memory) that
+    #: grows faster (docs/benchmarks.md)
+    flush_tick_s: float = rule(5.0, gt=0.0, max=60.0)
     #: ticks queued for the background thread before the oldest are dropped
     queue_max: int = rule(512, min=1, max=1_000_000)
-    #: write the RRD footer (a chunk manifest) at close; it costs memory that grows with the
-    #: number of chunks for the life of the file: turn it off for recordings of many hours
+    #: write the RRD footer (a chunk manifest) at close; it is held in memory until the file
+    #: closes and grows with its chunks: rotation bounds it
     write_footer: bool = True
-    #: send the default blueprint (camera view with overlays, time series, events)
+    #: start a new file when this one reaches this size (MB; 0 = no size limit)
+    rotate_mb: float = rule(0.0, min=0.0, max=1e6)
+    #: start a new file after this many minutes (0 = never)
+    rotate_minutes: float = rule(15.0, min=0.0, max=1e6)
+    #: keep only the newest n files this recorder wrote (0 = keep all): 96 x 15 min = a day
+    keep_files: int = rule(96, min=0, max=1_000_000)
+    #: the coarse search's thresholded image (vision/binary), for debugging the vision: large
+    vision_binary: bool = False
+    #: send the default blueprint (camera view with overlays, time series, events, calibration)
     blueprint: bool = True
 
     def __post_init__(self) -> None:
@@ -139,27 +165,71 @@ def resolve_path(template: str, station: str, now_s: float | None = None) -> str
 
 
 def default_blueprint() -> Any:
-    """Camera image with overlays; errors, commands, loop timing as time series; the events."""
-    import rerun.blueprint as rrb
+    """What a process engineer reads at a glance, in two tabs.
 
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
+    "alignment": the camera with mark, target and fitted circle, a zoom around the mark, the
+    events; the error in nm with the ±tolerance band (full range, and ±100 nm for the endgame),
+    encoder against Kalman estimate, voltages and pulses, the mode as a state timeline, vision
+    quality and loop timing. Every time series shares one time axis. "calibration": the
+    characterisation (step per pulse against voltage, histograms) and the identification (the
+    search pattern, the fit's residuals).
+    """
+    import rerun.blueprint as rrb
+    from rerun.blueprint.components import LinkAxis
+    from rerun.blueprint.encodings import TextLogColumn, TextLogColumnKind, TimelineColumn
+
+    linked = rrb.TimeAxis(link=LinkAxis.LinkToGlobal)
+
+    def series(origin: str, name: str, contents: list[str] | None = None, y_range=None) -> Any:
+        return rrb.TimeSeriesView(origin="/", contents=contents or [origin], name=name, axis_x=linked,
+                                  axis_y=rrb.ScalarAxis(range=y_range, zoom_lock=False) if y_range else None,
+                                  plot_legend=rrb.PlotLegend(visible=True))
+
+    events = rrb.TextLogView(
+        origin="events", name="events",
+        columns=rrb.TextLogColumns(
+            timeline_columns=[TimelineColumn("time", visible=True), TimelineColumn("tick", visible=False),
+                              TimelineColumn("loop_s", visible=False)],
+            text_log_columns=[TextLogColumn(TextLogColumnKind.LogLevel), TextLogColumn(TextLogColumnKind.Body)]))
+    alignment = rrb.Horizontal(
+        rrb.Vertical(
+            rrb.Horizontal(
                 rrb.Spatial2DView(origin="camera/image", name="camera"),
-                rrb.TextLogView(origin="events", name="events"),
-                row_shares=[3, 1],
-            ),
-            rrb.Vertical(
-                rrb.TimeSeriesView(origin="control/error_um", name="error (µm)"),
-                rrb.TimeSeriesView(origin="control/command", contents=["control/command/vx", "control/command/vy"],
-                                   name="command (drive units)"),
-                rrb.TimeSeriesView(origin="stage/position_um", name="stage position (µm)"),
-                rrb.TimeSeriesView(origin="loop", contents=["loop/lateness_ms", "loop/busy_ms"], name="loop (ms)"),
-            ),
-            column_shares=[3, 2],
+                rrb.Spatial2DView(origin="camera/zoom", name="zoom on the mark (64 px)"),
+                column_shares=[3, 1]),
+            rrb.StateTimelineView(origin="loop/mode", name="mode", time_view=linked),
+            events,
+            row_shares=[5, 1, 2]),
+        rrb.Vertical(
+            series("control/error_nm", "error (nm), ±tolerance", ["control/error_nm", "control/tolerance_nm"]),
+            series("control/error_nm", "error, last 100 nm (nm)", ["control/error_nm", "control/tolerance_nm"],
+                   y_range=(-100.0, 100.0)),
+            series("stage/position_um", "position (µm): encoder, Kalman", ["stage/position_um", "control/estimate_um"]),
+            series("control/command_v", "pulse voltages (V)", ["control/command_v"]),
+            series("control/pulses", "pulses sent"),
+            row_shares=[2, 2, 2, 1, 1]),
+        rrb.Vertical(
+            series("vision/found", "vision: mark found (1/0)"),
+            series("vision/sd_px", "vision SD (px)"),
+            series("vision/rms_residual_px", "vision: fit residual RMS (px)"),
+            series("loop", "loop timing (ms)", ["loop/lateness_ms", "loop/busy_ms"]),
         ),
-        collapse_panels=True,
-    )
+        column_shares=[5, 4, 2], name="alignment")
+    calibration = rrb.Horizontal(
+        rrb.Vertical(
+            rrb.BarChartView(origin="calibration/characterize/mean_step_um/x", name="x: mean step (µm) vs voltage (V)"),
+            rrb.BarChartView(origin="calibration/characterize/mean_step_um/y", name="y: mean step (µm) vs voltage (V)"),
+        ),
+        rrb.Vertical(
+            rrb.BarChartView(origin="calibration/characterize/histogram/x", name="x: steps of the latest voltage (µm)"),
+            rrb.BarChartView(origin="calibration/characterize/histogram/y", name="y: steps of the latest voltage (µm)"),
+        ),
+        rrb.Vertical(
+            rrb.Spatial2DView(origin="calibration/identify/pattern", name="identification: search pattern (stage µm)"),
+            rrb.Spatial2DView(origin="calibration/identify/residuals", name="identification: fit residuals (px x 1000)"),
+        ),
+        name="calibration")
+    return rrb.Blueprint(rrb.Tabs(alignment, calibration, active_tab=0), collapse_panels=True)
 
 
 def _check_port_free(bind: str, port: int) -> None:
@@ -170,18 +240,47 @@ def _check_port_free(bind: str, port: int) -> None:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             s.bind((bind, port))
     except OSError as exc:
-        raise ConfigError(f"recording.grpc_port = {port}: cannot listen on {bind}:{port} ({exc})") from exc
+        raise ConfigError(f"recording.grpc_port = {port}: cannot listen on {bind}:{port} ({exc.strerror}); "
+                          f"another viewer server runs there: choose another port (--serve-rerun PORT)") from exc
 
 
 def _yield_gil() -> None:
-    # A tick is ~1-2 ms of Python holding the GIL; the control thread waking meanwhile would
-    # wait for it (up to the 5 ms switch interval). Releasing the GIL twice per tick bounds that
-    # wait to about a millisecond; it costs some throughput (see docs/benchmarks.md).
+    # The background thread holding the GIL delays the control thread's wake-up (up to the
+    # switch interval): release it between pieces of work.
     time.sleep(0)
 
 
 class _Stop:
     """Queue sentinel: the worker exits when it reaches it (after everything queued before)."""
+
+
+class _Series:
+    """Rows of one numeric series buffered until the next write: times and values."""
+
+    __slots__ = ("ticks", "stamps", "loop", "values")
+
+    def __init__(self) -> None:
+        self.ticks: list[int] = []
+        self.stamps: list[int] = []
+        self.loop: list[float] = []
+        self.values: list[Any] = []
+
+
+class _Calibration:
+    """What the calibration tab shows, derived from the ticks of a characterisation or an
+    identification (the procedures themselves live in daemon.control)."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.last_cmd: tuple[float, float] | None = None
+        self.last_pos: tuple[float, float] | None = None
+        self.steps: dict[str, dict[float, list[float]]] = {"x": {}, "y": {}}
+        self.latest: dict[str, float | None] = {"x": None, "y": None}
+        self.points: list[tuple[tuple[float, float], tuple[float, float]]] = []  # (stage µm, mark px)
+        self.prev_pos: tuple[float, float] | None = None
+        self.dirty = False
 
 
 class Recorder:
@@ -190,12 +289,13 @@ class Recorder:
     ``config``: the ``[recording]`` section (typed, or the raw table, typed here with errors
     naming ``recording.<key>``); ``app_id``: Rerun application id;
     ``recording_id``: defaults to a fresh UUID (``self.recording_id``); ``station`` fills the
-    path's ``{station}``. An explicit ``rr.RecordingStream`` is used, never the global one.
+    path's ``{station}``. Explicit ``rr.RecordingStream``s are used, never the global one.
 
-    Attributes: ``path`` (the resolved .rrd path or None), ``grpc_uri`` (or None), ``active``
-    (False when disabled or with no sink: every call is then a no-op), ``dropped`` (ticks
-    dropped because the queue was full), ``errors`` (ticks whose logging raised; the first
-    error is logged), ``logged`` (ticks written), ``images`` (frames written).
+    Attributes: ``path`` (the current .rrd path or None), ``paths`` (the files written and
+    kept, oldest first), ``grpc_uri`` (or None), ``active`` (False when disabled or with no
+    sink: every call is then a no-op), ``dropped`` (ticks dropped because the queue was full),
+    ``errors`` (ticks whose logging raised; the first error is logged), ``logged`` (ticks
+    written), ``images`` (frames written), ``chunks`` (series writes, i.e. chunks sent).
     """
 
     def __init__(self, config: RerunConfig | Mapping[str, Any] | None, app_id: str = "nanoalign",
@@ -203,13 +303,18 @@ class Recorder:
         if not isinstance(config, RerunConfig):  # the daemon config's raw [recording] table
             config = load_rerun_config(config)
         self.config = config
+        self.app_id = app_id
+        self.station = station
         self.recording_id = recording_id or str(uuid.uuid4())
         self.path: str | None = None
+        self.paths: list[str] = []
         self.grpc_uri: str | None = None
         self.dropped = 0
         self.errors = 0
         self.logged = 0
         self.images = 0
+        self.chunks = 0
+        self.rotations = 0
         self._closed = False
         self._closing = False
         self._drained = True
@@ -222,13 +327,28 @@ class Recorder:
         self._wake = threading.Event()
         self._abort = False
         self._frames_seen = 0
-        self._rec: Any = None
+        self._mode_seen = "idle"
+        self._file: Any = None  # the stream of the file sink (rotated)
+        self._live: Any = None  # the stream of the gRPC server (never rotated)
         self._thread: threading.Thread | None = None
-        # the worker's memory of what it logged last (logged on change only)
+        # the worker's memory: what it logged last (logged on change only), buffered series
+        self._series: dict[str, _Series] = {}
+        self._last_write = time.monotonic()
+        self._file_opened = time.monotonic()
+        self._t0: float | None = None  # the first tick's t_s: loop_s counts from there
+        self._time_for: int | None = None
+        self._time: tuple[int, int, float] = (0, 0, 0.0)
+        self._static: StaticRecord | None = None
         self._last_mode: str | None = None
         self._last_target: tuple[float, float] | None = None
         self._last_frame_seq: int | None = None
+        self._last_reason: str | None = None
         self._last_dropped = 0
+        self._last_overruns: int | None = None
+        self._last_on_s: float | None = None
+        self._tolerance_nm: float | None = None
+        self._pulses = 0
+        self._cal = _Calibration()
 
         self.active = bool(config.enabled and (config.path or config.serve_grpc))
         if not self.active:
@@ -237,52 +357,155 @@ class Recorder:
         import rerun as rr
 
         self._rr = rr
-        sinks: list[Any] = []
-        if config.path:
-            self.path = resolve_path(config.path, station)
-            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(self.path, write_footer=config.write_footer))
         if config.serve_grpc:
             _check_port_free(config.grpc_bind, config.grpc_port)
             server = rr.GrpcServerSink(bind_ip=config.grpc_bind, port=config.grpc_port,
                                        server_memory_limit=config.grpc_memory_limit)
             self.grpc_uri = server.uri
-            sinks.append(server)
-        self._rec = rr.RecordingStream(
-            app_id, recording_id=self.recording_id,
-            batcher_config=rr.ChunkBatcherConfig(flush_tick=config.flush_tick_s),
-        )
-        self._rec.set_sinks(*sinks, default_blueprint=default_blueprint() if config.blueprint else None)
-        if station:
-            self._rec.send_recording_name(f"{station} {resolve_path('{time}', station)}")
+            self._live = self._stream()
+            self._live.set_sinks(server, default_blueprint=default_blueprint() if config.blueprint else None)
+            self._name(self._live)
+        if config.path:
+            self._open_file()
         self._thread = threading.Thread(target=self._run, name="rerun-recorder", daemon=True)
         self._thread.start()
+
+    # ------------------------------------------------------------------ streams and files
+    def _stream(self) -> Any:
+        rr = self._rr
+        # the batcher only carries the sparse rows (images, overlays, text); the series go as
+        # columns. Its flush period is the series' write period: a few chunks per write.
+        return rr.RecordingStream(self.app_id, recording_id=self.recording_id,
+                                  batcher_config=rr.ChunkBatcherConfig(flush_tick=self.config.flush_tick_s))
+
+    def _name(self, stream: Any) -> None:
+        if self.station:
+            stream.send_recording_name(f"{self.station} {resolve_path('{time}', self.station)}")
+
+    def _part_path(self) -> str:
+        first = resolve_path(self.config.path, self.station)
+        k = self.rotations
+        if k == 0:
+            return first
+        if "{time}" in self.config.path and first not in self.paths and not Path(first).exists():
+            return first
+        p = Path(first)
+        return str(p.with_name(f"{p.stem}.{k:03d}{p.suffix}"))
+
+    def _open_file(self) -> None:
+        rr = self._rr
+        self.path = self._part_path()
+        Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+        stream = self._stream()
+        stream.set_sinks(rr.FileSink(self.path, write_footer=self.config.write_footer),
+                         default_blueprint=default_blueprint() if self.config.blueprint else None)
+        self._name(stream)
+        self._file = stream
+        self._file_opened = time.monotonic()
+        self.paths.append(self.path)
+
+    def _close_stream(self, stream: Any, timeout_s: float) -> None:
+        try:
+            stream.flush(timeout_sec=max(0.1, timeout_s))
+        finally:
+            stream.disconnect()
+
+    def _rotate(self) -> None:
+        """Close the file (footer written), open the next with the run's static data and state."""
+        old = self._file
+        self._file = None
+        self._close_stream(old, 10.0)
+        self.rotations += 1
+        self._open_file()
+        keep = self.config.keep_files
+        while keep and len(self.paths) > keep:
+            gone = self.paths.pop(0)
+            try:
+                os.unlink(gone)
+            except OSError as exc:
+                _log.warning("recording: cannot remove old file %s (%s)", gone, exc)
+        streams = [self._file]
+        self._write_styles(streams)
+        if self._static is not None:
+            self._write_static(self._static, streams)
+        if self._last_mode is not None and self._time_for is not None:
+            self._set_time_on(streams, *self._time)
+            self._file.log("loop/mode", self._rr.StateChange(state=self._last_mode))
+            if self._last_target is not None:
+                self._file.log("camera/image/target", self._target_points(self._last_target))
+
+    def _due_rotation(self) -> bool:
+        if self._file is None or not self.path:
+            return False
+        c = self.config
+        if c.rotate_minutes > 0 and time.monotonic() - self._file_opened >= c.rotate_minutes * 60.0:
+            return True
+        if c.rotate_mb > 0:
+            try:
+                return os.path.getsize(self.path) >= c.rotate_mb * 1e6
+            except OSError:
+                return False
+        return False
+
+    @property
+    def _streams(self) -> list[Any]:
+        return [s for s in (self._file, self._live) if s is not None]
+
+    def _log(self, path: str, arch: Any, static: bool = False) -> None:
+        for s in self._streams:
+            s.log(path, arch, static=static)
+
+    def _set_time_on(self, streams: list[Any], tick: int, stamp_ns: int, loop_s: float) -> None:
+        for s in streams:
+            s.set_time("tick", sequence=tick)
+            s.set_time("time", timestamp=np.datetime64(stamp_ns, "ns"))
+            s.set_time("loop_s", duration=loop_s)
+
+    def _at(self, r: TickRecord) -> None:
+        """Set this tick's time on the streams (once per tick, only when a row is logged)."""
+        if self._time_for != r.tick:
+            self._time = (r.tick, r.stamp_ns, self._loop_s(r))
+            self._set_time_on(self._streams, *self._time)
+            self._time_for = r.tick
+
+    def _loop_s(self, r: TickRecord) -> float:
+        if self._t0 is None:
+            self._t0 = r.t_s
+        return r.t_s - self._t0
 
     # ------------------------------------------------------------------ calling thread
     def log_static(self, record: StaticRecord) -> bool:
         """Queue the run's constants, to be logged once as static (never dropped)."""
         return self._put(("static", record), force=True)
 
+    def _image_every(self) -> int:
+        busy = self._mode_seen not in ("idle", "fault")
+        return self.config.image_every_n if busy else self.config.idle_image_every_n
+
     def wants_image(self) -> bool:
         """Whether the next tick that carries a new frame will have its image recorded (so the
         caller can keep the vision intermediates for that frame only)."""
-        n = self.config.image_every_n
+        n = self._image_every()
         return self.active and n > 0 and self._frames_seen % n == 0
 
     def log_tick(self, record: TickRecord) -> bool:
         """Queue one tick; returns at once. Never blocks: a full queue drops its oldest tick.
 
         Returns False when the recorder is inactive or closed (the tick is not recorded). The
-        record (and its image array) is kept by reference until written: do not mutate it.
+        record (and the image array, when it is to be logged) is kept by reference until
+        written: do not mutate it. A frame that is not to be logged is not kept.
         """
         if not self.active or self._closed:
             return False
-        log_image = False
-        if record.image is not None and self.config.image_every_n > 0:
+        image = None
+        if record.image is not None:
+            n = self._image_every()
             # count frames here, so skipped frames are never held in the queue
-            log_image = self._frames_seen % self.config.image_every_n == 0
+            if n > 0 and self._frames_seen % n == 0:
+                image = record.image
             self._frames_seen += 1
-        return self._put((record, log_image), force=False)
+        self._mode_seen = record.mode
+        return self._put((record, image), force=False)
 
     def _put(self, item: Any, force: bool) -> bool:
         if not self.active:
@@ -303,8 +526,7 @@ class Recorder:
             self._queue.append(item)
             urgent = force or self._ticks_queued * 2 >= self.config.queue_max
         if urgent:
-            # Waking the thread costs a futex syscall (~30 µs on a VM); otherwise it polls
-            # every flush_tick_s, so a tick waits at most that long before it is logged.
+            # Waking the thread costs a futex syscall (~30 µs on a VM); otherwise it polls.
             self._wake.set()
         if self._closed:
             # a signal handler ran close() while this call was in progress: the item may sit
@@ -318,7 +540,8 @@ class Recorder:
         return True
 
     def close(self, timeout_s: float = 5.0) -> bool:
-        """Write what is queued, flush, disconnect (the file gets its footer). Idempotent.
+        """Write what is queued and buffered, flush, disconnect (the file gets its footer).
+        Idempotent.
 
         Waits at most ``timeout_s`` for the queue to drain; ticks still queued after that are
         counted as dropped and the file is closed without them. Returns True when everything
@@ -352,10 +575,8 @@ class Recorder:
             if self.dropped:
                 _log.warning("recording: %d ticks dropped (queue full at %d)", self.dropped,
                              self.config.queue_max)
-            try:
-                self._rec.flush(timeout_sec=max(0.1, deadline - time.monotonic()))
-            finally:
-                self._rec.disconnect()
+            for s in self._streams:
+                self._close_stream(s, deadline - time.monotonic())
             return self._drained
 
     def __enter__(self) -> Recorder:
@@ -366,8 +587,9 @@ class Recorder:
 
     # ------------------------------------------------------------------ background thread
     def _run(self) -> None:
+        self._write_styles(self._streams)
         while True:
-            self._wake.wait(self.config.flush_tick_s)
+            self._wake.wait(min(_POLL_S, self.config.flush_tick_s))
             self._wake.clear()
             while True:
                 with self._lock:
@@ -376,119 +598,204 @@ class Recorder:
                     item = self._queue.popleft()
                     if isinstance(item, tuple) and isinstance(item[0], TickRecord):
                         self._ticks_queued -= 1
-                if self._abort:  # close() gave up waiting and has disconnected the stream
+                if self._abort:  # close() gave up waiting and disconnects the streams
                     return
                 if isinstance(item, _Stop):
-                    self._write_dropped(final=True)
+                    self._guard(self._write_dropped, True)
+                    self._guard(self._write_series)
                     return
-                try:
-                    if item[0] == "static":
-                        self._write_static(item[1])
-                    else:
-                        self._write_tick(item[0], item[1])
-                        self.logged += 1
-                except Exception:  # the recorder must never take the daemon down
-                    self.errors += 1
-                    if self.errors == 1:
-                        _log.exception("recording: logging a record failed (further failures are counted)")
+                if item[0] == "static":
+                    self._guard(self._write_static, item[1], self._streams)
+                elif self._guard(self._write_tick, item[0], item[1]):
+                    self.logged += 1
+            if time.monotonic() - self._last_write >= self.config.flush_tick_s:
+                self._guard(self._write_series)
+                if self._due_rotation():
+                    self._guard(self._rotate)
 
-    def _scalar(self, path: str, value: float | int | None) -> None:
-        if value is not None:
-            self._rec.log(path, self._rr.Scalars(float(value)))
+    def _guard(self, fn, *args) -> bool:
+        try:
+            fn(*args)
+            return True
+        except Exception:  # the recorder must never take the daemon down
+            self.errors += 1
+            if self.errors == 1:
+                _log.exception("recording: logging failed (further failures are counted)")
+            return False
 
-    def _pair(self, path: str, value: tuple[float, float] | None, names: tuple[str, str] = ("x", "y")) -> None:
-        if value is not None:
-            self._rec.log(f"{path}/{names[0]}", self._rr.Scalars(float(value[0])))
-            self._rec.log(f"{path}/{names[1]}", self._rr.Scalars(float(value[1])))
+    def _add(self, path: str, r: TickRecord, value: Any) -> None:
+        s = self._series.get(path)
+        if s is None:
+            s = self._series[path] = _Series()
+        s.ticks.append(r.tick)
+        s.stamps.append(r.stamp_ns)
+        s.loop.append(self._loop_s(r))
+        s.values.append(value)
 
-    def _write_static(self, s: StaticRecord) -> None:
+    def _write_series(self) -> None:
+        """Every buffered series as one chunk (send_columns), then the calibration views."""
         rr = self._rr
-        log = self._rec.log
-        log("config/toml", rr.TextDocument(s.config_toml, media_type=rr.MediaType.TEXT), static=True)
+        self._last_write = time.monotonic()
+        if self._tolerance_nm is not None:
+            err = self._series.get("control/error_nm")
+            if err is not None and err.ticks:
+                tol = self._series.setdefault("control/tolerance_nm", _Series())
+                for i in (0, -1):
+                    tol.ticks.append(err.ticks[i])
+                    tol.stamps.append(err.stamps[i])
+                    tol.loop.append(err.loop[i])
+                    tol.values.append((self._tolerance_nm, -self._tolerance_nm))
+        for path, s in self._series.items():
+            if not s.ticks:
+                continue
+            vals = np.asarray(s.values, dtype=np.float64)
+            cols = rr.Scalars.columns(scalars=vals.reshape(-1))
+            if vals.ndim == 2:
+                cols = cols.partition([vals.shape[1]] * vals.shape[0])
+            indexes = [rr.TimeColumn("tick", sequence=s.ticks),
+                       rr.TimeColumn("time", timestamp=np.asarray(s.stamps, dtype="datetime64[ns]")),
+                       rr.TimeColumn("loop_s", duration=np.asarray(s.loop, dtype=np.float64))]
+            for stream in self._streams:
+                stream.send_columns(path, indexes=indexes, columns=cols)
+            self.chunks += 1
+            s.ticks, s.stamps, s.loop, s.values = [], [], [], []
+        _yield_gil()
+        if self._cal.dirty:
+            self._write_calibration()
+
+    def _write_styles(self, streams: list[Any]) -> None:
+        """Names and colours of the series (static): x blue, y orange, everywhere."""
+        rr = self._rr
+        pair = rr.SeriesLines(names=["x", "y"], colors=[X_COLOR, Y_COLOR], widths=[1.5, 1.5])
+        styles = {
+            "stage/position_um": rr.SeriesLines(names=["x encoder", "y encoder"], colors=[X_COLOR, Y_COLOR]),
+            "control/estimate_um": rr.SeriesLines(names=["x Kalman", "y Kalman"], colors=[X_LIGHT, Y_LIGHT],
+                                                  widths=[1.0, 1.0]),
+            "control/error_nm": pair, "control/estimate_sd_nm": pair, "control/command_v": pair,
+            "stage/output_v": pair, "vision/center_px": pair, "vision/sd_px": pair,
+            "control/tolerance_nm": rr.SeriesLines(names=["+tolerance", "-tolerance"], colors=[_TOL_COLOR] * 2,
+                                                   widths=[1.0, 1.0]),
+            "control/pulses": rr.SeriesLines(names=["pulses"], colors=[(90, 90, 90)]),
+            "vision/found": rr.SeriesPoints(names=["found"], colors=[(44, 160, 44)], marker_sizes=[1.5]),
+            "loop/lateness_ms": rr.SeriesLines(names=["lateness"], colors=[(148, 103, 189)]),
+            "loop/busy_ms": rr.SeriesLines(names=["busy"], colors=[(140, 86, 75)]),
+        }
+        modes = list(_MODE_COLORS)
+        for s in streams:
+            for path, style in styles.items():
+                s.log(path, style, static=True)
+            s.log("loop/mode", rr.StateConfiguration(values=modes, labels=modes,
+                                                     colors=[_MODE_COLORS[m] for m in modes]), static=True)
+
+    def _write_static(self, s: StaticRecord, streams: list[Any]) -> None:
+        rr = self._rr
+        self._static = s
+        self._tolerance_nm = s.tolerance_um * 1e3
         lines = [
             f"| station | {s.station} |", "| --- | --- |",
             f"| period | {s.period_s * 1e3:g} ms |",
             f"| image size | {s.image_size_px[0]} x {s.image_size_px[1]} px |",
             f"| µm per count | {s.um_per_count:g} |",
-            f"| tolerance | {s.tolerance_um * 1e3:g} nm |",
+            f"| tolerance | ±{s.tolerance_um * 1e3:g} nm |",
             f"| controller | {s.controller} |",
             f"| target | {'none' if s.target_px is None else f'({s.target_px[0]:.3f}, {s.target_px[1]:.3f}) px'} |",
             f"| stage_from_image (µm/px) | {'not calibrated' if s.stage_from_image is None else s.stage_from_image} |",
         ]
-        log("config/summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
-        if s.stage_from_image is not None:
-            log("calibration/stage_from_image",
-                rr.Tensor(np.asarray(s.stage_from_image, dtype=np.float64), dim_names=["stage", "image"]),
-                static=True)
         w, h = s.image_size_px
-        log("camera/image/bounds", rr.Boxes2D(mins=[0.0, 0.0], sizes=[float(w), float(h)],
-                                              colors=[_BOUNDS_COLOR], radii=0.5), static=True)
+        for st in streams:
+            st.log("config/toml", rr.TextDocument(s.config_toml, media_type=rr.MediaType.TEXT), static=True)
+            st.log("config/summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN),
+                   static=True)
+            if s.stage_from_image is not None:
+                st.log("calibration/stage_from_image",
+                       rr.Tensor(np.asarray(s.stage_from_image, dtype=np.float64), dim_names=["stage", "image"]),
+                       static=True)
+            st.log("camera/image/bounds", rr.Boxes2D(mins=[0.0, 0.0], sizes=[float(w), float(h)],
+                                                     colors=[_BOUNDS_COLOR], radii=0.5), static=True)
 
-    def _write_tick(self, r: TickRecord, log_image: bool) -> None:
+    def _target_points(self, t: tuple[float, float]) -> Any:
+        return self._rr.Points2D([[t[0] + 0.5, t[1] + 0.5]], radii=self._rr.Radius.ui_points(6.0),
+                                 colors=[_TARGET_COLOR], labels=["target"])
+
+    def _write_tick(self, r: TickRecord, image: np.ndarray | None) -> None:
         rr = self._rr
-        rec = self._rec
-        log = rec.log
-        # time is per thread in Rerun: set here, in the thread that logs
-        rec.set_time("tick", sequence=r.tick)
-        rec.set_time("time", timestamp=np.datetime64(r.stamp_ns, "ns"))
-        rec.set_time("loop_s", duration=r.t_s)
-
+        add = self._add
         # loop accounting
-        log("loop/lateness_ms", rr.Scalars(r.lateness_ms))
-        log("loop/busy_ms", rr.Scalars(r.busy_ms))
-        log("loop/overruns", rr.Scalars(float(r.overruns)))
+        add("loop/lateness_ms", r, r.lateness_ms)
+        add("loop/busy_ms", r, r.busy_ms)
+        if r.overruns != self._last_overruns:
+            add("loop/overruns", r, float(r.overruns))
+            self._last_overruns = r.overruns
         if r.mode != self._last_mode:
-            log("loop/mode", rr.TextLog(f"mode {r.mode}", level="INFO"))
+            if r.mode in ("characterizing", "identifying") or self._last_mode in ("characterizing", "identifying"):
+                self._calibration_mode_change(self._last_mode, r.mode)
+            self._at(r)
+            self._log("loop/mode", rr.StateChange(state=r.mode))
             self._last_mode = r.mode
 
         # read
-        self._pair("stage/counts", r.counts)
-        self._pair("stage/position_um", r.position_um)
-        self._pair("stage/output_v", r.output_v)
-        self._scalar("stage/state_age_ms", r.state_age_ms)
+        if r.position_um is not None:
+            add("stage/position_um", r, r.position_um)
+        if r.output_v is not None:
+            add("stage/output_v", r, r.output_v)
+        if r.state_age_ms is not None:
+            add("stage/state_age_ms", r, r.state_age_ms)
         if r.frame_seq is not None and r.frame_seq != self._last_frame_seq:
-            self._scalar("camera/frame_seq", r.frame_seq)
+            add("camera/frame_seq", r, float(r.frame_seq))
             self._last_frame_seq = r.frame_seq
-        _yield_gil()
 
         # sense
-        imaged = log_image and r.image is not None
-        if imaged:
-            self._write_image(r.image)
+        if image is not None:
+            self._at(r)
+            self._write_image(image)
         if r.vision is not None:
             # overlays only on frames whose image is in the recording: an overlay of a newer
             # frame on an older image would show the mark where it is not
-            self._write_vision(r.vision, overlay=imaged or self.config.image_every_n == 0)
+            self._write_vision(r, r.vision, image if image is not None else None,
+                               overlay=image is not None or self._image_every() == 0)
         if r.target_px is not None and r.target_px != self._last_target:
-            log("camera/image/target", rr.Points2D([[r.target_px[0] + 0.5, r.target_px[1] + 0.5]],
-                                                   radii=4.0, colors=[_TARGET_COLOR], labels=["target"]))
+            self._at(r)
+            self._log("camera/image/target", self._target_points(r.target_px))
             self._last_target = r.target_px
         elif r.target_px is None and self._last_target is not None:
-            log("camera/image/target", rr.Clear(recursive=False))
+            self._at(r)
+            self._log("camera/image/target", rr.Clear(recursive=False))
             self._last_target = None
-        self._pair("control/error_um", r.error_um)
-        self._pair("control/estimate_um", r.estimate_um)
-        self._pair("control/estimate_sd_um", r.estimate_sd_um)
+        if r.error_um is not None:
+            add("control/error_nm", r, (r.error_um[0] * 1e3, r.error_um[1] * 1e3))
+        if r.estimate_um is not None:
+            add("control/estimate_um", r, r.estimate_um)
+        if r.estimate_sd_um is not None:
+            add("control/estimate_sd_nm", r, (r.estimate_sd_um[0] * 1e3, r.estimate_sd_um[1] * 1e3))
 
         # decide / act
         if r.command is not None:
-            log("control/command/vx", rr.Scalars(r.command.vx))
-            log("control/command/vy", rr.Scalars(r.command.vy))
-            log("control/command/on_s", rr.Scalars(r.command.on_s))
+            add("control/command_v", r, (r.command.vx, r.command.vy))
+            if r.command.on_s != self._last_on_s:
+                add("control/command_on_ms", r, r.command.on_s * 1e3)
+                self._last_on_s = r.command.on_s
+            if (r.command.vx, r.command.vy) != (0.0, 0.0):
+                self._pulses += 1
+            add("control/pulses", r, float(self._pulses))
+        if r.mode in ("characterizing", "identifying"):
+            self._calibration_tick(r)
         for ev in r.events:
             level, _, text = ev.partition(": ")
             lvl = _LEVELS.get(level.strip().lower())
-            log("events", rr.TextLog(ev if lvl is None else text, level=lvl or "INFO"))
-        self._write_dropped(final=False)
-        _yield_gil()
+            self._at(r)
+            self._log("events", rr.TextLog(ev if lvl is None else text, level=lvl or "INFO"))
+        self._write_dropped(False, r)
 
-    def _write_dropped(self, final: bool) -> None:
+    def _write_dropped(self, final: bool, r: TickRecord | None = None) -> None:
         d = self.dropped
         if d != self._last_dropped:
-            self._rec.log("recorder/dropped", self._rr.Scalars(float(d)))
+            if r is not None:
+                self._add("recorder/dropped", r, float(d))
+            else:
+                self._log("recorder/dropped", self._rr.Scalars(float(d)))
             self._last_dropped = d
         if final and d:
-            self._rec.log("events", self._rr.TextLog(
+            self._log("events", self._rr.TextLog(
                 f"recorder: {d} ticks dropped (queue full at {self.config.queue_max})", level="WARN"))
 
     def _write_image(self, image: np.ndarray) -> None:
@@ -499,52 +806,155 @@ class Recorder:
             ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
             if not ok:
                 raise ValueError(f"JPEG encoding of a {image.shape} {image.dtype} frame failed")
-            self._rec.log("camera/image", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
+            self._log("camera/image", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
         else:
-            self._rec.log("camera/image", rr.Image(image))
+            self._log("camera/image", rr.Image(image))
         self.images += 1
 
+    def _write_zoom(self, image: np.ndarray, v: VisionRecord, target: tuple[float, float] | None) -> None:
+        """A crop around the mark's centre, with the centre and the target on it."""
+        rr = self._rr
+        h, w = image.shape[:2]
+        half = _ZOOM_PX // 2
+        x0 = int(min(max(round(v.center_px[0]) - half, 0), max(w - _ZOOM_PX, 0)))
+        y0 = int(min(max(round(v.center_px[1]) - half, 0), max(h - _ZOOM_PX, 0)))
+        crop = np.ascontiguousarray(image[y0:y0 + _ZOOM_PX, x0:x0 + _ZOOM_PX])
+        self._log("camera/zoom", rr.Image(crop))
+        c = [[v.center_px[0] - x0 + 0.5, v.center_px[1] - y0 + 0.5]]
+        pts, colors, labels = list(c), [_CENTER_COLOR], ["mark"]
+        if target is not None:
+            pts.append([target[0] - x0 + 0.5, target[1] - y0 + 0.5])
+            colors.append(_TARGET_COLOR)
+            labels.append("target")
+        # one entity for both points: fewer chunks
+        self._log("camera/zoom/marks", rr.Points2D(pts, radii=rr.Radius.ui_points(5.0), colors=colors, labels=labels))
+        if math.isfinite(v.radius_px) and v.radius_px > 0:
+            self._log("camera/zoom/circle", rr.Ellipses2D(centers=c, half_sizes=[[v.radius_px, v.radius_px]],
+                                                          colors=[_CIRCLE_COLOR], line_radii=rr.Radius.ui_points(1.0)))
+
     def _write_vision_intermediates(self, v: VisionRecord) -> None:
-        """The final pass's edge points on the image (fit in green, rejected in red) and the
-        coarse search's thresholded image: what the pipeline saw, next to what it concluded."""
+        """The final pass's edge points on the image (fit in green, rejected in red) and, when
+        asked for, the coarse search's thresholded image."""
         rr = self._rr
         if v.edge_points_px is not None and len(v.edge_points_px):
             pts = np.asarray(v.edge_points_px, dtype=np.float32) + 0.5
             ok = np.ones(len(pts), bool) if v.edge_inliers is None else np.asarray(v.edge_inliers, bool)
             colors = np.where(ok[:, None], np.array([[60, 220, 90]], np.uint8), np.array([[240, 60, 60]], np.uint8))
-            self._rec.log("camera/image/edges", rr.Points2D(pts, radii=0.6, colors=colors))
-        if v.binary is not None:
-            self._rec.log("vision/binary", rr.Image(np.asarray(v.binary, dtype=np.uint8) * (255 if v.binary.max() <= 1 else 1)))
+            self._log("camera/image/edges", rr.Points2D(pts, radii=0.6, colors=colors))
+        if v.binary is not None and self.config.vision_binary:
+            self._log("vision/binary", rr.Image(np.asarray(v.binary, dtype=np.uint8) * (255 if v.binary.max() <= 1 else 1)))
 
-    def _write_vision(self, v: VisionRecord, overlay: bool = True) -> None:
+    def _write_vision(self, r: TickRecord, v: VisionRecord, image: np.ndarray | None, overlay: bool = True) -> None:
         rr = self._rr
-        log = self._rec.log
-        log("vision/found", rr.Scalars(1.0 if v.found else 0.0))
-        log("vision/elapsed_ms", rr.Scalars(v.elapsed_ms))
+        add = self._add
+        add("vision/found", r, 1.0 if v.found else 0.0)
+        add("vision/elapsed_ms", r, v.elapsed_ms)
         if not v.found:
-            log("vision/reason", rr.TextLog(v.reason or "not found", level="WARN"))
+            if v.reason != self._last_reason:
+                self._at(r)
+                self._log("vision/reason", rr.TextLog(v.reason or "not found", level="WARN"))
+                self._last_reason = v.reason
             if overlay:
                 # a stale overlay would show a mark that is not there
-                log("camera/image/center", rr.Clear(recursive=False))
-                log("camera/image/circle", rr.Clear(recursive=False))
+                self._at(r)
+                self._log("camera/image/center", rr.Clear(recursive=False))
+                self._log("camera/image/circle", rr.Clear(recursive=False))
             return
+        self._last_reason = None
         cx, cy = v.center_px
-        self._pair("vision/center_px", (cx, cy))
+        add("vision/center_px", r, (cx, cy))
         cov = v.covariance_px2
-        sd = (math.sqrt(max(cov[0][0], 0.0)), math.sqrt(max(cov[1][1], 0.0)))
-        self._pair("vision/sd_px", sd)
-        log("vision/radius_px", rr.Scalars(v.radius_px))
-        log("vision/rms_residual_px", rr.Scalars(v.rms_residual_px))
-        log("vision/coverage", rr.Scalars(v.coverage))
-        log("vision/n_edge_points", rr.Scalars(float(v.n_edge_points)))
+        add("vision/sd_px", r, (math.sqrt(max(cov[0][0], 0.0)), math.sqrt(max(cov[1][1], 0.0))))
+        add("vision/radius_px", r, v.radius_px)
+        add("vision/rms_residual_px", r, v.rms_residual_px)
+        add("vision/coverage", r, v.coverage)
+        add("vision/n_edge_points", r, float(v.n_edge_points))
         if not overlay:
             return
+        self._at(r)
         self._write_vision_intermediates(v)
         centre = [[cx + 0.5, cy + 0.5]]
-        log("camera/image/center", rr.Points2D(centre, radii=2.0, colors=[_CENTER_COLOR]))
+        self._log("camera/image/center", rr.Points2D(centre, radii=rr.Radius.ui_points(5.0), colors=[_CENTER_COLOR],
+                                                     labels=["mark"]))
         if math.isfinite(v.radius_px) and v.radius_px > 0:
-            log("camera/image/circle", rr.Ellipses2D(centers=centre, half_sizes=[[v.radius_px, v.radius_px]],
-                                                     colors=[_CIRCLE_COLOR], line_radii=0.5))
+            self._log("camera/image/circle", rr.Ellipses2D(centers=centre, half_sizes=[[v.radius_px, v.radius_px]],
+                                                           colors=[_CIRCLE_COLOR], line_radii=0.5))
+        if image is not None:
+            self._write_zoom(image, v, r.target_px)
+
+    # ------------------------------------------------------------------ calibration tab
+    def _calibration_mode_change(self, old: str | None, new: str) -> None:
+        if new in ("characterizing", "identifying"):
+            self._cal.reset()
+        elif old == "identifying":
+            self._write_identification_fit()
+
+    def _calibration_tick(self, r: TickRecord) -> None:
+        c = self._cal
+        if r.mode == "characterizing":
+            if r.command is not None and r.position_um is not None:
+                # a pulse is sent only once the previous one is confirmed: the displacement of
+                # the previous pulse is the position now minus the position when it was sent
+                if c.last_cmd is not None and c.last_pos is not None:
+                    for i, axis in enumerate("xy"):
+                        v = c.last_cmd[i]
+                        if v != 0.0:
+                            c.steps[axis].setdefault(round(v, 4), []).append(r.position_um[i] - c.last_pos[i])
+                            c.latest[axis] = round(v, 4)
+                            c.dirty = True
+                c.last_cmd, c.last_pos = (r.command.vx, r.command.vy), r.position_um
+        elif r.mode == "identifying":
+            v = r.vision
+            if v is not None and v.found and r.position_um is not None and r.command is None:
+                # a measurement point: the stage stood still since the previous tick
+                if c.prev_pos == r.position_um:
+                    c.points.append((r.position_um, v.center_px))
+                    c.dirty = True
+                c.prev_pos = r.position_um
+
+    def _write_calibration(self) -> None:
+        rr = self._rr
+        c = self._cal
+        c.dirty = False
+        for axis in "xy":
+            steps = c.steps[axis]
+            if steps:
+                volts = sorted(steps)
+                self._log(f"calibration/characterize/mean_step_um/{axis}",
+                          rr.BarChart([float(np.mean(steps[v])) for v in volts], abscissa=volts,
+                                      color=X_COLOR if axis == "x" else Y_COLOR))
+                latest = steps[c.latest[axis]]
+                if len(latest) >= 2:
+                    counts, edges = np.histogram(latest, bins=min(20, max(5, len(latest) // 3)))
+                    self._log(f"calibration/characterize/histogram/{axis}",
+                              rr.BarChart(counts.astype(np.float64), abscissa=(edges[:-1] + edges[1:]) / 2,
+                                          color=X_COLOR if axis == "x" else Y_COLOR))
+        if c.points:
+            pos = np.asarray([p for p, _ in c.points], dtype=np.float64)
+            self._log("calibration/identify/pattern", rr.Points2D(pos, radii=rr.Radius.ui_points(4.0),
+                                                                  colors=[(188, 189, 34)]))
+            self._log("calibration/identify/pattern/path", rr.LineStrips2D([pos], radii=rr.Radius.ui_points(1.0),
+                                                                           colors=[(150, 150, 150)]))
+
+    def _write_identification_fit(self) -> None:
+        """After an identification: a least-squares fit of the mark (px) to the stage position
+        (µm) through the recorded points, and each point's residual (the view's check, not the
+        daemon's own result)."""
+        rr = self._rr
+        c = self._cal
+        if len(c.points) < 4:
+            return
+        pos = np.asarray([p for p, _ in c.points], dtype=np.float64)
+        px = np.asarray([m for _, m in c.points], dtype=np.float64)
+        design = np.column_stack([pos, np.ones(len(pos))])
+        coef, *_ = np.linalg.lstsq(design, px, rcond=None)
+        res = px - design @ coef
+        self._log("calibration/identify/residuals", rr.Arrows2D(origins=pos, vectors=res * 1000.0,
+                                                                colors=[_CENTER_COLOR]))
+        self._log("calibration/identify/residuals/points", rr.Points2D(pos, radii=rr.Radius.ui_points(3.0),
+                                                                       colors=[(188, 189, 34)]))
+        self._log("calibration/identify/residual_rms_px", rr.Scalars(float(np.sqrt(np.mean(res ** 2)))))
 
 
-__all__ = ["RerunConfig", "Recorder", "default_blueprint", "load_rerun_config", "resolve_path"]
+__all__ = ["RerunConfig", "Recorder", "default_blueprint", "load_rerun_config", "resolve_path",
+           "X_COLOR", "Y_COLOR"]

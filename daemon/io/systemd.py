@@ -4,13 +4,58 @@ When started by systemd with ``Type=notify``, ``$NOTIFY_SOCKET`` names a Unix da
 ``READY=1`` says the daemon is up, ``WATCHDOG=1`` (sent from the control loop) proves the loop
 still ticks, ``STOPPING=1`` that it is shutting down, ``STATUS=...`` a line for ``systemctl
 status``. Without ``$NOTIFY_SOCKET`` every call is a no-op.
+
+Log lines: under systemd, stdout goes to the journal, which reads a ``<N>`` prefix as the
+line's priority (``SyslogLevelPrefix=``, on by default). ``log_line(level, text)`` adds it when
+stdout is the journal (``$JOURNAL_STREAM`` names it) and nothing on a terminal.
+
+Exit codes: ``EXIT_CONFIG`` (78, sysexits' EX_CONFIG) for a configuration the daemon cannot
+start with — the unit's ``RestartPreventExitStatus=78`` does not restart it in a loop;
+``EXIT_TEMPFAIL`` (75) for a condition that may pass (a port still in use): restarted.
 """
 
 from __future__ import annotations
 
 import os
 import socket
+import sys
 import time
+from typing import TextIO
+
+EXIT_CONFIG = 78
+EXIT_TEMPFAIL = 75
+
+#: syslog priorities of nanoalign's levels (journalctl -p)
+PRIORITIES = {"critical": 2, "error": 3, "fault": 3, "warn": 4, "warning": 4, "notice": 5, "info": 6,
+              "debug": 7}
+
+
+def journal_stdout(stream: TextIO | None = None, environ: dict[str, str] | None = None) -> bool:
+    """Whether ``stream`` (stdout) is connected to the journal (``$JOURNAL_STREAM`` = dev:inode)."""
+    env = os.environ if environ is None else environ
+    js = env.get("JOURNAL_STREAM", "")
+    if not js:
+        return False
+    stream = sys.stdout if stream is None else stream
+    try:
+        st = os.fstat(stream.fileno())
+    except (OSError, ValueError, AttributeError):
+        return False
+    return js == f"{st.st_dev}:{st.st_ino}"
+
+
+def journal_prefix(level: str) -> str:
+    """``<3>`` for errors, ``<4>`` for warnings, ``<6>`` for info (unknown levels: info)."""
+    return f"<{PRIORITIES.get(level.strip().lower(), 6)}>"
+
+
+def log_line(level: str, text: str, stream: TextIO | None = None, journal: bool | None = None) -> None:
+    """Print one line at ``level``, with its journal priority prefix when stdout is the journal."""
+    stream = sys.stdout if stream is None else stream
+    use = journal_stdout(stream) if journal is None else journal
+    for line in text.splitlines() or [""]:
+        stream.write((journal_prefix(level) if use else "") + line + "\n")
+    stream.flush()
 
 
 class Notifier:
@@ -52,6 +97,10 @@ class Notifier:
 
     def stopping(self) -> None:
         self.notify("STOPPING=1")
+
+    def status(self, text: str) -> None:
+        """One line for ``systemctl status`` (``STATUS=``), e.g. on each mode change."""
+        self.notify("STATUS=" + " ".join(text.split()))
 
     def close(self) -> None:
         if self._sock is not None:

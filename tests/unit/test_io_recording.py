@@ -36,6 +36,10 @@ def scalars(rows: dict[str, list[dict]], path: str) -> list[float]:
     return [r["Scalars:scalars"][0] for r in rows[path] if "Scalars:scalars" in r]
 
 
+def pairs(rows: dict[str, list[dict]], path: str) -> list[list[float]]:
+    return [list(r["Scalars:scalars"]) for r in rows[path] if "Scalars:scalars" in r]
+
+
 def static_record(**kw) -> StaticRecord:
     base = dict(station="t1", period_s=0.03, image_size_px=(W, H), um_per_count=0.02,
                 stage_from_image=((0.28, 0.001), (-0.002, 0.27)), target_px=(47.5, 31.5), tolerance_um=0.02,
@@ -105,7 +109,7 @@ def test_ticks_round_trip(tmp_path, verify_rrd):
     n, every = 25, 4
     events = {3: ("warn: request align ignored: mode idle",), 7: ("error: fault: stage gone; stage commanded to 0 V",),
               8: ("something without a level",)}
-    rec = Recorder(config(tmp_path, image_every_n=every, jpeg_quality=90), station="t1")
+    rec = Recorder(config(tmp_path, image_every_n=every, idle_image_every_n=every, jpeg_quality=90), station="t1")
     assert rec.active and rec.path == str(tmp_path / "run.rrd")
     rec.log_static(static_record())
     for i in range(n):
@@ -116,22 +120,32 @@ def test_ticks_round_trip(tmp_path, verify_rrd):
     verify_rrd(rec.path)
 
     rows = read_rows(rec.path)
-    # one row per tick, on both timelines, values as given
-    lat = rows["loop/lateness_ms"]
+    # one row per tick, on the three timelines, values as given; loop_s counts from the first tick
+    lat = [r for r in rows["loop/lateness_ms"] if "Scalars:scalars" in r]
     assert [r["tick"] for r in lat] == list(range(n))
     assert [r["time"].value for r in lat] == [1_700_000_000_000_000_000 + 30_000_000 * i + 7 for i in range(n)]
+    assert [r["loop_s"].total_seconds() for r in lat] == pytest.approx([0.03 * i for i in range(n)])
     assert scalars(rows, "loop/lateness_ms") == pytest.approx([0.01 * i for i in range(n)])
-    assert scalars(rows, "stage/counts/y") == [-2.0 * i for i in range(n)]
-    assert scalars(rows, "stage/position_um/x") == pytest.approx([0.02 * i for i in range(n)])
-    assert scalars(rows, "control/command/vy") == [-0.35] * n
-    assert scalars(rows, "control/estimate_sd_um/y") == [0.004] * n
-    assert scalars(rows, "loop/overruns") == [float(i // 10) for i in range(n)]
+    # pairs are one series of two instances (x, y), in people's units
+    assert np.allclose(pairs(rows, "stage/position_um"), [[0.02 * i, -0.04 * i] for i in range(n)])
+    assert pairs(rows, "control/command_v") == [[0.3, -0.35]] * n
+    assert np.allclose(pairs(rows, "control/estimate_sd_nm"), [[3.0, 4.0]] * n)
+    assert np.allclose(pairs(rows, "control/error_nm"), [[500.0 - 10.0 * i, 250.0] for i in range(n)])
+    assert [(r["tick"], r["Scalars:scalars"][0]) for r in rows["loop/overruns"] if not r["static"]] == [
+        (0, 0.0), (10, 1.0), (20, 2.0)]  # on change
+    assert scalars(rows, "control/pulses") == [float(i + 1) for i in range(n)]
+    # the tolerance band, and names and colours of the series, static
+    assert {tuple(v) for v in pairs(rows, "control/tolerance_nm")} == {(20.0, -20.0)}
+    style = [r for r in rows["control/error_nm"] if r["static"]][0]
+    assert style["SeriesLines:names"] == ["x", "y"]
 
     # vision: found flag every frame, centre and SD only when found, reason when not
     found = [i % 6 != 5 for i in range(n)]
     assert scalars(rows, "vision/found") == [1.0 if f else 0.0 for f in found]
-    assert scalars(rows, "vision/center_px/x") == pytest.approx([40.0 + 0.25 * i for i in range(n) if found[i]])
-    assert scalars(rows, "vision/sd_px/y") == pytest.approx([0.03] * sum(found))
+    assert [p[0] for p in pairs(rows, "vision/center_px")] == pytest.approx(
+        [40.0 + 0.25 * i for i in range(n) if found[i]])
+    assert [p[1] for p in pairs(rows, "vision/sd_px")] == pytest.approx([0.03] * sum(found))
+    # the reason when it changes (here: every time the mark comes back and goes again)
     assert [r["tick"] for r in rows["vision/reason"]] == [i for i in range(n) if not found[i]]
     assert {r["TextLog:level"][0] for r in rows["vision/reason"]} == {"WARN"}
 
@@ -158,7 +172,8 @@ def test_ticks_round_trip(tmp_path, verify_rrd):
     assert np.abs(decoded.astype(int) - frame(0).astype(int)).mean() < 3.0
 
     # mode changes and events with their levels
-    assert [(r["tick"], r["TextLog:text"][0]) for r in rows["loop/mode"]] == [(0, "mode idle"), (10, "mode aligning")]
+    assert [(r["tick"], r["StateChange:state"][0]) for r in rows["loop/mode"] if not r["static"]] == [
+        (0, "idle"), (10, "aligning")]
     ev = [(r["tick"], r["TextLog:level"][0], r["TextLog:text"][0]) for r in rows["events"]]
     assert ev == [(3, "WARN", "request align ignored: mode idle"),
                   (7, "ERROR", "fault: stage gone; stage commanded to 0 V"),
@@ -185,12 +200,12 @@ def test_raw_images_and_no_images(tmp_path, verify_rrd):
     assert len(images) == 3
     assert "Image:buffer" in images[0] and len(images[0]["Image:buffer"][0]) == W * H
 
-    off = Recorder(RerunConfig(path=str(tmp_path / "off.rrd"), image_every_n=0))
+    off = Recorder(RerunConfig(path=str(tmp_path / "off.rrd"), image_every_n=0, idle_image_every_n=0))
     for i in range(3):
         off.log_tick(tick_record(i))
     off.close()
     rows = read_rows(off.path)
-    assert "camera/image" not in rows and len(rows["loop/lateness_ms"]) == 3
+    assert "camera/image" not in rows and len(scalars(rows, "loop/lateness_ms")) == 3
 
 
 def test_recorder_without_ticks_still_writes_a_valid_file(tmp_path, verify_rrd):
@@ -199,7 +214,7 @@ def test_recorder_without_ticks_still_writes_a_valid_file(tmp_path, verify_rrd):
     assert rec.close()
     verify_rrd(rec.path)
     rows = read_rows(rec.path)
-    assert "loop/lateness_ms" not in rows and "calibration/stage_from_image" not in rows
+    assert not scalars(rows, "loop/lateness_ms") and "calibration/stage_from_image" not in rows
     assert rows["config/toml"][0]["static"]
 
     bare = Recorder(RerunConfig(path=str(tmp_path / "sub" / "bare.rrd")))
@@ -219,7 +234,7 @@ def test_full_queue_drops_the_oldest_and_counts_without_blocking(tmp_path, verif
     assert rec.close()
     verify_rrd(rec.path)
     rows = read_rows(rec.path)
-    assert [r["tick"] for r in rows["loop/lateness_ms"]] == list(range(15, 20))  # the newest survive
+    assert [r["tick"] for r in rows["loop/lateness_ms"] if not r["static"]] == list(range(15, 20))  # the newest survive
     assert rows["config/toml"][0]["static"]  # the static record is never dropped
     assert scalars(rows, "recorder/dropped")[-1] == 15.0
     assert any("15 ticks dropped" in r["TextLog:text"][0] for r in rows["events"])
@@ -231,7 +246,7 @@ def test_close_is_idempotent_and_later_ticks_are_refused(tmp_path, verify_rrd):
     assert rec.close() and rec.close()
     assert rec.log_tick(tick_record(1, image=False)) is False
     verify_rrd(rec.path)
-    assert len(read_rows(rec.path)["loop/lateness_ms"]) == 1
+    assert len(scalars(read_rows(rec.path), "loop/lateness_ms")) == 1
 
 
 def test_disabled_or_sinkless_recorder_is_inactive(tmp_path):
@@ -284,7 +299,7 @@ def test_close_gives_up_on_a_stuck_writer_and_still_leaves_a_valid_file(tmp_path
         assert rec.close(timeout_s=0.2) is False
         assert rec.dropped == 4
     verify_rrd(rec.path)
-    assert "loop/lateness_ms" not in read_rows(rec.path)
+    assert not scalars(read_rows(rec.path), "loop/lateness_ms")
 
 
 def test_recorder_takes_the_raw_recording_table(tmp_path, verify_rrd):
@@ -299,7 +314,7 @@ def test_recorder_takes_the_raw_recording_table(tmp_path, verify_rrd):
 def test_vision_intermediates_are_shown_with_their_image(tmp_path, verify_rrd):
     import dataclasses
 
-    rec = Recorder(config(tmp_path, image_every_n=1))
+    rec = Recorder(config(tmp_path, image_every_n=1, vision_binary=True))
     edges = np.array([[40.0 + 12 * math.cos(a), 30.0 + 12 * math.sin(a)] for a in np.linspace(0, 6.2, 40)])
     inliers = np.arange(40) % 10 != 3
     binary = np.zeros((16, 24), np.uint8)
