@@ -121,7 +121,8 @@ class SimConfig:
     seed: int = rule(0, min=0)
     camera: CameraConfig = CameraConfig()
     process: ProcessConfig = ProcessConfig()
-    zenoh: ZenohConfig = ZenohConfig()
+    #: listens where the daemon connects by default (configs/daemon.toml), loopback only
+    zenoh: ZenohConfig = ZenohConfig(listen=("tcp/127.0.0.1:7447",))
 
     def __post_init__(self) -> None:
         check_rules(self, "")
