@@ -186,7 +186,7 @@ def format_status(st: dict[str, Any]) -> list[str]:
 
 def format_progress(p) -> str:
     """One line of a running procedure (daemon.client.Progress)."""
-    s = f"{p.op or p.mode}: {p.mode:14} {p.elapsed_s:5.0f} s"
+    s = f"  {p.mode:14} {p.elapsed_s:4.0f} s"
     if p.phase:
         s += f"  {p.phase}"
     if p.pulses is not None:

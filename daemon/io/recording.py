@@ -25,7 +25,8 @@ Entity paths (all numeric series are ``rr.Scalars``; a pair is two instances nam
     calibration/stage_from_image    static Tensor 2x2 (µm per px), when calibrated
     camera/image                    EncodedImage (JPEG) or Image (mono8), every n-th new frame
     camera/image/bounds             static Boxes2D: the frame's outline
-    camera/image/{center,circle,target,edges}  the mark's centre, fitted circle, target, edge points
+    camera/image/mark               Points2D: the mark's centre (first point) and the edge points
+    camera/image/{circle,target}    the fitted circle, the target
     camera/zoom                     a 64 x 64 px crop around the mark (raw); .../marks: mark and target
     camera/frame_seq                newest frame's sequence number, on change
     stage/position_um               [x, y] encoder position, µm
@@ -134,9 +135,9 @@ class RerunConfig:
     #: start a new file when this one reaches this size (MB; 0 = no size limit)
     rotate_mb: float = rule(0.0, min=0.0, max=1e6)
     #: start a new file after this many minutes (0 = never)
-    rotate_minutes: float = rule(15.0, min=0.0, max=1e6)
-    #: keep only the newest n files this recorder wrote (0 = keep all): 96 x 15 min = a day
-    keep_files: int = rule(96, min=0, max=1_000_000)
+    rotate_minutes: float = rule(10.0, min=0.0, max=1e6)
+    #: keep only the newest n files this recorder wrote (0 = keep all): 144 x 10 min = a day
+    keep_files: int = rule(144, min=0, max=1_000_000)
     #: the coarse search's thresholded image (vision/binary), for debugging the vision: large
     vision_binary: bool = False
     #: send the default blueprint (camera view with overlays, time series, events, calibration)
@@ -828,19 +829,27 @@ class Recorder:
             labels.append("target")
         # one entity for both points: fewer chunks
         self._log("camera/zoom/marks", rr.Points2D(pts, radii=rr.Radius.ui_points(5.0), colors=colors, labels=labels))
-        if math.isfinite(v.radius_px) and v.radius_px > 0:
-            self._log("camera/zoom/circle", rr.Ellipses2D(centers=c, half_sizes=[[v.radius_px, v.radius_px]],
-                                                          colors=[_CIRCLE_COLOR], line_radii=rr.Radius.ui_points(1.0)))
+
+    def _write_mark(self, v: VisionRecord) -> None:
+        """The mark's centre and, when the vision kept them, the final pass's edge points (fit
+        in green, rejected in red), as one entity: the centre is the first point."""
+        rr = self._rr
+        cx, cy = v.center_px
+        pts = np.array([[cx + 0.5, cy + 0.5]], dtype=np.float32)
+        colors = np.array([_CENTER_COLOR], dtype=np.uint8)
+        radii = np.array([rr.Radius.ui_points(5.0)], dtype=np.float32)
+        if v.edge_points_px is not None and len(v.edge_points_px):
+            edges = np.asarray(v.edge_points_px, dtype=np.float32) + 0.5
+            ok = np.ones(len(edges), bool) if v.edge_inliers is None else np.asarray(v.edge_inliers, bool)
+            ecol = np.where(ok[:, None], np.array([[60, 220, 90]], np.uint8), np.array([[240, 60, 60]], np.uint8))
+            pts = np.concatenate([pts, edges])
+            colors = np.concatenate([colors, ecol])
+            radii = np.concatenate([radii, np.full(len(edges), 0.6, np.float32)])
+        self._log("camera/image/mark", rr.Points2D(pts, radii=radii, colors=colors))
 
     def _write_vision_intermediates(self, v: VisionRecord) -> None:
-        """The final pass's edge points on the image (fit in green, rejected in red) and, when
-        asked for, the coarse search's thresholded image."""
+        """When asked for: the coarse search's thresholded image."""
         rr = self._rr
-        if v.edge_points_px is not None and len(v.edge_points_px):
-            pts = np.asarray(v.edge_points_px, dtype=np.float32) + 0.5
-            ok = np.ones(len(pts), bool) if v.edge_inliers is None else np.asarray(v.edge_inliers, bool)
-            colors = np.where(ok[:, None], np.array([[60, 220, 90]], np.uint8), np.array([[240, 60, 60]], np.uint8))
-            self._log("camera/image/edges", rr.Points2D(pts, radii=0.6, colors=colors))
         if v.binary is not None and self.config.vision_binary:
             self._log("vision/binary", rr.Image(np.asarray(v.binary, dtype=np.uint8) * (255 if v.binary.max() <= 1 else 1)))
 
@@ -857,7 +866,7 @@ class Recorder:
             if overlay:
                 # a stale overlay would show a mark that is not there
                 self._at(r)
-                self._log("camera/image/center", rr.Clear(recursive=False))
+                self._log("camera/image/mark", rr.Clear(recursive=False))
                 self._log("camera/image/circle", rr.Clear(recursive=False))
             return
         self._last_reason = None
@@ -874,8 +883,7 @@ class Recorder:
         self._at(r)
         self._write_vision_intermediates(v)
         centre = [[cx + 0.5, cy + 0.5]]
-        self._log("camera/image/center", rr.Points2D(centre, radii=rr.Radius.ui_points(5.0), colors=[_CENTER_COLOR],
-                                                     labels=["mark"]))
+        self._write_mark(v)
         if math.isfinite(v.radius_px) and v.radius_px > 0:
             self._log("camera/image/circle", rr.Ellipses2D(centers=centre, half_sizes=[[v.radius_px, v.radius_px]],
                                                            colors=[_CIRCLE_COLOR], line_radii=0.5))

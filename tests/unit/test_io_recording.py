@@ -152,10 +152,10 @@ def test_ticks_round_trip(tmp_path, verify_rrd):
     # overlays on the image, shifted to Rerun's pixel-corner convention, only on ticks whose
     # image is recorded (an overlay of a newer frame on an older image would mislead)
     imaged = {r["tick"] for r in rows["camera/image"]}
-    centres = [r for r in rows["camera/image/center"] if "Points2D:positions" in r]
+    centres = [r for r in rows["camera/image/mark"] if "Points2D:positions" in r]
     assert [r["tick"] for r in centres] == [i for i in range(n) if found[i] and i in imaged]
     assert centres[0]["Points2D:positions"][0] == pytest.approx([40.5 + 0.25 * centres[0]["tick"], 30.5])
-    cleared = [r["tick"] for r in rows["camera/image/center"] if "Clear:is_recursive" in r]
+    cleared = [r["tick"] for r in rows["camera/image/mark"] if "Clear:is_recursive" in r]
     assert cleared == [i for i in range(n) if not found[i] and i in imaged]
     circle = [r for r in rows["camera/image/circle"] if "Ellipses2D:half_sizes" in r][0]
     assert circle["Ellipses2D:half_sizes"][0] == pytest.approx([12.0, 12.0])
@@ -326,7 +326,39 @@ def test_vision_intermediates_are_shown_with_their_image(tmp_path, verify_rrd):
     assert rec.close(timeout_s=10.0)
     verify_rrd(rec.path)
     rows = read_rows(rec.path)
-    pts = [r for r in rows["camera/image/edges"] if "Points2D:positions" in r]
-    assert len(pts) == 3 and len(pts[0]["Points2D:positions"]) == 40
-    assert pts[0]["Points2D:positions"][0] == pytest.approx([52.5, 30.5])  # pixel-corner convention
+    pts = [r for r in rows["camera/image/mark"] if "Points2D:positions" in r]
+    assert len(pts) == 3 and len(pts[0]["Points2D:positions"]) == 41  # the centre, then the edge points
+    assert pts[0]["Points2D:positions"][1] == pytest.approx([52.5, 30.5])  # pixel-corner convention
     assert len(rows["vision/binary"]) == 3
+
+
+def _wait_for(predicate, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, "condition not met before the deadline"
+        time.sleep(0.01)  # polling a counter of the recorder's thread, with a deadline
+
+
+def test_rotation_leaves_complete_files_and_keeps_the_newest(tmp_path, verify_rrd):
+    # a new file after every write (any size >= 1 byte), only the newest 2 kept
+    rec = Recorder(config(tmp_path, rotate_mb=1e-6, keep_files=2, flush_tick_s=0.05, image_every_n=0,
+                          idle_image_every_n=0), station="t1")
+    rec.log_static(static_record())
+    tick = 0
+    for rotations in (1, 2, 3):
+        for _ in range(5):
+            rec.log_tick(tick_record(tick, image=False))
+            tick += 1
+        _wait_for(lambda: rec.rotations >= rotations)
+    assert rec.close()
+    assert len(rec.paths) == 2 and all(Path(p).exists() for p in rec.paths)
+    assert not (tmp_path / "run.rrd").exists()  # the oldest went
+    assert sorted(p.name for p in tmp_path.glob("*.rrd")) == sorted(Path(p).name for p in rec.paths)
+    seen = []
+    for p in rec.paths:
+        verify_rrd(p)  # each has its footer
+        rows = read_rows(p)
+        assert rows["config/toml"][0]["static"]  # and its static data
+        assert any(r["static"] for r in rows["control/error_nm"])  # and the series' styles
+        seen += [r["tick"] for r in rows.get("loop/lateness_ms", []) if not r["static"]]
+    assert seen == sorted(seen) and seen[-1] == tick - 1
