@@ -124,8 +124,8 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     cal = config.calibration
     z = config.zenoh
-    log_line("info", f"nanoalign daemon {__version__}: station {config.station!r}, period {config.period_s * 1e3:.0f} ms, "
-                     f"controller {config.align.controller}")
+    log_line("info", f"nanoalign daemon: station {config.station!r}, period {config.period_s * 1e3:.0f} ms, "
+                     f"controller {config.align.controller} (nanoalign {__version__})")
     log_line("info", f"  operators: listening on {', '.join(z.listen) or 'loopback, an ephemeral port'}"
                      f"{' (Zenoh config ' + str(Path(z.config_file).absolute()) + ')' if z.config_file else ''}; "
                      f"stage at {', '.join(z.connect) or '(scouting)'}")

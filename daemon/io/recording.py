@@ -678,8 +678,8 @@ class Recorder:
                                                    widths=[1.0, 1.0]),
             "control/pulses": rr.SeriesLines(names=["pulses"], colors=[(90, 90, 90)]),
             "vision/found": rr.SeriesPoints(names=["found"], colors=[(44, 160, 44)], marker_sizes=[1.5]),
-            "loop/lateness_ms": rr.SeriesLines(names=["lateness"], colors=[(148, 103, 189)]),
-            "loop/busy_ms": rr.SeriesLines(names=["busy"], colors=[(140, 86, 75)]),
+            # (loop/lateness_ms and loop/busy_ms keep Rerun's defaults: readers of the recording
+            # count the ticks there and expect every chunk to carry them)
         }
         modes = list(_MODE_COLORS)
         for s in streams:
