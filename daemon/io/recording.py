@@ -27,7 +27,7 @@ Entity paths (all numeric series are ``rr.Scalars``; a pair is two instances nam
     camera/image/bounds             static Boxes2D: the frame's outline
     camera/image/mark               Points2D: the mark's centre (first point) and the edge points
     camera/image/{circle,target}    the fitted circle, the target
-    camera/zoom                     a 64 x 64 px crop around the mark (raw); .../marks: mark and target
+    camera/zoom                     a 128 x 128 px crop around the mark; .../marks: mark and target; .../circle
     camera/frame_seq                newest frame's sequence number, on change
     stage/position_um               [x, y] encoder position, µm
     stage/output_v                  [x, y] what the stage reports it applies, V (±1 V full scale)
@@ -95,7 +95,7 @@ _TARGET_COLOR = (32, 220, 64)
 _BOUNDS_COLOR = (128, 128, 128)
 _MODE_COLORS = {"idle": (140, 140, 140), "homing": (148, 103, 189), "characterizing": (23, 190, 207),
                 "identifying": (188, 189, 34), "aligning": (44, 160, 44), "fault": (214, 39, 40)}
-_ZOOM_PX = 64  # side of the crop around the mark
+_ZOOM_PX = 128  # side of the crop around the mark: the whole hole of the simulated mask and its edge
 _POLL_S = 0.1  # how often the background thread takes ticks from the queue
 
 
@@ -165,7 +165,7 @@ def resolve_path(template: str, station: str, now_s: float | None = None) -> str
     return template.format(station=station, time=stamp)
 
 
-def default_blueprint() -> Any:
+def default_blueprint(active_tab: int = 0, only: str | None = None) -> Any:
     """What a process engineer reads at a glance, in two tabs.
 
     "alignment": the camera with mark, target and fitted circle, a zoom around the mark, the
@@ -181,22 +181,23 @@ def default_blueprint() -> Any:
 
     linked = rrb.TimeAxis(link=LinkAxis.LinkToGlobal)
 
-    def series(origin: str, name: str, contents: list[str] | None = None, y_range=None) -> Any:
+    def series(origin: str, name: str, contents: list[str] | None = None, y_range=None, legend: bool = True) -> Any:
         return rrb.TimeSeriesView(origin="/", contents=contents or [origin], name=name, axis_x=linked,
                                   axis_y=rrb.ScalarAxis(range=y_range, zoom_lock=False) if y_range else None,
-                                  plot_legend=rrb.PlotLegend(visible=True))
+                                  plot_legend=rrb.PlotLegend("RightTop", visible=legend))
 
+    # the time since the daemon started: short, and the same in every file of a rotated run
     events = rrb.TextLogView(
         origin="events", name="events",
         columns=rrb.TextLogColumns(
-            timeline_columns=[TimelineColumn("time", visible=True), TimelineColumn("tick", visible=False),
-                              TimelineColumn("loop_s", visible=False)],
+            timeline_columns=[TimelineColumn("loop_s", visible=True), TimelineColumn("tick", visible=False),
+                              TimelineColumn("time", visible=False)],
             text_log_columns=[TextLogColumn(TextLogColumnKind.LogLevel), TextLogColumn(TextLogColumnKind.Body)]))
     alignment = rrb.Horizontal(
         rrb.Vertical(
             rrb.Horizontal(
-                rrb.Spatial2DView(origin="camera/image", name="camera"),
-                rrb.Spatial2DView(origin="camera/zoom", name="zoom on the mark (64 px)"),
+                rrb.Spatial2DView(origin="camera/image", name="camera: mark red, target green, fit yellow"),
+                rrb.Spatial2DView(origin="camera/zoom", name="zoom (128 px)"),
                 column_shares=[3, 1]),
             rrb.StateTimelineView(origin="loop/mode", name="mode", time_view=linked),
             events,
@@ -210,27 +211,29 @@ def default_blueprint() -> Any:
             series("control/pulses", "pulses sent"),
             row_shares=[2, 2, 2, 1, 1]),
         rrb.Vertical(
-            series("vision/found", "vision: mark found (1/0)"),
-            series("vision/sd_px", "vision SD (px)"),
-            series("vision/rms_residual_px", "vision: fit residual RMS (px)"),
-            series("loop", "loop timing (ms)", ["loop/lateness_ms", "loop/busy_ms"]),
+            series("vision/found", "mark found", legend=False),
+            series("vision/sd_px", "mark SD (px)"),
+            series("vision/rms_residual_px", "fit RMS (px)", legend=False),
+            series("loop", "loop (ms)", ["loop/lateness_ms", "loop/busy_ms"]),
         ),
         column_shares=[5, 4, 2], name="alignment")
     calibration = rrb.Horizontal(
         rrb.Vertical(
-            rrb.BarChartView(origin="calibration/characterize/mean_step_um/x", name="x: mean step (µm) vs voltage (V)"),
-            rrb.BarChartView(origin="calibration/characterize/mean_step_um/y", name="y: mean step (µm) vs voltage (V)"),
+            rrb.BarChartView(origin="calibration/characterize/mean_step_um/x", name="x: mean step (µm) vs voltage (V)", plot_legend=rrb.PlotLegend(visible=False)),
+            rrb.BarChartView(origin="calibration/characterize/mean_step_um/y", name="y: mean step (µm) vs voltage (V)", plot_legend=rrb.PlotLegend(visible=False)),
         ),
         rrb.Vertical(
-            rrb.BarChartView(origin="calibration/characterize/histogram/x", name="x: steps of the latest voltage (µm)"),
-            rrb.BarChartView(origin="calibration/characterize/histogram/y", name="y: steps of the latest voltage (µm)"),
+            rrb.BarChartView(origin="calibration/characterize/histogram/x", name="x: histogram of the steps at the latest voltage (µm)", plot_legend=rrb.PlotLegend(visible=False)),
+            rrb.BarChartView(origin="calibration/characterize/histogram/y", name="y: histogram of the steps at the latest voltage (µm)", plot_legend=rrb.PlotLegend(visible=False)),
         ),
         rrb.Vertical(
             rrb.Spatial2DView(origin="calibration/identify/pattern", name="identification: search pattern (stage µm)"),
-            rrb.Spatial2DView(origin="calibration/identify/residuals", name="identification: fit residuals (px x 1000)"),
+            rrb.Spatial2DView(origin="calibration/identify/residuals", name="identification: fit residuals (px x 200)"),
         ),
         name="calibration")
-    return rrb.Blueprint(rrb.Tabs(alignment, calibration, active_tab=0), collapse_panels=True)
+    if only is not None:  # one tab alone ("alignment" or "calibration"), e.g. for screenshots
+        return rrb.Blueprint({"alignment": alignment, "calibration": calibration}[only], collapse_panels=True)
+    return rrb.Blueprint(rrb.Tabs(alignment, calibration, active_tab=active_tab), collapse_panels=True)
 
 
 def _check_port_free(bind: str, port: int) -> None:
@@ -498,6 +501,11 @@ class Recorder:
         """
         if not self.active or self._closed:
             return False
+        if record.mode != self._mode_seen:
+            # the first frame after a mode change is always recorded: the end of a procedure
+            # shows where the mark ended up, whatever the image rate
+            self._frames_seen = 0
+            self._mode_seen = record.mode
         image = None
         if record.image is not None:
             n = self._image_every()
@@ -505,7 +513,6 @@ class Recorder:
             if n > 0 and self._frames_seen % n == 0:
                 image = record.image
             self._frames_seen += 1
-        self._mode_seen = record.mode
         return self._put((record, image), force=False)
 
     def _put(self, item: Any, force: bool) -> bool:
@@ -715,8 +722,8 @@ class Recorder:
                                                      colors=[_BOUNDS_COLOR], radii=0.5), static=True)
 
     def _target_points(self, t: tuple[float, float]) -> Any:
-        return self._rr.Points2D([[t[0] + 0.5, t[1] + 0.5]], radii=self._rr.Radius.ui_points(6.0),
-                                 colors=[_TARGET_COLOR], labels=["target"])
+        return self._rr.Points2D([[t[0] + 0.5, t[1] + 0.5]], radii=self._rr.Radius.ui_points(5.0),
+                                 colors=[_TARGET_COLOR])
 
     def _write_tick(self, r: TickRecord, image: np.ndarray | None) -> None:
         rr = self._rr
@@ -820,7 +827,13 @@ class Recorder:
         x0 = int(min(max(round(v.center_px[0]) - half, 0), max(w - _ZOOM_PX, 0)))
         y0 = int(min(max(round(v.center_px[1]) - half, 0), max(h - _ZOOM_PX, 0)))
         crop = np.ascontiguousarray(image[y0:y0 + _ZOOM_PX, x0:x0 + _ZOOM_PX])
-        self._log("camera/zoom", rr.Image(crop))
+        if self.config.image_format == "jpeg":
+            import cv2
+
+            ok, buf = cv2.imencode(".jpg", crop, [cv2.IMWRITE_JPEG_QUALITY, max(self.config.jpeg_quality, 90)])
+            self._log("camera/zoom", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
+        else:
+            self._log("camera/zoom", rr.Image(crop))
         c = [[v.center_px[0] - x0 + 0.5, v.center_px[1] - y0 + 0.5]]
         pts, colors, labels = list(c), [_CENTER_COLOR], ["mark"]
         if target is not None:
@@ -828,7 +841,10 @@ class Recorder:
             colors.append(_TARGET_COLOR)
             labels.append("target")
         # one entity for both points: fewer chunks
-        self._log("camera/zoom/marks", rr.Points2D(pts, radii=rr.Radius.ui_points(5.0), colors=colors, labels=labels))
+        self._log("camera/zoom/marks", rr.Points2D(pts, radii=rr.Radius.ui_points(4.0), colors=colors))
+        if math.isfinite(v.radius_px) and v.radius_px > 0:
+            self._log("camera/zoom/circle", rr.Ellipses2D(centers=c, half_sizes=[[v.radius_px, v.radius_px]],
+                                                          colors=[_CIRCLE_COLOR], line_radii=rr.Radius.ui_points(1.0)))
 
     def _write_mark(self, v: VisionRecord) -> None:
         """The mark's centre and, when the vision kept them, the final pass's edge points (fit
@@ -930,19 +946,17 @@ class Recorder:
                 volts = sorted(steps)
                 self._log(f"calibration/characterize/mean_step_um/{axis}",
                           rr.BarChart([float(np.mean(steps[v])) for v in volts], abscissa=volts,
-                                      color=X_COLOR if axis == "x" else Y_COLOR))
+                                      widths=[0.04] * len(volts), color=X_COLOR if axis == "x" else Y_COLOR))
                 latest = steps[c.latest[axis]]
                 if len(latest) >= 2:
                     counts, edges = np.histogram(latest, bins=min(20, max(5, len(latest) // 3)))
                     self._log(f"calibration/characterize/histogram/{axis}",
                               rr.BarChart(counts.astype(np.float64), abscissa=(edges[:-1] + edges[1:]) / 2,
-                                          color=X_COLOR if axis == "x" else Y_COLOR))
+                                          widths=np.diff(edges) * 0.9, color=X_COLOR if axis == "x" else Y_COLOR))
         if c.points:
             pos = np.asarray([p for p, _ in c.points], dtype=np.float64)
             self._log("calibration/identify/pattern", rr.Points2D(pos, radii=rr.Radius.ui_points(4.0),
                                                                   colors=[(188, 189, 34)]))
-            self._log("calibration/identify/pattern/path", rr.LineStrips2D([pos], radii=rr.Radius.ui_points(1.0),
-                                                                           colors=[(150, 150, 150)]))
 
     def _write_identification_fit(self) -> None:
         """After an identification: a least-squares fit of the mark (px) to the stage position
@@ -957,7 +971,7 @@ class Recorder:
         design = np.column_stack([pos, np.ones(len(pos))])
         coef, *_ = np.linalg.lstsq(design, px, rcond=None)
         res = px - design @ coef
-        self._log("calibration/identify/residuals", rr.Arrows2D(origins=pos, vectors=res * 1000.0,
+        self._log("calibration/identify/residuals", rr.Arrows2D(origins=pos, vectors=res * 200.0,
                                                                 colors=[_CENTER_COLOR]))
         self._log("calibration/identify/residuals/points", rr.Points2D(pos, radii=rr.Radius.ui_points(3.0),
                                                                        colors=[(188, 189, 34)]))

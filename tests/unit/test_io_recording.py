@@ -164,7 +164,8 @@ def test_ticks_round_trip(tmp_path, verify_rrd):
 
     # images at the configured rate, decodable JPEG of the frame's size
     images = rows["camera/image"]
-    assert [r["tick"] for r in images] == list(range(0, n, every))
+    # every n-th frame, counted again from the first frame after the mode change at tick 10
+    assert [r["tick"] for r in images] == [*range(0, 10, every), *range(10, n, every)], [r["tick"] for r in images]
     assert rec.images == len(images)
     jpeg = np.frombuffer(bytes(images[0]["EncodedImage:blob"][0]), np.uint8)
     decoded = cv2.imdecode(jpeg, cv2.IMREAD_GRAYSCALE)
