@@ -30,6 +30,11 @@ PRIORITIES = {"critical": 2, "error": 3, "fault": 3, "warn": 4, "warning": 4, "n
               "debug": 7}
 
 
+def status_text(station: str, mode: str, fault: str = "") -> str:
+    """The ``STATUS=`` line for a mode: ``station sim1: aligning``, ``station sim1: fault (stall)``."""
+    return f"station {station}: {mode}" + (f" ({fault})" if fault else "")
+
+
 def journal_stdout(stream: TextIO | None = None, environ: dict[str, str] | None = None) -> bool:
     """Whether ``stream`` (stdout) is connected to the journal (``$JOURNAL_STREAM`` = dev:inode)."""
     env = os.environ if environ is None else environ

@@ -37,6 +37,9 @@ def test_status_line_for_systemctl(tmp_path) -> None:
         srv.bind(path)
         srv.settimeout(5.0)
         n = Notifier(path)
+        from daemon.io.systemd import status_text
+
+        assert status_text("sim1", "fault", "stall") == "station sim1: fault (stall)"
         n.status("mode aligning:\nto target (400.0, 240.0) px")
         assert srv.recv(1024) == b"STATUS=mode aligning: to target (400.0, 240.0) px"
         n.close()
