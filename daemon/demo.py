@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import tempfile
@@ -78,7 +79,17 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
     session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{daemon_port}", f"tcp/127.0.0.1:{stage_port}")))
     ctl = Station(session, "sim1", f"tcp/127.0.0.1:{daemon_port}")
     truth = StageClient(session, "sim1", src="demo-observer", subscribe_frames=False, subscribe_truth=True)
-    printer = progress if progress is not None else ProgressPrinter(sys.stdout)
+    shown = progress if progress is not None else ProgressPrinter(sys.stdout)
+
+    def printer(p) -> None:
+        # a process that died mid-procedure would otherwise leave us waiting for a result
+        for name, proc in (("daemon", daemon), ("stage", stage)):
+            if proc.poll() is not None:
+                raise NanoalignError(f"the {name} process ended (exit {proc.returncode}) during {p.mode}")
+        shown(p)
+
+    printer.end = getattr(shown, "end", lambda: None)  # type: ignore[attr-defined]
+    previous_term = signal.signal(signal.SIGTERM, _interrupt) if _main_thread() else None
     a_true = np.asarray(paper.TABLE4_CASE_I)
     rc = 1
     try:
@@ -149,7 +160,20 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
             print(f"demo: Rerun recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB); open it with "
                   f"`rerun {rrd}` (viewer {_viewer_version()}, as in the README)")
         print(f"demo: done in {time.monotonic() - t_start:.1f} s")
+        if previous_term is not None:
+            signal.signal(signal.SIGTERM, previous_term)
     return rc
+
+
+def _interrupt(signum: int, _frame: object) -> None:
+    # SIGTERM ends the demo like Ctrl-C: both processes stopped, the recording closed and named
+    raise KeyboardInterrupt
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 def _end(printer) -> None:

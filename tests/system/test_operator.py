@@ -121,3 +121,32 @@ def test_the_documented_client_example_runs(daemon_port: int, tmp_path: Path) ->
     assert "sim1: idle" in out.stdout
     assert re.search(r"aligned in \d+ pulses; residual [+-]\d+\.\d, [+-]\d+\.\d nm", out.stdout), out.stdout
     assert time.monotonic() - t0 < 120
+
+
+def test_ctrl_c_in_the_demo_stops_cleanly_and_names_the_recording(tmp_path: Path) -> None:
+    import os
+    import signal
+
+    # Ctrl-C in a terminal sends SIGINT to the whole foreground process group: the demo and its
+    # two children. A new session stands for that group here.
+    p = subprocess.Popen([sys.executable, "-m", "daemon.cli", "demo", "--workdir", str(tmp_path)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    lines = []
+    try:
+        assert p.stdout is not None
+        for line in p.stdout:  # the demo prints a progress line a second while identifying
+            lines.append(line)
+            if line.strip().startswith("identifying"):
+                os.killpg(p.pid, signal.SIGINT)
+                break
+        lines += p.stdout.readlines()
+        assert p.wait(timeout=60) == 130
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        p.stdout.close()
+    out = "".join(lines)
+    assert "Traceback" not in out and "demo: interrupted" in out
+    assert f"Rerun recording {tmp_path / 'demo.rrd'}" in out and "daemon stopped" in out
