@@ -143,7 +143,11 @@ class Supervisor:
         if gone is not None:
             return gone
         if frame_age_s is not None and frame_age_s > self.faults.frame_timeout_s:
-            return Fault(f"camera frames lost (none for {frame_age_s:.2f} s)")
+            age_s = (now_wall_ns - state.stamp_ns) * 1e-9
+            if age_s > self.faults.stage_timeout_s / 2:  # states stopped too: the whole process is stuck
+                return Fault(f"stage not responding (no state for {age_s:.2f} s and no frame for {frame_age_s:.2f} s "
+                             f"while its liveliness token is still there: the stage process is hung or overloaded)")
+            return Fault(f"camera frames lost (none for {frame_age_s:.2f} s; the stage's states still arrive)")
         confirmed = False
         if self.pending is not None:
             p = self.pending

@@ -105,7 +105,9 @@ def test_stage_faults_and_limits(change, word) -> None:
 def test_frames_lost_only_counts_when_the_camera_is_needed() -> None:
     sup = Supervisor(FaultConfig(frame_timeout_s=0.5))
     assert _check(sup, frame_age=None) == Ready()
-    assert _check(sup, frame_age=0.6) == Fault("camera frames lost (none for 0.60 s)")
+    assert _check(sup, frame_age=0.6).reason.startswith("camera frames lost (none for 0.60 s")
+    frozen = _check(sup, State(stamp_ns=int(9.7 * NS)), frame_age=0.6)  # states stopped as well
+    assert frozen.reason.startswith("stage not responding (no state for 0.30 s and no frame for 0.60 s")
 
 
 def test_a_frame_is_evidence_once_and_only_after_the_confirming_state() -> None:
