@@ -152,7 +152,7 @@ def state_directory(config: DaemonConfig, environ: Mapping[str, str] | None = No
 
 def resolve_state_paths(config: DaemonConfig, environ: Mapping[str, str] | None = None,
                         create: bool = True) -> DaemonConfig:
-    """The config with its calibration files as absolute paths in the state directory
+    """The config with its calibration files and audit log as absolute paths in the state directory
     (absolute names stay as they are; an empty name stays empty). Creates the directory."""
     d = state_directory(config, environ)
     if create:
@@ -166,7 +166,8 @@ def resolve_state_paths(config: DaemonConfig, environ: Mapping[str, str] | None 
         return str(name and (Path(name).expanduser() if Path(name).expanduser().is_absolute() else d / name))
 
     return replace(config, calibration=replace(cal, state_dir=str(d), matrix_file=place(cal.matrix_file),
-                                               characterization_file=place(cal.characterization_file)))
+                                               characterization_file=place(cal.characterization_file)),
+                   audit=replace(config.audit, file=place(config.audit.file)))
 
 
 def load_daemon_config(source: Mapping[str, Any] | str | Path | None = None,
