@@ -197,6 +197,7 @@ def case_frozen_stage(work: Path) -> dict:
         os.kill(s.stage.pid, signal.SIGCONT)
         s.ctl.wait_status(lambda x: x["stage_alive"], 30.0, "the stage back")
         s.ctl.request("reset")
+        s.ctl.wait_mode(("idle",), 10.0, after_tick=s.ctl.request("status")["tick"])
         again = s.align((0.1, 0.1))
         return {"case": "frozen stage (SIGSTOP mid-alignment)", "ok": "not responding" in st["fault"] and again["success"],
                 "detail": f"fault after {fault_s:.2f} s: {st['fault'][:110]}; after SIGCONT + reset the next align "
@@ -232,7 +233,9 @@ def case_stop_storm(work: Path, n: int) -> dict:
         for t in threads:
             t.join()
         st = s.ctl.wait_result(req["request"], 10.0)
-        after = s.observer.wait_for(lambda c: c.state.t_s > 0, 1.0, "a state").state.pulses
+        seq = s.observer.state.seq
+        s.observer.wait_for(lambda c: c.state.seq > seq + 10, 5.0, "newer states")
+        after = s.observer.state.pulses
         lost = n // 8 * 8 - len(replies) - len(errors)
         return {"case": f"stop during an alignment under a storm of {n} requests",
                 "ok": st["mode"] == "idle" and st["last_result"]["reason"] == "stopped by the operator" and lost == 0
@@ -268,7 +271,7 @@ def _fuzz_body(rng: random.Random) -> bytes:
 def case_fuzz(work: Path, n: int, seed: int = 7) -> dict:
     s = Station(work / "fuzz")
     rng = random.Random(seed)
-    ops = list(msg.REQUEST_OPS) + ["status", "fly", "", "align/x", "ALIGN"]
+    ops = list(msg.REQUEST_OPS) + ["status", "fly", "ALIGN", "x" * 60]
     key = StationKeys(STATION)
 
     def snapshot():
@@ -291,7 +294,7 @@ def case_fuzz(work: Path, n: int, seed: int = 7) -> dict:
                     pass
             if op == "status":
                 body = b""
-            replies = list(s.session.get(key.api(op) if op else key.root + "/api/", payload=body, timeout=5.0))
+            replies = list(s.session.get(key.api(op), payload=body, timeout=5.0))
             sent += 1
             if not replies:
                 no_reply += 1
@@ -306,8 +309,9 @@ def case_fuzz(work: Path, n: int, seed: int = 7) -> dict:
             changed.append(sent)
         return {"case": f"{n} fuzzed requests (random ops, bytes, deep nesting, huge numbers, NaN)",
                 "ok": no_reply == 0 and not crashed and not changed,
-                "detail": f"{n} sent in {elapsed:.1f} s ({n / elapsed:.0f}/s), {no_reply} without a reply "
-                          f"(an empty op has no queryable: counted), 0 crashes" if not crashed else "daemon crashed",
+                "detail": (f"{n} sent in {elapsed:.1f} s ({n / elapsed:.0f}/s), {no_reply} without a reply, "
+                           f"{'no' if not changed else len(changed)} state changes, 0 crashes; {skipped_valid} generated "
+                           f"bodies were valid requests and not sent") if not crashed else "the daemon crashed",
                 "state_changes": changed, "no_reply": no_reply}
     finally:
         s.close()

@@ -21,7 +21,7 @@ import zenoh
 from daemon.io.keys import StationKeys
 from daemon.errors import NanoalignError
 from daemon.io.audit import AuditLog, sender
-from daemon.io.messages import Status, encode_reply, encode_status, short
+from daemon.io.messages import Status, encode_reply, encode_status
 
 #: queue a request (op, payload, sender) -> the accepted request (its ``.id``), or raise NanoalignError
 Submit = Callable[[str, bytes, str], Any]
@@ -53,7 +53,7 @@ class OperatorEndpoint:
     def _on_query(self, query: zenoh.Query) -> None:
         op = str(query.key_expr).rsplit("/", 1)[-1]
         with query:
-            payload = b""
+            payload, who = b"", {}
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
                 who = _sender(query)
@@ -62,7 +62,7 @@ class OperatorEndpoint:
                 self._refused()
                 ok, body = False, encode_reply(False, error=str(exc))
             except Exception as exc:  # never leave a query without a reply
-                who, ok, body = {}, False, encode_reply(False, error=f"internal error: {short(str(exc), 120)}")
+                ok, body = False, encode_reply(False, error=f"internal error: {str(exc)[:120]}")
             if ok:
                 query.reply(query.key_expr, body)
             else:
