@@ -49,7 +49,7 @@ from daemon.io.messages import (
     encode_daemon_event,
     encode_status,
 )
-from daemon.io.systemd import Notifier
+from daemon.io.systemd import Notifier, log_line, status_text
 from daemon.procedures import (
     AlignProcedure,
     CharacterizeProcedure,
@@ -151,14 +151,16 @@ class Daemon:
 
     def _event(self, level: str, message: str) -> None:
         self._events.append(f"{level}: {message}")
-        # events are rare: one line each for the journal (systemd) or the terminal
-        print(f"nanoalign daemon: {level}: {message}", flush=True)
+        # events are rare: one line each for the journal (with its priority) or the terminal
+        log_line(level, f"nanoalign daemon: {level}: {message}")
         self.ports.endpoint.publish_event(encode_daemon_event(
             Event(level=level, message=message, mode=self.mode, tick=self._tick, stamp_ns=self.ports.wall_ns())))
 
     def _fire(self, event: str, why: str, reason: str = "") -> None:
-        if self.modes.fire(event, reason)[0] is not self.modes.mode and event != "fault":
-            self._event("info", f"mode {self.modes.mode}: {why}")
+        if self.modes.fire(event, reason)[0] is not self.modes.mode or event == "fault":
+            self.ports.notifier.status(status_text(self.config.station, self.mode, self.fault_reason))
+            self._event(*(("error", f"fault: {reason}; stage commanded to 0 V") if event == "fault"
+                          else ("info", f"mode {self.modes.mode}: {why}")))
 
     def fault(self, reason: str, result: dict[str, Any] | None = None) -> None:
         """Drive 0 V, latch ``fault`` with its reason and say so; a running procedure ends with
@@ -168,7 +170,6 @@ class Daemon:
             self._end({"success": False, "reason": reason, **(result or {})}, None)
         self._supervisor.clear(self.ports.clock())
         self._fire("fault", reason, reason)
-        self._event("error", f"fault: {reason}; stage commanded to 0 V")
 
     def _end(self, result: dict[str, Any], event: tuple[str, str] | None) -> None:
         """End the running procedure with ``result`` (its op the verb, tagged with its request)."""
