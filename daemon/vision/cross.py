@@ -13,6 +13,7 @@ Coordinates: (x = column, y = row) px, pixel centres at integers.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -106,7 +107,7 @@ def _first_lines(
         half = 0.5 * mass * dt / q0
         width = 0.25 * dt * np.count_nonzero(np.abs(q / q0[:, None] - 0.5) < 0.34, axis=1)
     ok = inside & np.isfinite(t_c) & (mass > 0) & (q0 > 0)
-    ok &= np.abs(t_c) < hw
+    ok &= np.abs(t_c) < max(hw, float(across[-1]) - hw - 1.0)  # the bar whole inside the window
     out = []
     for bar in (0, 1):
         sl = slice(bar * n, (bar + 1) * n)
@@ -569,6 +570,17 @@ def _line_covariance(line: _BarLine, sigma2: float, step_px: float) -> np.ndarra
     return cov_ab * max(excess, 1.0)
 
 
+def _line_crossing(geo: _CrossGeometry, ab: list[tuple[float, float]]) -> np.ndarray:
+    """Where the lines t = a_i + b_i s (s along ``geo.axes[i]``, t along ``geo.normals[i]``,
+    from ``geo.c0``) cross (full-resolution px)."""
+    (u0, u1), (v0, v1) = geo.axes, geo.normals
+    (a0, b0), (a1, b1) = ab
+    d0, d1 = u0 + b0 * v0, u1 + b1 * v1
+    r = a1 * v1 - a0 * v0
+    s0 = (r[0] * -d1[1] + d1[0] * r[1]) / (d0[0] * -d1[1] + d1[0] * d0[1])
+    return geo.c0 + s0 * u0 + (a0 + b0 * s0) * v0
+
+
 def _crossing(geo: _CrossGeometry, lines: list[_BarLine], covs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Where the two centre lines cross (full-resolution px) and its 2x2 covariance (the
     Jacobian of the crossing in the four line parameters, by central differences)."""
@@ -610,6 +622,14 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
     first = _first_pass(geo, cfg)
     if isinstance(first, str):
         return miss(first)
+    # the coarse centre slides along an arm that is cut or covered: when the first lines cross
+    # more than a pixel away from it, place the profiles again from their crossing
+    cross0 = _line_crossing(geo, [(f[0], f[1]) for f in first])
+    if np.all(np.isfinite(cross0)) and float(np.hypot(*(cross0 - geo.c0))) > 1.0:
+        moved = dataclasses.replace(geo, c0=cross0, cr=cross0 - geo.origin)
+        again = _first_pass(moved, cfg)
+        if not isinstance(again, str):
+            geo, first = moved, again
     # the profiles' width includes the pixel box and the interpolation (~0.3 px^2 together)
     width = 0.5 * (first[0][3] + first[1][3])
     sigma = min(max(math.sqrt(max(width * width - 0.3, 0.0)), 0.15), _MAX_SIGMA_PX)
