@@ -503,90 +503,74 @@ per repetition, then the median (range in brackets).
 """
 
 SECTION_TAIL = """
-What the figures say (100 frames per condition, the run above):
-- No failures, no wrong answers: every frame's centre is within 0.07 px of the truth.
-- Circles: RMS error 1.1-1.5x the Cramér-Rao bound wherever noise dominates (read noise 2-10,
-  blur, contrast 20, bright, uneven light); dust 1.8x and partial marks 1.5x (fewer clean edge
-  points than the bound's model assumes). "clean" is 0.0008 px: the pipeline's own systematic
-  floor (interpolation, the logistic edge model), far below any other condition.
-- Short of the targets: over all circle conditions the RMS is 0.012 px, not 0.010, and
-  "contrast 20" is 0.031 px, above 0.02 px — but its bound is 0.027 px: with the camera's
-  default noise (read 2 + shot) no unbiased estimator reaches 0.02 px on a 20-grey-level edge.
-  Read noise 10 (0.018 px, bound 0.015 px) is the other one above 0.01 px.
-- The covariance: e·Σ⁻¹·e is 1.84-2.20 on the circle conditions without dust in
-  the run above except "bright" (2.43), and 2.86 with dust (dust the rejection keeps biases a few
-  frames more than the scatter shows). With 100 frames the mean of a chi-square with 2
-  degrees of freedom scatters by ±0.2 (±10 %) by itself; over 400 frames per condition on two
-  other seeds it is 1.9-2.2 (seed 11) and 1.65-1.9 (seed 23) on every circle condition, dust
-  2.1 and 2.0, clean 2.35-2.45 (before: 2.05-2.4 on seed 11, dust 2.25). Repeated frames at one
-  position put the reported variance within 0.8-1.08x of the measured one.
-- Time: about 0.95 ms per circle frame on one thread (≤ 2 ms), 0.85-0.98x
-  HOUGH_GRADIENT's time in the same run (given the true radius ±30 % and a 5x5 Gaussian
-  pre-blur; 0.49x at read noise 10, where Hough itself slows down; 0.79-0.93x before the
-  noise-propagated covariance, ~0.03 ms per frame), which is ~100x less
-  accurate and fails on low contrast and heavy noise. It was 1.1-1.3 ms and 1.0-1.2x Hough
-  before the per-frame calls were cut from ~700 to ~500 (profile of 300 frames): the noise SD
-  from a histogram of the shrunk 8-bit frame instead of a sort, the polarity and the mark's
-  level from two OpenCV images instead of full-frame numpy passes, the lookup table,
-  threshold and inversion as one threshold when no intermediates are kept, two robust
-  background iterations instead of three (the third moved no centre by more than 0.002 px),
-  spoke sample positions from one cached-geometry matrix product, the area-balance edges and
-  the Kåsa fit each from one product of moments, the edge model's width iterations solving
-  only for the three coefficients they use, and no Gauss-Newton polish of the first pass's
-  circle (it only places the model pass's windows). Not yet 0.8x everywhere (0.84-0.86x on
-  most conditions, dust 0.93x, partial marks 0.89x; run-to-run scatter on this shared machine
-  is about ±0.05): what is left is still per-call overhead (~500 calls), spread over the
-  background fit (~0.07 ms), the edge model (~0.09 ms), the two spoke samplings (~0.09 ms,
-  mostly cv2.remap) and the robust circle fits (~0.08 ms).
-- How the covariance is made (it was 2.2-2.6, dust 3.0, before): each spoke's edge radius is a
-  linear function of its samples (the edge model's shared least-squares solve), and each sample
-  a bilinear mixture of pixels, so two samples d apart covary by sigma^2 K(d), K the triangle
-  kernel's autocorrelation averaged over sub-pixel position and direction (K(0) = 4/9). That
-  gives each edge's variance, the correlation of neighbouring spokes (they share pixels on the
-  window's inner side) and, through tr((I - H) K), what the profiles' misfits say about the
-  pixel noise sigma^2: the samples' sharing of pixels makes the misfit-based noise per sample
-  ~2/3 of what the edge estimate sees, the factor that a per-spoke misfit variance was missing
-  (0.63x). sigma^2 is pooled over all inlier profiles (thousands of degrees of freedom instead
-  of a few hundred residuals, so it does not fluctuate from frame to frame), after removing the
-  misfit common to all spokes in proportion to their contrast (the logistic model's own shape
-  error, which otherwise makes "clean" and blur 3 pessimistic). The centre's covariance is the
-  circle fit's sandwich; it is scaled up only when the edge points scatter more than this
-  predicts (dust kept by the rejection). Still approximate: the kernel is averaged over
-  sub-pixel positions (the true variance varies with the position by a few per cent), shot
-  noise enters as one pooled level, the first pass's leak (~3 % of the variance) and the
-  sub-pixel systematic floor (~0.001 px, which adds ~0.1-0.2 to e·Σ⁻¹·e at read noise 2) are
-  not modelled. Cost: ~0.03 ms per frame more than the residual-based covariance.
-- Crosses: 0.0040 px (default camera) and 0.0129 px (noise 5, blur 2), 1.2-1.3x their bound
-  (before: 0.0117 and 0.0231 px, 2.4-3.5x, with the centroid of each profile across a bar,
-  which weighs the noise of the whole window). Each bar is now measured from the pixels
-  themselves: one pixel column (row) per profile across an arm, away from the crossing and the
-  bar's end by 1 px + 2 edge widths, fitted by least squares with a two-edge model (the
-  Gaussian-blurred bar integrated over the pixel's box, exact for a bar along a pixel axis;
-  level, illumination slope, contrast and offset per profile, half-width and edge width per
-  bar), Gauss-Newton with one design per distinct sub-pixel shift; a robust line through the
-  profiles' centres weighted by their variances; the centre where the two lines cross. The
-  centroid pass remains only to place the profiles. Fitting interpolated samples with the
-  circle's logistic step instead left a pixel-locking bias that does not average out along a
-  bar parallel to the pixels (0.002 px at blur 1, 0.018 px at blur 0.3); with the pixel model
-  the noise-free floor is 0.0013-0.002 px for blur 0.2-1.5 (at blur 0.3 with the default
-  noise, 30 frames: 0.0026 px, the centroid 0.012 px). Bars more than ~11 degrees off the pixel axes are profiled along their normal by
-  interpolation instead (the sub-pixel phase then varies along the bar and the bias averages
-  out), with the samples' shared pixels in the covariance. On rotated crosses (0-44 degrees,
-  read noise 2, 8 frames per angle, rendered by 4 x 4 sub-sampling; not in the table) the
-  error is 0.0024-0.0041 px (before 0.0066-0.0103 px), 0.001 px without noise; over 25
-  frames at 3 and at 30 degrees e·Σ⁻¹·e is 1.7 and 1.1 (the interpolated profiles' covariance
-  errs on the safe side; 8 frames per angle scatter too much to say more).
-  The covariance is the pixel noise pooled from the profiles' misfits, propagated through each
-  profile's fit, the line fits and the crossing (neighbouring pixel profiles share no pixels),
-  scaled up when the centres scatter about their line more than predicted: e·Σ⁻¹·e 1.86 and
-  2.08 here (2.54 and 2.72 before), 1.9 and 2.1 over 150 frames on another seed. Time
-  1.72-1.79 ms, 2.05-2.23x HOUGH_GRADIENT (1.47 ms and 1.85x before): the coarse search
-  (~0.45 ms) and some 30 numpy calls per Gauss-Newton iteration, not the arithmetic.
-  Not reached: 1.2-1.3x is where the circles are, not the bound: the crossing, the bar ends
-  (whose edges the bound counts too) and the profiles' far tails are left out; and the cross's
-  reported "radius" (half arm length, from the coarse outline) is still only good to ~1.5 px.
-- The Otsu baselines are 4-20x less accurate and fail outright under uneven light, low
-  contrast and partial marks; HOUGH_GRADIENT_ALT is both slower and less accurate than HOUGH_GRADIENT.
+What the figures say (100 frames per condition, the run above; the accuracy figures are
+deterministic for the seed, the times are not: the 2-core machine ran at a load average of
+7–12 during this run, so the ms figures are inflated and only the same-run ratios mean much):
+- **Failures: none** on any circle condition of either model where at least 55 % of the
+  circumference is visible: radius 8–250 px (the coarse region only seeds the fit; the radius
+  limits apply to the fitted circle), 20–45 % of the circumference outside the frame, 10–25 %
+  covered by a straight strip at any level, dust and a scratch, contrast 20, either polarity,
+  vignetting 0.6 with a 30 % gradient, 12-bit frames in uint16, shot noise at 1500 e⁻. Mostly
+  outside (55–70 % out): refused on every frame, "the mark is mostly outside the frame (30–45 %
+  of its edge inside; min_coverage 0.5)". Before this work the independent set's failures were
+  13 %, and partial/covered marks were 0.06–0.1 px RMS.
+- **Against each model's own Cramér–Rao bound**: simulated camera 1.02–1.35× on every circle
+  condition ("clean" 1.88× is the 8-bit rounding alone, 0.0008 px); independent model
+  1.15–1.45× on every circle condition (target ≤ 1.5×: met); partial 20–40 % 1.18× and
+  40–45 % 1.40×, occluded 10–25 % 1.44× (target ≤ 2×: met). The two models agree within
+  ~0.2 in the ratio on the conditions they share (noise, blur/defocus, contrast 20, bright,
+  uneven light, dust, partial), so nothing here is tuned to one camera.
+- **Overall RMS**: independent model, circles: **0.0059 px** (target ≤ 0.007: met). Simulated
+  camera, circles: 0.0106 px — not met, and no estimator could: "contrast 20" (0.0274 px) and
+  "read noise 10" (0.0161 px) sit at 1.01× and 1.09× of their own bounds (0.027 and 0.015 px);
+  the other ten circle conditions together are 0.0058 px.
+- **Covariance**: e·Σ⁻¹·e 1.54–2.29 on the simulated camera's circles, 1.76–2.55 on the
+  independent model's (bright 2.55 and 12-bit 2.51 just above 2.5; the mean of 100 χ²(2) draws
+  scatters by ±0.2 by itself). A shorter arc gets a larger covariance, and an honest one: the
+  sandwich runs over the used spokes only (partial 40–45 %: 2.24; the unit test
+  `test_coverage_and_covariance_grow_with_a_shorter_arc` checks the growth and the scatter).
+- **Crosses**: 1.16–1.19× their bound on the simulated camera, 1.33× on the independent model,
+  a cross with 20–50 % of an arm outside the frame 1.43× (0 failures; profiles leaving the
+  frame are left out, the profiles placed again from the first lines' crossing). **Not
+  reached**: a cross with an arm covered by a bright strip: 12 % refused because the strip
+  (brighter than the mask, across the whole frame) then outweighs the cross and is taken as a
+  bright mark ("half-length 384 px is outside [8, 260] px"; `polarity = "dark"` in the config
+  avoids it), and 0.071 px RMS on the rest: where the strip's edge passes within ~0.4 arm
+  lengths of the crossing it lies inside the other bar's profiles, parallel to that bar, and
+  shifts all of them alike, so no per-profile test sees it (with 5 px windows instead of 14 the
+  worst frames drop from ~0.16 to ~0.06 px; a profile model that stops at a second edge is
+  what is missing).
+- **Speed — not reached.** Paper-size hole (radius 53 px): 1.24 ms (simulated camera, read
+  noise 2) and 1.30 ms (independent model), about 1.0× HOUGH_GRADIENT's time in the same run
+  (0.86–1.29× over the circle conditions; target ≤ 1.0 ms and ≤ 0.5× Hough). Radius 200 px:
+  1.93 ms, 0.50× Hough (target ≤ 2 ms: met in this run; ≤ 0.5× Hough: at the limit);
+  radius 230–250: 1.96 ms, 0.36×. Crosses 2.1–2.3 ms on the simulated camera, 4–8 ms on the
+  independent model's slightly rotated crosses (Hough finds no circle there and returns early,
+  so its ratio means nothing). The robustness costs about 20 %: on 100 simulated-camera
+  frames (radius 53 px), the fastest of 6 alternating runs of the code before this work and of
+  this code took 1.23 and 1.47 ms under the same load (0.90–0.97 ms before on the idle machine;
+  mostly the wider windows: 39 samples per spoke instead of 27). HoughCircles is ~100× less
+  accurate on every condition and fails on low contrast, heavy noise and large radii.
+- What the independent model found, and what fixed it: the illumination surface was fitted to
+  all blocks but the extreme tenth, so a mark covering a third of the frame pulled it into a
+  bowl and flipped the polarity (radius ≥ 180 px: refused); it now starts on the frame's outer
+  ring of blocks near their median. A straight structure merged with the mark bent the seed
+  circle; the seed is now RANSAC on the outline (triples near and far along it) when the Kåsa
+  circle does not fit every outline pixel, and an edge search along the spokes takes over when
+  the first pass finds the edge on too few spokes. Next to a covered stretch the cover's own
+  blurred edge leaned into the profiles (0.08 px bias at 34 px radius): a guard band of
+  1 px + 2 edge widths now sits beside every rejected run longer than 12 px. The relative step
+  of the edge model came from the coarse region's 90th-percentile level, which vignetting plus
+  a gradient shifts (bias along the gradient, e·Σ⁻¹·e 3.3); it now comes from the first pass's
+  own edge levels (2.15). Windows 14 px + 5 edge widths instead of 8 (the levels pinned down:
+  1.34 → 1.24× at radius 53 on the independent model, 1.57 → 1.38× at defocus 4), small marks'
+  windows reaching 0.8 of the radius inwards instead of 0.5 (radius 8–20: 1.60 → 1.28×),
+  max_spokes 1100 instead of 720 (radius 200: 1.43 → 1.30×). Tried and dropped: fitting a
+  last pass with the edge's own measured profile instead of the logistic step (no gain on
+  the defocus disk: the logistic's shape is not what limits it).
+- The Otsu baselines are 4–20× less accurate and fail outright under uneven light, low
+  contrast, partial and covered marks and small radii; HOUGH_GRADIENT_ALT is both slower and
+  less accurate than HOUGH_GRADIENT.
 """
 
 if __name__ == "__main__":
