@@ -3,18 +3,22 @@
 Coordinates: (x = column, y = row) in full-resolution pixels, pixel centres at integers
 (OpenCV's convention): the centre of a 768 x 494 frame is (383.5, 246.5).
 
-The circle pipeline:
-1. coarse search on the shrunk frame (``pipeline.coarse_search``: illumination, lookup table,
-   threshold, inversion, morphology, components) and a Kåsa fit to the region's outline;
-2. first spoke pass from that centre: wide windows, area-balance edges, a first estimate of the
-   edge width, robust geometric fit;
-3. model passes, each from the previous pass's circle: wide windows, per-spoke model fits
-   linearised about the predicted edge (``edges.edges_linearised``), rejection of spokes whose
-   profile does not look like an edge (dust), robust geometric fit; the last pass uses all the
-   spokes, the earlier ones a quarter of them;
+The circle pipeline (docs/vision.md has the details and the reasons):
+1. any frame to grey levels (``frame.as_grey``); coarse search on the shrunk frame
+   (``pipeline.coarse_search``); when several regions stand out, the one circular region; the
+   seed circle from its outline (Kåsa, or RANSAC when part of the outline is not on one circle).
+   The radius limits apply to the fitted circle, never to the seed;
+2. first spoke pass from the seed (wide windows, area-balance edges, a first edge width, a
+   robust linear fit); when it finds the edge on too few spokes, an edge search over a wide
+   range of radii and the first pass again;
+3. model passes from the previous circle: per-spoke edge models linearised about the predicted
+   edge (``edges.edges_linearised``), the spokes whose profile is not a clean edge of this mark
+   left out (outside the frame, another step height, a bent profile, an edge off the others',
+   beside a covered stretch), a robust geometric fit of the visible arc; repeated when it moved
+   the circle by more than a fraction of the edge width;
 4. the covariance from the pixel noise (measured from the profiles' misfits) propagated
-   through each spoke's edge estimator and the circle fit, with the interpolation's sharing
-   of pixels between samples and between neighbouring spokes (``_centre_covariance``).
+   through each spoke's edge estimator and the circle fit over the used spokes
+   (``_centre_covariance``): a shorter arc gets a larger covariance.
 
 Every way of failing returns ``found=False`` with a reason; nothing raises for a bad frame.
 """
