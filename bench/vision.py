@@ -531,15 +531,16 @@ deterministic for the seed, the times are not: the 2-core machine ran at a load 
   `test_coverage_and_covariance_grow_with_a_shorter_arc` checks the growth and the scatter).
 - **Crosses**: 1.16–1.19× their bound on the simulated camera, 1.33× on the independent model,
   a cross with 20–50 % of an arm outside the frame 1.43× (0 failures; profiles leaving the
-  frame are left out, the profiles placed again from the first lines' crossing). **Not
-  reached**: a cross with an arm covered by a bright strip: 12 % refused because the strip
-  (brighter than the mask, across the whole frame) then outweighs the cross and is taken as a
-  bright mark ("half-length 384 px is outside [8, 260] px"; `polarity = "dark"` in the config
-  avoids it), and 0.071 px RMS on the rest: where the strip's edge passes within ~0.4 arm
-  lengths of the crossing it lies inside the other bar's profiles, parallel to that bar, and
-  shifts all of them alike, so no per-profile test sees it (with 5 px windows instead of 14 the
-  worst frames drop from ~0.16 to ~0.06 px; a profile model that stops at a second edge is
-  what is missing).
+  frame are left out, the profiles placed again from the first lines' crossing). A cross with
+  an arm covered by a bright strip (†): 0 failures now (the strip, brighter than the mask and
+  across the whole frame, could outweigh the cross in the automatic polarity and be taken as a
+  bright mark: 12 % were refused; the other polarity is now tried when the first gives no
+  cross), but **not within its target**: 0.0208 px RMS, 7.2× its bound, e·Σ⁻¹·e 5.0. Where
+  the strip's edge passes within ~0.4 arm lengths of the crossing it runs through the other
+  bar's profiles, parallel to that bar, and shifts them all alike; when that bar's profiles
+  misfit 1.5× more than the other's both are measured again with narrow windows (0.071 →
+  0.021 px), which leaves a bias of up to 0.14 px on the worst frames. A bar model that stops
+  at a second edge is what is missing.
 - **Speed — not reached.** Paper-size hole (radius 53 px): 1.24 ms (simulated camera, read
   noise 2) and 1.30 ms (independent model), about 1.0× HOUGH_GRADIENT's time in the same run
   (0.86–1.29× over the circle conditions; target ≤ 1.0 ms and ≤ 0.5× Hough). Radius 200 px:

@@ -44,6 +44,10 @@ _MAX_SIGMA_PX = 6.0
 # A profile's bar contrast must lie within these factors of the bar's median (a cover over
 # the arm removes the bar from the profile, or dims it).
 _CONTRAST_RANGE = (0.7, 1.5)
+# When one bar's median profile misfit exceeds the other's by this factor, both are measured
+# again with windows reaching this far beyond the bars' edges (px, plus the edge widths).
+_MISFIT_RATIO = 1.5
+_NARROW_WINDOW_PX = 3.0
 # A bar needs at least this many profiles across it.
 _MIN_PROFILES = 8
 # A profile whose misfit exceeds this multiple of the median misfit is not a clean bar.
@@ -474,15 +478,19 @@ def _first_pass(geo: _CrossGeometry, cfg: VisionConfig) -> list[tuple[float, flo
 
 
 def _model_profiles(
-    geo: _CrossGeometry, first: list[tuple[float, float, float, float]], sigma: float, cfg: VisionConfig
+    geo: _CrossGeometry, first: list[tuple[float, float, float, float]], sigma: float, cfg: VisionConfig,
+    window_px: float | None = None,
 ) -> tuple[list[_PixelProfiles], list[float], np.ndarray | None] | str:
     """Profiles across each bar about the first lines: pixel columns (rows), or interpolated
-    along the normal for a bar far from the pixel axes. Returns the profiles, the bars'
-    starting half-widths and the samples' noise kernels (None for pixels), or a reason."""
+    along the normal for a bar far from the pixel axes, reaching ``window_px`` (default
+    ``edge_window_px``) plus ``edge_window_sigmas`` edge widths beyond the bar's edges.
+    Returns the profiles, the bars' starting half-widths and the samples' noise kernels (None
+    for pixels), or a reason."""
     step = cfg.spoke_step_px
     slope = max(abs(first[0][1]), abs(first[1][1]))
     hws = [min(max(f[2], 1.0), 0.5 * geo.half_len) for f in first]
-    half_t = max(hws) + cfg.edge_window_px + cfg.edge_window_sigmas * sigma
+    window = cfg.edge_window_px if window_px is None else window_px
+    half_t = max(hws) + window + cfg.edge_window_sigmas * sigma
     # a pixel column (row) crosses a bar at the angle theta to its normal, so its pixels reach
     # half_t tan(theta) further along the bar than its centre
     tan_theta = max(abs(math.tan(geo.psi + math.atan(f[1]))) for f in first)
@@ -614,9 +622,15 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
         inter = Intermediates(coarse) if keep_intermediates else None
         return FiducialResult(False, reason, coverage=coverage, mark="cross", intermediates=inter)
 
-    if coarse.region is None:
-        return miss(coarse.reason)
-    geo = _cross_geometry(image, coarse, cfg)
+    geo = _cross_geometry(image, coarse, cfg) if coarse.region is not None else coarse.reason
+    if isinstance(geo, str) and cfg.polarity == "auto" and coarse.polarity in ("dark", "bright"):
+        # a large structure of the other polarity (a bright strip over a dark cross) can
+        # outweigh the cross in the automatic choice: try the other polarity before giving up
+        other = "bright" if coarse.polarity == "dark" else "dark"
+        again = run_coarse_search(image, dataclasses.replace(cfg, polarity=other), keep_intermediates)
+        geo2 = _cross_geometry(image, again, cfg) if again.region is not None else again.reason
+        if not isinstance(geo2, str):
+            coarse, geo = again, geo2
     if isinstance(geo, str):
         return miss(geo)
     first = _first_pass(geo, cfg)
@@ -640,6 +654,16 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
     # the bar level relative to the background, for the illumination gradient's term
     k_rel = 1.0 / (1.0 + relative_step(coarse)) - 1.0
     fit = _fit_bars(profs, hws, sigma, k_rel, kernels)
+    # the pixel noise is the same under both bars: when one bar's profiles misfit far more than
+    # the other's, a straight edge (a cover's, parallel to that bar) runs through its windows
+    # and shifts them all alike; measure again with narrow windows
+    n0 = len(profs[0].pixels)
+    m0, m1 = median(fit.misfit[:n0]), median(fit.misfit[n0:])
+    if max(m0, m1) > _MISFIT_RATIO * max(min(m0, m1), 1e-6):
+        narrow = _model_profiles(geo, first, sigma, cfg, _NARROW_WINDOW_PX)
+        if not isinstance(narrow, str):
+            profs, hws, kernels = narrow
+            fit = _fit_bars(profs, hws, sigma, k_rel, kernels)
     lines = _bar_lines(geo, profs, fit, coarse.contrast, cfg)
     if isinstance(lines, str):
         return miss(lines)
