@@ -13,6 +13,7 @@ Coordinates: (x = column, y = row) px, pixel centres at integers.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -43,6 +44,10 @@ _MAX_SIGMA_PX = 6.0
 # A profile's bar contrast must lie within these factors of the bar's median (a cover over
 # the arm removes the bar from the profile, or dims it).
 _CONTRAST_RANGE = (0.7, 1.5)
+# When one bar's median profile misfit exceeds the other's by this factor, both are measured
+# again with windows reaching this far beyond the bars' edges (px, plus the edge widths).
+_MISFIT_RATIO = 1.5
+_NARROW_WINDOW_PX = 3.0
 # A bar needs at least this many profiles across it.
 _MIN_PROFILES = 8
 # A profile whose misfit exceeds this multiple of the median misfit is not a clean bar.
@@ -106,7 +111,7 @@ def _first_lines(
         half = 0.5 * mass * dt / q0
         width = 0.25 * dt * np.count_nonzero(np.abs(q / q0[:, None] - 0.5) < 0.34, axis=1)
     ok = inside & np.isfinite(t_c) & (mass > 0) & (q0 > 0)
-    ok &= np.abs(t_c) < hw
+    ok &= np.abs(t_c) < max(hw, float(across[-1]) - hw - 1.0)  # the bar whole inside the window
     out = []
     for bar in (0, 1):
         sl = slice(bar * n, (bar + 1) * n)
@@ -473,15 +478,19 @@ def _first_pass(geo: _CrossGeometry, cfg: VisionConfig) -> list[tuple[float, flo
 
 
 def _model_profiles(
-    geo: _CrossGeometry, first: list[tuple[float, float, float, float]], sigma: float, cfg: VisionConfig
+    geo: _CrossGeometry, first: list[tuple[float, float, float, float]], sigma: float, cfg: VisionConfig,
+    window_px: float | None = None,
 ) -> tuple[list[_PixelProfiles], list[float], np.ndarray | None] | str:
     """Profiles across each bar about the first lines: pixel columns (rows), or interpolated
-    along the normal for a bar far from the pixel axes. Returns the profiles, the bars'
-    starting half-widths and the samples' noise kernels (None for pixels), or a reason."""
+    along the normal for a bar far from the pixel axes, reaching ``window_px`` (default
+    ``edge_window_px``) plus ``edge_window_sigmas`` edge widths beyond the bar's edges.
+    Returns the profiles, the bars' starting half-widths and the samples' noise kernels (None
+    for pixels), or a reason."""
     step = cfg.spoke_step_px
     slope = max(abs(first[0][1]), abs(first[1][1]))
     hws = [min(max(f[2], 1.0), 0.5 * geo.half_len) for f in first]
-    half_t = max(hws) + cfg.edge_window_px + cfg.edge_window_sigmas * sigma
+    window = cfg.edge_window_px if window_px is None else window_px
+    half_t = max(hws) + window + cfg.edge_window_sigmas * sigma
     # a pixel column (row) crosses a bar at the angle theta to its normal, so its pixels reach
     # half_t tan(theta) further along the bar than its centre
     tan_theta = max(abs(math.tan(geo.psi + math.atan(f[1]))) for f in first)
@@ -569,6 +578,17 @@ def _line_covariance(line: _BarLine, sigma2: float, step_px: float) -> np.ndarra
     return cov_ab * max(excess, 1.0)
 
 
+def _line_crossing(geo: _CrossGeometry, ab: list[tuple[float, float]]) -> np.ndarray:
+    """Where the lines t = a_i + b_i s (s along ``geo.axes[i]``, t along ``geo.normals[i]``,
+    from ``geo.c0``) cross (full-resolution px)."""
+    (u0, u1), (v0, v1) = geo.axes, geo.normals
+    (a0, b0), (a1, b1) = ab
+    d0, d1 = u0 + b0 * v0, u1 + b1 * v1
+    r = a1 * v1 - a0 * v0
+    s0 = (r[0] * -d1[1] + d1[0] * r[1]) / (d0[0] * -d1[1] + d1[0] * d0[1])
+    return geo.c0 + s0 * u0 + (a0 + b0 * s0) * v0
+
+
 def _crossing(geo: _CrossGeometry, lines: list[_BarLine], covs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Where the two centre lines cross (full-resolution px) and its 2x2 covariance (the
     Jacobian of the crossing in the four line parameters, by central differences)."""
@@ -602,14 +622,28 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
         inter = Intermediates(coarse) if keep_intermediates else None
         return FiducialResult(False, reason, coverage=coverage, mark="cross", intermediates=inter)
 
-    if coarse.region is None:
-        return miss(coarse.reason)
-    geo = _cross_geometry(image, coarse, cfg)
+    geo = _cross_geometry(image, coarse, cfg) if coarse.region is not None else coarse.reason
+    if isinstance(geo, str) and cfg.polarity == "auto" and coarse.polarity in ("dark", "bright"):
+        # a large structure of the other polarity (a bright strip over a dark cross) can
+        # outweigh the cross in the automatic choice: try the other polarity before giving up
+        other = "bright" if coarse.polarity == "dark" else "dark"
+        again = run_coarse_search(image, dataclasses.replace(cfg, polarity=other), keep_intermediates)
+        geo2 = _cross_geometry(image, again, cfg) if again.region is not None else again.reason
+        if not isinstance(geo2, str):
+            coarse, geo = again, geo2
     if isinstance(geo, str):
         return miss(geo)
     first = _first_pass(geo, cfg)
     if isinstance(first, str):
         return miss(first)
+    # the coarse centre slides along an arm that is cut or covered: when the first lines cross
+    # more than a pixel away from it, place the profiles again from their crossing
+    cross0 = _line_crossing(geo, [(f[0], f[1]) for f in first])
+    if np.all(np.isfinite(cross0)) and float(np.hypot(*(cross0 - geo.c0))) > 1.0:
+        moved = dataclasses.replace(geo, c0=cross0, cr=cross0 - geo.origin)
+        again = _first_pass(moved, cfg)
+        if not isinstance(again, str):
+            geo, first = moved, again
     # the profiles' width includes the pixel box and the interpolation (~0.3 px^2 together)
     width = 0.5 * (first[0][3] + first[1][3])
     sigma = min(max(math.sqrt(max(width * width - 0.3, 0.0)), 0.15), _MAX_SIGMA_PX)
@@ -620,6 +654,16 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
     # the bar level relative to the background, for the illumination gradient's term
     k_rel = 1.0 / (1.0 + relative_step(coarse)) - 1.0
     fit = _fit_bars(profs, hws, sigma, k_rel, kernels)
+    # the pixel noise is the same under both bars: when one bar's profiles misfit far more than
+    # the other's, a straight edge (a cover's, parallel to that bar) runs through its windows
+    # and shifts them all alike; measure again with narrow windows
+    n0 = len(profs[0].pixels)
+    m0, m1 = median(fit.misfit[:n0]), median(fit.misfit[n0:])
+    if max(m0, m1) > _MISFIT_RATIO * max(min(m0, m1), 1e-6):
+        narrow = _model_profiles(geo, first, sigma, cfg, _NARROW_WINDOW_PX)
+        if not isinstance(narrow, str):
+            profs, hws, kernels = narrow
+            fit = _fit_bars(profs, hws, sigma, k_rel, kernels)
     lines = _bar_lines(geo, profs, fit, coarse.contrast, cfg)
     if isinstance(lines, str):
         return miss(lines)
