@@ -23,7 +23,7 @@ class VisionRecord:
     radius_px: float
     covariance_px2: tuple[tuple[float, float], tuple[float, float]]
     rms_residual_px: float
-    coverage: float
+    coverage: float  # the fraction of the edge the fit used (visible, clean spokes)
     n_edge_points: int
     elapsed_ms: float  # time vision took in the tick
     #: the final spoke pass's edge points (N, 2) px (x, y), and which of them the fit used (N,)
