@@ -186,7 +186,7 @@ def main() -> None:
         print(f"  rr.Scalars direct   p50 {_fmt(c['rr_scalar_us'])} µs   ratio {c['log_tick_us'][0] / c['rr_scalar_us'][0]:.2f}x")
         t = bench_throughput(args.reps, tmp)
         print("background thread throughput (600 queued ticks until close() has flushed):")
-        for k, label in (("none", "no images"), ("jpeg10", "JPEG q85 every 10th frame"),
+        for k, label in (("none", "no images"), ("jpeg10", "JPEG every 10th frame"),
                          ("raw10", "raw every 10th frame")):
             print(f"  {label:26s} {_fmt(t[k], 0)} ticks/s = {t[k][0] * PERIOD_S:.1f}x the 33 Hz loop, "
                   f"{1e3 / t[k][0]:.2f} ms per tick")

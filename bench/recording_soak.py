@@ -87,13 +87,19 @@ def main() -> None:
         station.wait_status(lambda s: s.mode == "idle" and s.target_px is not None, 60.0)
 
         def aligner() -> None:
+            from daemon.errors import NanoalignError
+
             targets = [(393.5, 240.0), (373.5, 252.0)]
             while not stop.is_set():
-                r = station.align(targets[aligns["n"] % 2], wait=120.0)
-                aligns["n"] += 1
-                aligns["ok"] += bool(r.success)
-                if not r.success:
+                try:
+                    r = station.align(targets[aligns["n"] % 2], wait=120.0)
+                    aligns["n"] += 1
+                    aligns["ok"] += bool(r.success)
+                except NanoalignError as exc:  # a fault on a loaded machine: say so, reset, go on
+                    aligns["faults"] = aligns.get("faults", 0) + 1
+                    print(f"  ({exc}; reset)", flush=True)
                     station.reset()
+                    station.wait_status(lambda s: s.mode == "idle", 30.0)
 
         if args.align:
             threading.Thread(target=aligner, daemon=True).start()
@@ -117,7 +123,8 @@ def main() -> None:
     growth = (last[1] - first[1]) / first[1] * 100.0
     print(f"\nworkdir {work}; {'aligning' if args.align else 'idle'}, recording "
           f"{'off' if args.no_record else 'on'}, {dur_min:.1f} min"
-          + (f", {aligns['n']} alignments ({aligns['ok']} within tolerance)" if args.align else ""))
+          + (f", {aligns['n']} alignments ({aligns['ok']} within tolerance, {aligns.get('faults', 0)} faults)"
+             if args.align else ""))
     print(f"daemon RSS: {samples[0][1]:.1f} MB at start, {first[1]:.1f} MB after the {args.warmup_min:g} min "
           f"warm-up, {last[1]:.1f} MB at the end, max {max(s[1] for s in samples):.1f} MB: "
           f"{growth:+.1f} % over {(last[0] - first[0]) / 60:.1f} min "
