@@ -75,6 +75,10 @@ class TickRecord:
     error_um: tuple[float, float] | None = None  # target - mark through stage_from_image
     estimate_um: tuple[float, float] | None = None  # Kalman estimate of the stage position
     estimate_sd_um: tuple[float, float] | None = None
+    #: where the running positioning drives the stage (µm, scale frame): the position at which
+    #: the camera would see the mark on the target; with error_um it places the camera's view
+    #: of the stage next to the encoder and the Kalman estimate (goal - error)
+    goal_um: tuple[float, float] | None = None
     # decide / act
     command: CommandRecord | None = None
     events: tuple[str, ...] = ()  # human-readable events of this tick (mode changes, faults)

@@ -40,6 +40,8 @@ Entity paths (all numeric series are ``rr.Scalars``; a pair is two instances nam
     control/tolerance_nm            [+tol, -tol] the success band, nm
     control/estimate_um             [x, y] Kalman estimate of the stage position, µm
     control/estimate_sd_nm          [x, y]
+    control/vision_um               [x, y] the camera's view of the stage position: goal - error, µm
+                                    (when the tick carries the positioning's goal_um)
     control/command_v               [x, y] the pulse's voltages, V; control/pulses: pulses sent
     loop/{lateness_ms,busy_ms}, loop/overruns (on change)
     loop/mode                       StateChange on change (a state timeline)
@@ -206,7 +208,8 @@ def default_blueprint(active_tab: int = 0, only: str | None = None) -> Any:
             series("control/error_nm", "error (nm), ±tolerance", ["control/error_nm", "control/tolerance_nm"]),
             series("control/error_nm", "error, last 100 nm (nm)", ["control/error_nm", "control/tolerance_nm"],
                    y_range=(-100.0, 100.0)),
-            series("stage/position_um", "position (µm): encoder, Kalman", ["stage/position_um", "control/estimate_um"]),
+            series("stage/position_um", "position (µm): encoder, Kalman, camera",
+                   ["stage/position_um", "control/estimate_um", "control/vision_um"]),
             series("control/command_v", "pulse voltages (V)", ["control/command_v"]),
             series("control/pulses", "pulses sent"),
             row_shares=[2, 2, 2, 1, 1]),
@@ -679,6 +682,8 @@ class Recorder:
             "stage/position_um": rr.SeriesLines(names=["x encoder", "y encoder"], colors=[X_COLOR, Y_COLOR]),
             "control/estimate_um": rr.SeriesLines(names=["x Kalman", "y Kalman"], colors=[X_LIGHT, Y_LIGHT],
                                                   widths=[1.0, 1.0]),
+            "control/vision_um": rr.SeriesPoints(names=["x camera", "y camera"], colors=[X_COLOR, Y_COLOR],
+                                                 marker_sizes=[2.0, 2.0]),
             "control/error_nm": pair, "control/estimate_sd_nm": pair, "control/command_v": pair,
             "stage/output_v": pair, "vision/center_px": pair, "vision/sd_px": pair,
             "control/tolerance_nm": rr.SeriesLines(names=["+tolerance", "-tolerance"], colors=[_TOL_COLOR] * 2,
@@ -773,6 +778,9 @@ class Recorder:
             add("control/error_nm", r, (r.error_um[0] * 1e3, r.error_um[1] * 1e3))
         if r.estimate_um is not None:
             add("control/estimate_um", r, r.estimate_um)
+        if r.goal_um is not None and r.error_um is not None:
+            # the camera's view of the stage position: the goal minus what is still to go
+            add("control/vision_um", r, (r.goal_um[0] - r.error_um[0], r.goal_um[1] - r.error_um[1]))
         if r.estimate_sd_um is not None:
             add("control/estimate_sd_nm", r, (r.estimate_sd_um[0] * 1e3, r.estimate_sd_um[1] * 1e3))
 

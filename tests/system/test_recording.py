@@ -25,7 +25,8 @@ SCRIPT = textwrap.dedent('''
     from daemon.io.recording import Recorder, RerunConfig
     from daemon.records import StaticRecord, TickRecord
 
-    rec = Recorder(RerunConfig(path=sys.argv[1], image_every_n=3, queue_max=100_000), station="sig")
+    rec = Recorder(RerunConfig(path=sys.argv[1], image_every_n=3, idle_image_every_n=3, queue_max=100_000),
+                   station="sig")
     rec.log_static(StaticRecord(station="sig", period_s=0.005, image_size_px=(64, 48), um_per_count=0.02,
                                 stage_from_image=None, target_px=None, tolerance_um=0.02,
                                 controller="paper", config_toml="x = 1\\n"))

@@ -65,7 +65,7 @@ def tick_record(i: int, *, image: bool = True, found: bool = True, events: tuple
         busy_ms=1.5, overruns=i // 10, mode=mode, counts=(i, -2 * i), position_um=(0.02 * i, -0.04 * i),
         output_v=(0.3, -0.3), state_age_ms=2.0, frame_seq=i, image=frame(i) if image else None,
         vision=v, target_px=(47.5, 31.5), error_um=(0.5 - 0.01 * i, 0.25), estimate_um=(0.02 * i, -0.04 * i),
-        estimate_sd_um=(0.003, 0.004), command=CommandRecord(seq=i, op="pulse", vx=0.3, vy=-0.35, on_s=0.03,
+        estimate_sd_um=(0.003, 0.004), goal_um=(0.5, 0.25), command=CommandRecord(seq=i, op="pulse", vx=0.3, vy=-0.35, on_s=0.03,
                                                              ttl_s=0.1),
         events=events)
 
@@ -134,6 +134,8 @@ def test_ticks_round_trip(tmp_path, verify_rrd):
     assert [(r["tick"], r["Scalars:scalars"][0]) for r in rows["loop/overruns"] if not r["static"]] == [
         (0, 0.0), (10, 1.0), (20, 2.0)]  # on change
     assert scalars(rows, "control/pulses") == [float(i + 1) for i in range(n)]
+    # the camera's view of the position: goal - error
+    assert np.allclose(pairs(rows, "control/vision_um"), [[0.01 * i, 0.0] for i in range(n)])
     # the tolerance band, and names and colours of the series, static
     assert {tuple(v) for v in pairs(rows, "control/tolerance_nm")} == {(20.0, -20.0)}
     style = [r for r in rows["control/error_nm"] if r["static"]][0]
