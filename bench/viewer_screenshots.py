@@ -22,6 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from daemon.client import Station  # noqa: E402
+from daemon.errors import NanoalignError  # noqa: E402
 from daemon.io.processes import end_process, spawn_daemon, spawn_stage  # noqa: E402
 from daemon.io.recording import default_blueprint  # noqa: E402
 from daemon.io.zenoh_session import free_port  # noqa: E402
@@ -37,14 +38,26 @@ def make_recording(work: Path, repetitions: int) -> Path:
     try:
         with Station.connect("sim1", f"tcp/127.0.0.1:{dp}") as st:
             st.wait_status(lambda s: s.mode == "idle" and s.target_px is not None, 60.0)
-            st.home(wait=60)
-            r = st.characterize(repetitions, wait=600)
-            print(f"characterize: {'ok' if r.success else r.reason}")
-            r = st.identify(wait=300)
-            print(f"identify: {'ok' if r.success else r.reason}")
+            def run(what, call):
+                # a loaded machine may fault a procedure ("stage gone"): reset and try again once
+                for attempt in (1, 2):
+                    try:
+                        r = call()
+                    except NanoalignError as exc:
+                        print(f"{what}: {exc}")
+                        st.reset()
+                        st.wait_status(lambda s: s.mode == "idle" and s.stage_alive, 30.0)
+                        continue
+                    print(f"{what}: {'ok' if r.success else r.reason}")
+                    if r.success or attempt == 2:
+                        return r
+                    st.reset()
+
+            run("home", lambda: st.home(wait=60))
+            run("characterize", lambda: st.characterize(repetitions, wait=600))
+            run("identify", lambda: st.identify(wait=300))
             for t in ((403.75, 236.0), (348.5, 261.25), (383.9, 247.2)):
-                r = st.align(t, wait=120)
-                print(f"align {t}: {r.residual_nm} nm" if r.success else f"align {t}: {r.reason}")
+                run(f"align {t}", lambda t=t: st.align(t, wait=120))
     finally:
         for p in (daemon, stage):
             end_process(p, timeout_s=30)

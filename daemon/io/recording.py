@@ -181,7 +181,9 @@ def default_blueprint(active_tab: int = 0, only: str | None = None) -> Any:
     from rerun.blueprint.components import LinkAxis
     from rerun.blueprint.encodings import TextLogColumn, TextLogColumnKind, TimelineColumn
 
-    linked = rrb.TimeAxis(link=LinkAxis.LinkToGlobal)
+    # every time series on one time axis: the whole run, zoomed and panned together
+    whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+    linked = rrb.TimeAxis(link=LinkAxis.LinkToGlobal, view_range=whole)
 
     def series(origin: str, name: str, contents: list[str] | None = None, y_range=None, legend: bool = True) -> Any:
         return rrb.TimeSeriesView(origin="/", contents=contents or [origin], name=name, axis_x=linked,
@@ -648,7 +650,9 @@ class Recorder:
         rr = self._rr
         self._last_write = time.monotonic()
         if self._tolerance_nm is not None:
-            err = self._series.get("control/error_nm")
+            # the band over every tick of the run (the loop's series has them all), so the error
+            # views span the whole run like the others, even before a matrix is known
+            err = self._series.get("loop/lateness_ms")
             if err is not None and err.ticks:
                 tol = self._series.setdefault("control/tolerance_nm", _Series())
                 for i in (0, -1):
