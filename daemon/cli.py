@@ -219,7 +219,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
     import time
 
     from daemon.client import parse_event
-    from daemon.io.ctl import format_event, format_status
+    from daemon.io.ctl import format_event, format_status_line
 
     station = _station(args)
     done = threading.Event()
@@ -242,8 +242,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
             st = json.loads(sample.payload.to_bytes())
         except ValueError:
             return
-        lines = format_status(st)
-        print("        " + lines[0] + ("  |" + lines[2].strip()[4:].strip() if len(lines) > 2 else ""), flush=True)
+        print("        " + format_status_line(st), flush=True)
 
     root = station.keys.root
     subs = [station.session.declare_subscriber(f"{root}/daemon/event", on_event),

@@ -310,17 +310,27 @@ class Station:
             raise NanoalignError(f"unknown op {op!r}: expected one of {', '.join(OPS)}")
         key = f"{self.keys.root}/api/{op}"
         payload = json.dumps(body).encode() if body else None
-        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-            text = reply.err.payload.to_string()
-            if text.strip() == "Timeout":
+        deadline = time.monotonic() + timeout_s
+        pause = threading.Event()
+        while True:
+            # A session just opened may not know the daemon's queryable yet: such a query ends at
+            # once with no reply. Ask again until the deadline (a request is only ever acted on
+            # once: it either got a reply or reached no daemon).
+            left = deadline - time.monotonic()
+            for reply in self.session.get(key, payload=payload, timeout=max(0.05, left)):
+                if reply.ok is not None:
+                    return json.loads(reply.ok.payload.to_bytes())
+                text = reply.err.payload.to_string()
+                if text.strip() == "Timeout":
+                    break
+                try:
+                    text = json.loads(text).get("error", text)
+                except (ValueError, AttributeError):
+                    pass
+                raise NanoalignError(f"{op} refused: {text}")
+            if time.monotonic() + 0.1 >= deadline:
                 break
-            try:
-                text = json.loads(text).get("error", text)
-            except (ValueError, AttributeError):
-                pass
-            raise NanoalignError(f"{op} refused: {text}")
+            pause.wait(0.1)
         raise NanoalignError(f"no daemon answered on {self._where()} within {timeout_s:g} s "
                              f"(not running, another station name or port, or access denied)")
 

@@ -184,6 +184,19 @@ def format_status(st: dict[str, Any]) -> list[str]:
     return lines
 
 
+def format_status_line(st: dict[str, Any]) -> str:
+    """A daemon status (raw JSON) in one line: mode, stage, encoder, mark, error."""
+    from daemon.client import error_nm
+
+    mode = st.get("mode", "?") + (f" ({st['fault']})" if st.get("fault") else "")
+    mark = st.get("mark") or {}
+    where = (f"mark {_xy(mark.get('center_px'), '{:.3f}', 'px')}" if mark.get("found")
+             else f"mark not found ({mark.get('reason') or '-'})" if mark else "no frame yet")
+    e = error_nm(st)
+    return (f"{mode}; stage {'up' if st.get('stage_alive') else 'GONE'}; counts {_xy(st.get('counts'), '{:d}')}; "
+            f"{where}" + (f"; error {_xy(e, unit='nm')}" if e is not None else ""))
+
+
 def format_progress(p) -> str:
     """One line of a running procedure (daemon.client.Progress)."""
     s = f"  {p.mode:14} {p.elapsed_s:4.0f} s"
