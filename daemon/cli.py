@@ -305,8 +305,9 @@ def rule_table_lines(result) -> list[str]:
     for axis in result.axes:
         try:
             t = result.to_rule_table(axis)
-        except (ConfigError, KeyError) as exc:
-            lines.append(f"  {axis}: no rule table ({exc})")
+        except (ConfigError, KeyError):
+            lines.append(f"  {axis}: no rule table: the thresholds these steps give are not increasing "
+                         f"(too few repetitions? try --repetitions 50)")
             continue
         ref_p, ref_v = paper.TABLE2_THRESHOLDS_UM.get(axis), paper.TABLE2_VOLTAGES.get(axis)
         lines.append(f"  {axis}  {'':9}" + "".join(f"{f'P{i}':>8}" for i in range(1, 9)))

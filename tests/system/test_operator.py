@@ -150,3 +150,12 @@ def test_ctrl_c_in_the_demo_stops_cleanly_and_names_the_recording(tmp_path: Path
     out = "".join(lines)
     assert "Traceback" not in out and "demo: interrupted" in out
     assert f"Rerun recording {tmp_path / 'demo.rrd'}" in out and "daemon stopped" in out
+
+
+def test_characterize_prints_the_derived_rules_next_to_table_2(tmp_path: Path) -> None:
+    out = nanoalign("characterize", "--out", str(tmp_path / "c.json"), "--repetitions", "20", "--seed", "1")
+    assert out.returncode == 0, out.stderr
+    text = out.stdout
+    assert "Table 1 mean" in text and "next to the paper's Table 2" in text
+    assert text.count("     derived ") == 4 and text.count("     Table 2 ") == 4  # P and V rows, both axes
+    assert "-0.680" in text and "+0.760" in text  # Table 2's outer thresholds, x and y
