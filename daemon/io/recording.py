@@ -138,7 +138,8 @@ class RerunConfig:
     rotate_mb: float = rule(0.0, min=0.0, max=1e6)
     #: start a new file after this many minutes (0 = never)
     rotate_minutes: float = rule(10.0, min=0.0, max=1e6)
-    #: keep only the newest n files this recorder wrote (0 = keep all): 144 x 10 min = a day
+    #: keep only the newest n files (0 = keep all): 144 x 10 min = a day. With ``{time}`` in
+    #: ``path`` the files of earlier runs of the same template count too
     keep_files: int = rule(144, min=0, max=1_000_000)
     #: the coarse search's thresholded image (vision/binary), for debugging the vision: large
     vision_binary: bool = False
@@ -375,7 +376,9 @@ class Recorder:
             self._live.set_sinks(server, default_blueprint=default_blueprint() if config.blueprint else None)
             self._name(self._live)
         if config.path:
+            self.paths = self._earlier_files()
             self._open_file()
+            self._retain()
         self._thread = threading.Thread(target=self._run, name="rerun-recorder", daemon=True)
         self._thread.start()
 
@@ -413,6 +416,24 @@ class Recorder:
         self._file_opened = time.monotonic()
         self.paths.append(self.path)
 
+    def _earlier_files(self) -> list[str]:
+        """Files of earlier runs of the same ``{time}`` template (oldest first): the retention
+        limit counts them too, so a service restarted every day still keeps only ``keep_files``."""
+        if "{time}" not in self.config.path:
+            return []
+        pattern = Path(self.config.path.replace("{time}", "*").format(station=self.station))
+        found = [str(p) for p in pattern.parent.glob(pattern.name) if p.is_file()]
+        return sorted(found, key=lambda f: (os.path.getmtime(f), f))
+
+    def _retain(self) -> None:
+        keep = self.config.keep_files
+        while keep and len(self.paths) > keep:
+            gone = self.paths.pop(0)
+            try:
+                os.unlink(gone)
+            except OSError as exc:
+                _log.warning("recording: cannot remove old file %s (%s)", gone, exc)
+
     def _close_stream(self, stream: Any, timeout_s: float) -> None:
         try:
             stream.flush(timeout_sec=max(0.1, timeout_s))
@@ -426,13 +447,7 @@ class Recorder:
         self._close_stream(old, 10.0)
         self.rotations += 1
         self._open_file()
-        keep = self.config.keep_files
-        while keep and len(self.paths) > keep:
-            gone = self.paths.pop(0)
-            try:
-                os.unlink(gone)
-            except OSError as exc:
-                _log.warning("recording: cannot remove old file %s (%s)", gone, exc)
+        self._retain()
         streams = [self._file]
         self._write_styles(streams)
         if self._static is not None:

@@ -365,3 +365,21 @@ def test_rotation_leaves_complete_files_and_keeps_the_newest(tmp_path, verify_rr
         assert any(r["static"] for r in rows["control/error_nm"])  # and the series' styles
         seen += [r["tick"] for r in rows.get("loop/lateness_ms", []) if not r["static"]]
     assert seen == sorted(seen) and seen[-1] == tick - 1
+
+
+def test_retention_counts_the_files_of_earlier_runs_of_a_time_template(tmp_path, verify_rrd):
+    import os
+
+    template = str(tmp_path / "rec" / "{station}-{time}.rrd")
+    (tmp_path / "rec").mkdir()
+    older = [tmp_path / "rec" / f"t1-2026010{i}T000000Z.rrd" for i in range(1, 4)]
+    for i, p in enumerate(older):
+        p.write_bytes(b"x")
+        os.utime(p, (1_000_000 + i, 1_000_000 + i))
+    keep_me = tmp_path / "rec" / "notes.txt"
+    keep_me.write_text("not a recording")
+    rec = Recorder(RerunConfig(path=template, keep_files=2), station="t1")
+    assert rec.close()
+    verify_rrd(rec.path)
+    left = sorted(p.name for p in (tmp_path / "rec").iterdir())
+    assert left == sorted([older[2].name, Path(rec.path).name, "notes.txt"])
