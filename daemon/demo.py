@@ -106,7 +106,8 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
             raise NanoalignError(f"identification: {r.reason}")
         m = np.asarray(r.matrix_px_per_um)
         err = np.abs(m - a_true) / np.abs(a_true).max() * 100
-        print(f"demo: identified in {r.pulses} pulses;", "\n      ".join(format_matrix(m)), flush=True)
+        print(f"demo: identified in {r.pulses} pulses", flush=True)
+        print("\n".join("      " + line for line in format_matrix(m)), flush=True)
         print(f"      the simulator's true matrix: {a_true.tolist()}; worst element error {err.max():.3f} % of "
               f"the largest", flush=True)
         centre = np.array([383.5, 246.5])
@@ -157,8 +158,10 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
                 rc = 1
                 print(out[-3000:])
         if rrd is not None and rrd.exists():
+            exe = Path(sys.executable).with_name("rerun")
+            viewer = str(exe) if exe.exists() else "rerun"
             print(f"demo: Rerun recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB); open it with "
-                  f"`rerun {rrd}` (viewer {_viewer_version()}, as in the README)")
+                  f"`{viewer} {rrd}` (the viewer {_viewer_version()} of this installation)")
         print(f"demo: done in {time.monotonic() - t_start:.1f} s")
         if previous_term is not None:
             signal.signal(signal.SIGTERM, previous_term)
