@@ -1,5 +1,7 @@
-"""Operators' and scripts' side of the daemon API: ``nanoalign ctl`` and a Python client.
+"""Operators' side of the daemon API: the text ``nanoalign ctl`` and ``nanoalign watch`` print,
+and ``DaemonClient``, the raw-JSON client the system tests and benchmarks use.
 
+Scripts use ``daemon.Station`` (``daemon/client.py``): typed results, progress, events.
 Requests are Zenoh queries on ``nanoalign/<station>/api/<op>`` with an optional JSON body; the
 daemon replies ``{"ok": true, ...}`` or an error reply with ``{"ok": false, "error": ...}``.
 """

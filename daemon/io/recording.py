@@ -137,10 +137,10 @@ class RerunConfig:
     #: start a new file when this one reaches this size (MB; 0 = no size limit)
     rotate_mb: float = rule(0.0, min=0.0, max=1e6)
     #: start a new file after this many minutes (0 = never)
-    rotate_minutes: float = rule(10.0, min=0.0, max=1e6)
-    #: keep only the newest n files (0 = keep all): 144 x 10 min = a day. With ``{time}`` in
+    rotate_minutes: float = rule(5.0, min=0.0, max=1e6)
+    #: keep only the newest n files (0 = keep all): 288 x 5 min = a day. With ``{time}`` in
     #: ``path`` the files of earlier runs of the same template count too
-    keep_files: int = rule(144, min=0, max=1_000_000)
+    keep_files: int = rule(288, min=0, max=1_000_000)
     #: the coarse search's thresholded image (vision/binary), for debugging the vision: large
     vision_binary: bool = False
     #: send the default blueprint (camera view with overlays, time series, events, calibration)
