@@ -225,7 +225,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
     import time
 
     from daemon.client import parse_event
-    from daemon.io.ctl import format_event, format_status
+    from daemon.io.ctl import format_event, format_status_line
 
     station = _station(args)
     done = threading.Event()
@@ -248,8 +248,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
             st = json.loads(sample.payload.to_bytes())
         except ValueError:
             return
-        lines = format_status(st)
-        print("        " + lines[0] + ("  |" + lines[2].strip()[4:].strip() if len(lines) > 2 else ""), flush=True)
+        print("        " + format_status_line(st), flush=True)
 
     root = station.keys.root
     subs = [station.session.declare_subscriber(f"{root}/daemon/event", on_event),
@@ -391,8 +390,9 @@ def rule_table_lines(result) -> list[str]:
     for axis in result.axes:
         try:
             t = result.to_rule_table(axis)
-        except (ConfigError, KeyError) as exc:
-            lines.append(f"  {axis}: no rule table ({exc})")
+        except (ConfigError, KeyError):
+            lines.append(f"  {axis}: no rule table: the thresholds these steps give are not increasing "
+                         f"(too few repetitions? try --repetitions 50)")
             continue
         ref_p, ref_v = paper.TABLE2_THRESHOLDS_UM.get(axis), paper.TABLE2_VOLTAGES.get(axis)
         lines.append(f"  {axis}  {'':9}" + "".join(f"{f'P{i}':>8}" for i in range(1, 9)))

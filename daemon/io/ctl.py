@@ -1,5 +1,7 @@
-"""Operators' and scripts' side of the daemon API: ``nanoalign ctl`` and a Python client.
+"""Operators' side of the daemon API: the text ``nanoalign ctl`` and ``nanoalign watch`` print,
+and ``DaemonClient``, the raw-JSON client the system tests and benchmarks use.
 
+Scripts use ``daemon.Station`` (``daemon/client.py``): typed results, progress, events.
 Requests are Zenoh queries on ``nanoalign/<station>/api/<op>`` with an optional JSON body; the
 daemon replies ``{"ok": true, ...}`` or an error reply with ``{"ok": false, "error": ...}``.
 """
@@ -182,6 +184,19 @@ def format_status(st: dict[str, Any]) -> list[str]:
         lines.append(f"  loop       lateness p50 {lat.get('p50', 0):.2f} ms, p99 {lat.get('p99', 0):.2f} ms, "
                      f"{st.get('overruns', 0)} overruns")
     return lines
+
+
+def format_status_line(st: dict[str, Any]) -> str:
+    """A daemon status (raw JSON) in one line: mode, stage, encoder, mark, error."""
+    from daemon.client import error_nm
+
+    mode = st.get("mode", "?") + (f" ({st['fault']})" if st.get("fault") else "")
+    mark = st.get("mark") or {}
+    where = (f"mark {_xy(mark.get('center_px'), '{:.3f}', 'px')}" if mark.get("found")
+             else f"mark not found ({mark.get('reason') or '-'})" if mark else "no frame yet")
+    e = error_nm(st)
+    return (f"{mode}; stage {'up' if st.get('stage_alive') else 'GONE'}; counts {_xy(st.get('counts'), '{:d}')}; "
+            f"{where}" + (f"; error {_xy(e, unit='nm')}" if e is not None else ""))
 
 
 def format_progress(p) -> str:

@@ -40,6 +40,8 @@ Entity paths (all numeric series are ``rr.Scalars``; a pair is two instances nam
     control/tolerance_nm            [+tol, -tol] the success band, nm
     control/estimate_um             [x, y] Kalman estimate of the stage position, µm
     control/estimate_sd_nm          [x, y]
+    control/vision_um               [x, y] the camera's view of the stage position: goal - error, µm
+                                    (when the tick carries the positioning's goal_um)
     control/command_v               [x, y] the pulse's voltages, V; control/pulses: pulses sent
     loop/{lateness_ms,busy_ms}, loop/overruns (on change)
     loop/mode                       StateChange on change (a state timeline)
@@ -135,9 +137,10 @@ class RerunConfig:
     #: start a new file when this one reaches this size (MB; 0 = no size limit)
     rotate_mb: float = rule(0.0, min=0.0, max=1e6)
     #: start a new file after this many minutes (0 = never)
-    rotate_minutes: float = rule(10.0, min=0.0, max=1e6)
-    #: keep only the newest n files this recorder wrote (0 = keep all): 144 x 10 min = a day
-    keep_files: int = rule(144, min=0, max=1_000_000)
+    rotate_minutes: float = rule(5.0, min=0.0, max=1e6)
+    #: keep only the newest n files (0 = keep all): 288 x 5 min = a day. With ``{time}`` in
+    #: ``path`` the files of earlier runs of the same template count too
+    keep_files: int = rule(288, min=0, max=1_000_000)
     #: the coarse search's thresholded image (vision/binary), for debugging the vision: large
     vision_binary: bool = False
     #: send the default blueprint (camera view with overlays, time series, events, calibration)
@@ -179,7 +182,9 @@ def default_blueprint(active_tab: int = 0, only: str | None = None) -> Any:
     from rerun.blueprint.components import LinkAxis
     from rerun.blueprint.encodings import TextLogColumn, TextLogColumnKind, TimelineColumn
 
-    linked = rrb.TimeAxis(link=LinkAxis.LinkToGlobal)
+    # every time series on one time axis: the whole run, zoomed and panned together
+    whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+    linked = rrb.TimeAxis(link=LinkAxis.LinkToGlobal, view_range=whole)
 
     def series(origin: str, name: str, contents: list[str] | None = None, y_range=None, legend: bool = True) -> Any:
         return rrb.TimeSeriesView(origin="/", contents=contents or [origin], name=name, axis_x=linked,
@@ -206,7 +211,8 @@ def default_blueprint(active_tab: int = 0, only: str | None = None) -> Any:
             series("control/error_nm", "error (nm), ±tolerance", ["control/error_nm", "control/tolerance_nm"]),
             series("control/error_nm", "error, last 100 nm (nm)", ["control/error_nm", "control/tolerance_nm"],
                    y_range=(-100.0, 100.0)),
-            series("stage/position_um", "position (µm): encoder, Kalman", ["stage/position_um", "control/estimate_um"]),
+            series("stage/position_um", "position (µm): encoder, Kalman, camera",
+                   ["stage/position_um", "control/estimate_um", "control/vision_um"]),
             series("control/command_v", "pulse voltages (V)", ["control/command_v"]),
             series("control/pulses", "pulses sent"),
             row_shares=[2, 2, 2, 1, 1]),
@@ -370,7 +376,9 @@ class Recorder:
             self._live.set_sinks(server, default_blueprint=default_blueprint() if config.blueprint else None)
             self._name(self._live)
         if config.path:
+            self.paths = self._earlier_files()
             self._open_file()
+            self._retain()
         self._thread = threading.Thread(target=self._run, name="rerun-recorder", daemon=True)
         self._thread.start()
 
@@ -408,6 +416,24 @@ class Recorder:
         self._file_opened = time.monotonic()
         self.paths.append(self.path)
 
+    def _earlier_files(self) -> list[str]:
+        """Files of earlier runs of the same ``{time}`` template (oldest first): the retention
+        limit counts them too, so a service restarted every day still keeps only ``keep_files``."""
+        if "{time}" not in self.config.path:
+            return []
+        pattern = Path(self.config.path.replace("{time}", "*").format(station=self.station))
+        found = [str(p) for p in pattern.parent.glob(pattern.name) if p.is_file()]
+        return sorted(found, key=lambda f: (os.path.getmtime(f), f))
+
+    def _retain(self) -> None:
+        keep = self.config.keep_files
+        while keep and len(self.paths) > keep:
+            gone = self.paths.pop(0)
+            try:
+                os.unlink(gone)
+            except OSError as exc:
+                _log.warning("recording: cannot remove old file %s (%s)", gone, exc)
+
     def _close_stream(self, stream: Any, timeout_s: float) -> None:
         try:
             stream.flush(timeout_sec=max(0.1, timeout_s))
@@ -421,13 +447,7 @@ class Recorder:
         self._close_stream(old, 10.0)
         self.rotations += 1
         self._open_file()
-        keep = self.config.keep_files
-        while keep and len(self.paths) > keep:
-            gone = self.paths.pop(0)
-            try:
-                os.unlink(gone)
-            except OSError as exc:
-                _log.warning("recording: cannot remove old file %s (%s)", gone, exc)
+        self._retain()
         streams = [self._file]
         self._write_styles(streams)
         if self._static is not None:
@@ -645,7 +665,9 @@ class Recorder:
         rr = self._rr
         self._last_write = time.monotonic()
         if self._tolerance_nm is not None:
-            err = self._series.get("control/error_nm")
+            # the band over every tick of the run (the loop's series has them all), so the error
+            # views span the whole run like the others, even before a matrix is known
+            err = self._series.get("loop/lateness_ms")
             if err is not None and err.ticks:
                 tol = self._series.setdefault("control/tolerance_nm", _Series())
                 for i in (0, -1):
@@ -679,6 +701,8 @@ class Recorder:
             "stage/position_um": rr.SeriesLines(names=["x encoder", "y encoder"], colors=[X_COLOR, Y_COLOR]),
             "control/estimate_um": rr.SeriesLines(names=["x Kalman", "y Kalman"], colors=[X_LIGHT, Y_LIGHT],
                                                   widths=[1.0, 1.0]),
+            "control/vision_um": rr.SeriesPoints(names=["x camera", "y camera"], colors=[X_COLOR, Y_COLOR],
+                                                 marker_sizes=[2.0, 2.0]),
             "control/error_nm": pair, "control/estimate_sd_nm": pair, "control/command_v": pair,
             "stage/output_v": pair, "vision/center_px": pair, "vision/sd_px": pair,
             "control/tolerance_nm": rr.SeriesLines(names=["+tolerance", "-tolerance"], colors=[_TOL_COLOR] * 2,
@@ -773,6 +797,9 @@ class Recorder:
             add("control/error_nm", r, (r.error_um[0] * 1e3, r.error_um[1] * 1e3))
         if r.estimate_um is not None:
             add("control/estimate_um", r, r.estimate_um)
+        if r.goal_um is not None and r.error_um is not None:
+            # the camera's view of the stage position: the goal minus what is still to go
+            add("control/vision_um", r, (r.goal_um[0] - r.error_um[0], r.goal_um[1] - r.error_um[1]))
         if r.estimate_sd_um is not None:
             add("control/estimate_sd_nm", r, (r.estimate_sd_um[0] * 1e3, r.estimate_sd_um[1] * 1e3))
 
