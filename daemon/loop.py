@@ -41,6 +41,7 @@ from daemon.io.api import Endpoint, LocalEndpoint, OperatorEndpoint
 from daemon.io.calibration import CalibrationStore
 from daemon.io.clock import Deadlines
 from daemon.io.daemon_config import DaemonConfig
+from daemon.io.realtime import PhaseBudget, PhaseClock, Slack, apply_realtime, restore_gc
 from daemon.io.messages import (
     Event,
     Request,
@@ -66,6 +67,7 @@ from daemon.records import CommandRecord, StaticRecord, TickRecord, VisionRecord
 from daemon.supervisor import Fault, Pending, Supervisor
 from daemon.vision import FiducialResult, find_fiducial
 from daemon.vision.overlay import display_overlay
+from daemon.vision.track import Tracker
 
 class StageLink(Protocol):
     """What the loop needs of a stage link (``daemon.io.stage_client.StageClient``, ``LockstepLink``)."""
@@ -128,6 +130,8 @@ class Daemon:
         self.mark: FiducialResult | None = None  # the newest vision result
         self._tick = 0
         self._timer = Deadlines(config.period_s, clock=ports.clock)
+        self.phase_clock = PhaseClock(ports.clock, PhaseBudget(config.realtime.budgets_ms()))
+        self.sensing, self.slack = Sensing(config), Slack(config.realtime, None, ports.clock)
         self.matrix: CharacteristicMatrix | None = ports.calibration.load_matrix()
         self.align_factory = AlignFactory(config, ports.calibration.load_characterization(),
                                           str(ports.calibration.characterization_file))
@@ -182,14 +186,8 @@ class Daemon:
         self._stop.set()
 
     def run(self, max_ticks: int | None = None) -> None:
-        """Tick on absolute deadlines until ``request_stop()`` (or ``max_ticks``)."""
-        if self.ports.recorder is not None:
-            self.ports.recorder.log_static(static_record(self))
-        self._timer.start()
-        self.ports.notifier.ready(f"station {self.config.station}: idle")
-        while not self._stop.is_set() and (max_ticks is None or self._tick < max_ticks):
-            self.tick(self._timer.wait())
-            self.ports.notifier.watchdog()
+        """Tick on absolute deadlines until ``request_stop()`` (or ``max_ticks``): ``run_loop``."""
+        run_loop(self, max_ticks)
 
     def shutdown(self) -> None:
         """Stop the stage (0 V), withdraw the endpoint, write pending calibration, close the
@@ -202,16 +200,23 @@ class Daemon:
             _quietly(close)
 
     def tick(self, lateness_s: float = 0.0) -> TickRecord:
-        """One tick: read -> sense -> decide -> act -> record."""
+        """One tick: read -> sense -> decide -> act -> record, each phase timed (``phase_clock``)."""
         t0 = self.ports.clock()
+        lap = self.phase_clock.start(t0)
         self._tick += 1
         self._events = []
         self.lateness_ms.append(lateness_s * 1e3)
         state, frame = self._read()
+        lap()
         vision, vrec = self._sense(frame, t0)
+        lap()
         step = self._decide(t0, state, frame, vision)
+        lap()
         crec = self._act(step, state, t0)
-        return self._record(t0, lateness_s, state, frame, vision, vrec, crec)
+        lap()
+        rec = self._record(t0, lateness_s, state, frame, vision, vrec, crec)
+        lap()
+        return rec
 
     def _read(self):
         state, frame, alive = self.stage.state, self.stage.frame, bool(self.stage.alive)
@@ -228,12 +233,7 @@ class Daemon:
         if self.target_px is None:  # the configured target, else the frame's centre
             t, (h, w) = self.config.align.target_px, frame.image.shape[:2]
             self.target_px = (t[0], t[1]) if t else ((w - 1) / 2.0, (h - 1) / 2.0)
-        # intermediates only for frames whose image is recorded: they are for display
-        keep = self.ports.recorder is not None and self.ports.recorder.wants_image()
-        vision, vrec = locate(frame, self.config.vision, keep)
-        self.counters["vision_errors"] += vision.reason.startswith("vision error")
-        self.mark = vision
-        return vision, vrec
+        return sense(self, frame, t0)
 
     def _decide(self, now: float, state, frame, vision: FiducialResult | None):
         """The command (Pulse or Home) to send this tick, or None."""
@@ -355,6 +355,76 @@ class Daemon:
         return rec
 
 
+def run_loop(d: Daemon, max_ticks: int | None = None) -> None:
+    """``Daemon.run``: the ``[realtime]`` settings applied to this thread (each refusal said
+    once), then ticks on absolute deadlines; the slack after a tick, before the sleep, is where
+    the garbage collector runs (never inside a tick)."""
+    if d.ports.recorder is not None:
+        d.ports.recorder.log_static(static_record(d))
+    applied = apply_realtime(d.config.realtime)
+    for level, line in zip(applied.levels, applied.lines):
+        d._event(level, line)
+    d.slack = Slack(d.config.realtime, applied.tid if applied.realtime else None, d.ports.clock)
+    d._timer.start()
+    d.ports.notifier.ready(f"station {d.config.station}: idle")
+    try:
+        while not d._stop.is_set() and (max_ticks is None or d._tick < max_ticks):
+            d.tick(d._timer.wait())
+            d.ports.notifier.watchdog()
+            d.slack.run(d._timer.next_s)
+    finally:
+        if d.config.realtime.gc_in_slack:
+            restore_gc()
+
+
+def sense(d: Daemon, frame, t0: float) -> tuple[FiducialResult | None, VisionRecord | None]:
+    """The sense phase on a new frame: vision when it is due (``Sensing``), the result kept."""
+    if not d.sensing.due(t0, d._procedure is not None):
+        return None, None  # idle: vision at its lower rate
+    # intermediates only for frames whose image is recorded: they are for display
+    keep = d.ports.recorder is not None and d.ports.recorder.wants_image()
+    vision, vrec = d.sensing.locate(frame, keep)
+    d.counters["vision_errors"] += vision.reason.startswith("vision error")
+    d.mark = vision
+    return vision, vrec
+
+
+class Sensing:
+    """Vision on new frames, no more than needed: every frame while a procedure runs, at
+    ``realtime.idle_vision_hz`` otherwise (enough for the status and the live view); with
+    ``realtime.roi_tracking`` the mark is measured around its last fit (``daemon.vision.track``),
+    the full frame searched only when that loses it."""
+
+    def __init__(self, config: DaemonConfig):
+        rt, self.vision_config = config.realtime, config.vision
+        self.idle_period_s = 1.0 / rt.idle_vision_hz if rt.idle_vision_hz > 0 else 0.0
+        # the search looked up at each call: a test may replace find_fiducial
+        self.tracker = Tracker(config.vision, lambda img, cfg: find_fiducial(img, cfg)) if rt.roi_tracking else None
+        self._last_s = -float("inf")
+
+    def due(self, now_s: float, busy: bool) -> bool:
+        """Whether a new frame at ``now_s`` gets vision (``busy``: a procedure runs)."""
+        if busy or now_s - self._last_s >= self.idle_period_s - 1e-6:
+            self._last_s = now_s
+            return True
+        return False
+
+    def locate(self, frame, keep_intermediates: bool) -> tuple[FiducialResult, VisionRecord]:
+        """Vision on one frame, contained (``locate``); a frame kept for display gets the full
+        search, its intermediates in the frame's coordinates."""
+        if self.tracker is None or keep_intermediates:
+            vision, vrec = locate(frame, self.vision_config, keep_intermediates)
+            if self.tracker is not None:
+                self.tracker.seen(vision)
+            return vision, vrec
+        a = time.perf_counter()
+        try:
+            vision = self.tracker.find(frame.image)
+        except Exception as exc:  # an odd frame must not end the process
+            vision = FiducialResult(found=False, reason=f"vision error: {type(exc).__name__}: {exc}")
+        return vision, vision_record(frame.seq, vision, (time.perf_counter() - a) * 1e3)
+
+
 def publish(d: Daemon, rec: TickRecord) -> bool:
     """Hand the tick to the recorder and publish the status; False when either failed (a
     recorder or publisher fault never stops the loop)."""
@@ -440,9 +510,11 @@ def daemon_status(d: Daemon) -> Status:
         mark={"found": v.found, "reason": v.reason, "center_px": list(v.center_px) if v.found else None,
               "radius_px": v.radius_px if v.found else None} if v else None,
         last_result=d.last_result,
-        lateness_ms={"p50": lat[len(lat) // 2], "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))]}
+        lateness_ms={"p50": lat[len(lat) // 2], "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))],
+                     "max": lat[-1]}
         if lat else None,
-        overruns=d._timer.overruns, counters=dict(d.counters))
+        overruns=d._timer.overruns, counters=dict(d.counters),
+        phases_ms={**d.phase_clock.budget.summary(), "gc": d.slack.summary()})
 
 
 def static_record(d: Daemon) -> StaticRecord:
@@ -499,7 +571,7 @@ def tick_record(d: Daemon, t0, lateness_s, state, frame, vision, vrec, crec) -> 
         frame_seq=frame.seq if frame else None, image=frame.image if vrec is not None else None,
         vision=vrec, target_px=d.target_px, error_um=error_um,
         estimate_um=est[0] if est else None, estimate_sd_um=est[1] if est else None,
-        command=crec, events=tuple(d._events))
+        command=crec, events=tuple(d._events), phases_ms=d.phase_clock.laps_ms())
 
 
 def locate(frame, config, keep_intermediates: bool) -> tuple[FiducialResult, VisionRecord]:

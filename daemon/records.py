@@ -78,6 +78,9 @@ class TickRecord:
     # decide / act
     command: CommandRecord | None = None
     events: tuple[str, ...] = ()  # human-readable events of this tick (mode changes, faults)
+    #: time each phase took (ms): read, sense, decide, act, and the PREVIOUS tick's record (this
+    #: tick's record phase is still running when the record is made); None when not measured
+    phases_ms: tuple[float, float, float, float, float] | None = None
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ from daemon.errors import ConfigError
 from daemon.io.config import ZenohConfig, read_toml
 from daemon.schema import check_rules, load_section, merge, rule
 from daemon.io.keys import check_station
+from daemon.io.realtime import RealtimeConfig
 from daemon.io.recording import RerunConfig
 from daemon.vision.config import VisionConfig
 
@@ -108,6 +109,7 @@ class DaemonConfig:
     calibration: CalibrationConfig = CalibrationConfig()
     vision: VisionConfig = VisionConfig()
     recording: RerunConfig = RerunConfig()
+    realtime: RealtimeConfig = RealtimeConfig()
 
     def __post_init__(self) -> None:
         check_rules(self, "")

@@ -445,6 +445,9 @@ class Status:
     lateness_ms: dict[str, float] | None  # {"p50", "p99"}
     overruns: int
     counters: dict[str, int] = field(default_factory=dict)  # vision errors, refused frames, ...
+    #: per phase (read, sense, decide, act, record): {"p50", "p99", "max", "max_ever", "budget",
+    #: "over"} in ms over the last ~1 min of ticks, and "gc": the collector's work in the slack
+    phases_ms: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
 def encode_status(s: Status) -> bytes:
@@ -454,7 +457,7 @@ def encode_status(s: Status) -> bytes:
 def decode_status(payload: bytes | str) -> Status:
     o = _obj(payload, "status")
     names = {f for f in Status.__dataclass_fields__}
-    missing = sorted(names - set(o) - {"counters"})
+    missing = sorted(names - set(o) - {"counters", "phases_ms"})
     if missing:
         raise ProtocolError(f"status is missing {missing[0]!r}")
     vals = {k: o[k] for k in names if k in o}
