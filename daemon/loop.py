@@ -202,7 +202,7 @@ class Daemon:
     def tick(self, lateness_s: float = 0.0) -> TickRecord:
         """One tick: read -> sense -> decide -> act -> record, each phase timed (``phase_clock``)."""
         t0 = self.ports.clock()
-        lap = self.phase_clock.start(t0)
+        lap = self.phase_clock.start(t0, lateness_s)
         self._tick += 1
         self._events = []
         self.lateness_ms.append(lateness_s * 1e3)

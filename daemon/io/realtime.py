@@ -37,6 +37,7 @@ from daemon.errors import ConfigError
 from daemon.schema import check_rules, rule
 
 PHASES = ("read", "sense", "decide", "act", "record")
+KEYS = (*PHASES, "lateness")  # what PhaseBudget keeps: the phases and the wake-up's lateness
 POLICIES = ("other", "fifo", "rr")
 MCL_CURRENT, MCL_FUTURE = 1, 2
 PR_SET_TIMERSLACK = 29
@@ -51,6 +52,18 @@ class RealtimeConfig:
     policy: str = rule("other", choices=POLICIES)
     #: real-time priority of the loop thread (1..99; ros2_control uses 50)
     priority: int = rule(50, min=1, max=99)
+    #: nice value of the process' other threads (Zenoh's, the recorder's; -20..19; 0: leave
+    #: them): below the loop's real-time priority, above a competing normal process, so that a
+    #: thread holding Python's interpreter lock when the loop wakes is not kept off the CPU
+    others_nice: int = rule(0, min=-20, max=19)
+    #: real-time priority of the other threads (0: normal scheduling). Below the loop's, so the
+    #: loop preempts them; above every normal process, so a thread holding the interpreter
+    #: lock is never kept off the CPU by one (it gives the lock up within switch_interval_s)
+    others_priority: int = rule(0, min=0, max=98)
+    #: OpenCV's worker threads (cv2.setNumThreads; 0: leave OpenCV's default). 1 keeps vision
+    #: in the loop's own thread: a worker is a normal thread a competing process can keep off
+    #: the CPU while the real-time loop waits for it
+    vision_threads: int = rule(1, min=0, max=256)
     #: CPUs the loop thread may run on (empty: all)
     cpus: tuple[int, ...] = rule((), min=0, max=1023)
     #: mlockall(MCL_CURRENT | MCL_FUTURE): no page fault in a tick (needs LimitMEMLOCK=)
@@ -73,14 +86,19 @@ class RealtimeConfig:
     decide_budget_ms: float = rule(5.0, gt=0.0, max=1000.0)
     act_budget_ms: float = rule(1.0, gt=0.0, max=1000.0)
     record_budget_ms: float = rule(2.0, gt=0.0, max=1000.0)
+    #: how late a tick may wake (ms): later wake-ups are counted (``phases_ms["lateness"]``)
+    lateness_budget_ms: float = rule(0.5, gt=0.0, max=1000.0)
 
     def __post_init__(self) -> None:
         check_rules(self, "realtime")
+        if self.others_priority and self.others_priority >= self.priority:
+            raise ConfigError(f"realtime.others_priority = {self.others_priority!r}: expected below priority = "
+                              f"{self.priority!r} (the loop must preempt the other threads)")
         if len(set(self.cpus)) != len(self.cpus):
             raise ConfigError(f"realtime.cpus = {list(self.cpus)!r}: expected distinct CPU numbers")
 
     def budgets_ms(self) -> dict[str, float]:
-        return {p: getattr(self, f"{p}_budget_ms") for p in PHASES}
+        return {p: getattr(self, f"{p}_budget_ms") for p in (*PHASES, "lateness")}
 
 
 # --------------------------------------------------------------------------- applying them
@@ -141,6 +159,24 @@ def apply_realtime(cfg: RealtimeConfig) -> Applied:
         except (OSError, PermissionError) as exc:
             out.say("warn", f"{name} not permitted ({exc.strerror or exc}): the loop runs with normal "
                             "scheduling (docs/realtime.md: LimitRTPRIO=, CPUSchedulingPolicy=)")
+    if cfg.vision_threads:
+        try:
+            import cv2
+
+            cv2.setNumThreads(cfg.vision_threads)
+            out.say("info", f"OpenCV on {cfg.vision_threads} thread(s)")
+        except ImportError:
+            pass
+    if cfg.others_nice and not cfg.others_priority:
+        why = renice_others(out.tid, cfg.others_nice)
+        out.say("warn" if why else "info", why or f"the other threads at nice {cfg.others_nice}")
+    if cfg.others_priority and out.realtime:
+        try:
+            for tid in _other_tids(out.tid):
+                _set_other(tid, 0, cfg.others_priority)
+            out.say("info", f"the other threads run SCHED_FIFO priority {cfg.others_priority}")
+        except OSError as exc:
+            out.say("warn", f"SCHED_FIFO {cfg.others_priority} for the other threads refused ({exc}): normal")
     if cfg.lock_memory:
         why = lock_memory()
         out.say("warn" if why else "info", why or "memory locked (mlockall MCL_CURRENT|MCL_FUTURE)")
@@ -158,24 +194,48 @@ def restore_gc() -> None:
     gc.enable()
 
 
-def demote_inherited(loop_tid: int) -> int:
-    """Put every thread of this process but ``loop_tid`` that runs a real-time policy back to
-    normal scheduling; returns how many were. Linux only (``/proc/self/task``)."""
-    n = 0
+def _other_tids(loop_tid: int) -> list[int]:
     try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        return 0
-    for tid in tids:
-        if tid == loop_tid:
-            continue
+        return [t for t in map(int, os.listdir("/proc/self/task")) if t != loop_tid]
+    except OSError:  # not Linux
+        return []
+
+
+def demote_inherited(loop_tid: int, nice: int = 0, priority: int = 0) -> int:
+    """Put every thread of this process but ``loop_tid`` that runs a real-time priority above
+    ``priority`` back to it (0: normal scheduling at ``nice``); returns how many were. Linux
+    only (``/proc/self/task``)."""
+    n = 0
+    for tid in _other_tids(loop_tid):
         try:
-            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            if (os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR)
+                    and os.sched_getparam(tid).sched_priority > priority):
+                _set_other(tid, nice, priority)
                 n += 1
         except OSError:  # the thread ended meanwhile
             pass
     return n
+
+
+def _set_other(tid: int, nice: int, priority: int) -> None:
+    if priority:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        return
+    os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+    if nice:
+        os.setpriority(os.PRIO_PROCESS, tid, nice)
+
+
+def renice_others(loop_tid: int, nice: int) -> str | None:
+    """Set the nice value of every thread but ``loop_tid``; None when done, else why not."""
+    for tid in _other_tids(loop_tid):
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except PermissionError as exc:
+            return f"nice {nice} for the other threads refused ({exc.strerror}): they keep their priority"
+        except OSError:  # the thread ended meanwhile
+            pass
+    return None
 
 
 class Slack:
@@ -203,7 +263,7 @@ class Slack:
         if self.cfg.gc_in_slack:
             self._collect(next_deadline_s)
         if self.loop_tid is not None and self.cfg.demote_every and self._ticks % self.cfg.demote_every == 0:
-            self.demoted += demote_inherited(self.loop_tid)
+            self.demoted += demote_inherited(self.loop_tid, self.cfg.others_nice, self.cfg.others_priority)
 
     def _collect(self, next_deadline_s: float) -> None:
         c0, c1, c2 = gc.get_count()
@@ -233,9 +293,10 @@ class Slack:
 class PhaseBudget:
     """Durations of each phase of the last ``window`` ticks, and how many went over budget.
 
-    ``add(durations_ms)`` per tick (a mapping phase -> ms); ``summary()`` -> {phase: {"p50",
-    "p99", "max", "budget", "over"}} over the window (``over`` counts since start). The summary
-    is computed at most every ``every`` ticks and cached (a status may be asked for each tick).
+    ``add(durations_ms)`` per tick (a mapping phase -> ms, and "lateness": how late the tick
+    woke); ``summary()`` -> {phase: {"p50", "p99", "max", "max_ever", "budget", "over"}}: p50,
+    p99 and max over the window, ``max_ever`` and ``over`` since start. The summary is computed
+    at most every ``every`` ticks and cached (a status may be asked for each tick).
     """
 
     def __init__(self, budgets_ms: Mapping[str, float], window: int = 2000, every: int = 33):
@@ -243,16 +304,16 @@ class PhaseBudget:
             raise ConfigError(f"window = {window!r}, every = {every!r}: expected integers >= 1")
         self.budgets_ms = dict(budgets_ms)
         self.window, self.every = window, every
-        self._buf = np.zeros((len(PHASES), window))
+        self._buf = np.zeros((len(KEYS), window))
         self._n = 0
-        self.over = dict.fromkeys(PHASES, 0)
-        self.max_ms = dict.fromkeys(PHASES, 0.0)
+        self.over = dict.fromkeys(KEYS, 0)
+        self.max_ms = dict.fromkeys(KEYS, 0.0)
         self._cached: dict[str, dict[str, float]] | None = None
         self._cached_at = -1
 
     def add(self, durations_ms: Mapping[str, float]) -> None:
         i = self._n % self.window
-        for k, p in enumerate(PHASES):
+        for k, p in enumerate(KEYS):
             d = float(durations_ms.get(p, 0.0))
             self._buf[k, i] = d
             if d > self.budgets_ms.get(p, math.inf):
@@ -270,7 +331,7 @@ class PhaseBudget:
             return self._cached
         n = min(self._n, self.window)
         out: dict[str, dict[str, float]] = {}
-        for k, p in enumerate(PHASES):
+        for k, p in enumerate(KEYS):
             if n:
                 p50, p99 = np.percentile(self._buf[k, :n], (50, 99))
                 wmax = float(self._buf[k, :n].max())
@@ -293,9 +354,11 @@ class PhaseClock:
         self.clock, self.budget = clock, budget
         self._t: list[float] = []
         self.prev_record_ms = 0.0
+        self._lateness_ms = 0.0
 
-    def start(self, t0: float) -> Callable[[], None]:
+    def start(self, t0: float, lateness_s: float = 0.0) -> Callable[[], None]:
         self._t = [t0]
+        self._lateness_ms = lateness_s * 1e3
         return self.lap
 
     def lap(self) -> None:
@@ -304,7 +367,7 @@ class PhaseClock:
         if len(t) == len(PHASES) + 1:
             d = self._durations()
             self.prev_record_ms = d[-1]
-            self.budget.add(dict(zip(PHASES, d)))
+            self.budget.add({**dict(zip(PHASES, d)), "lateness": self._lateness_ms})
 
     def _durations(self) -> list[float]:
         t = self._t
