@@ -24,6 +24,7 @@ tracking). ``uptime``'s load average is printed next to each arm.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import statistics
@@ -94,6 +95,9 @@ def run_arm(policy: str, seconds: float, idle_s: float, hog: int, record: bool, 
             out["cpu_idle"] = (cpu_s(daemon.pid) - c0) / (time.monotonic() - t0)
         if seconds <= 0:
             return out
+        probe = subprocess.Popen([sys.executable, str(Path(__file__).with_name("wakeup.py")), "--seconds",
+                                  str(seconds), "--fifo", "49" if policy != "other" else "0"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         if hog:
             hog_proc = subprocess.Popen(["stress-ng", "--cpu", str(hog), "--timeout", f"{int(seconds) + 5}s", "--quiet"],
                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -131,7 +135,7 @@ def run_arm(policy: str, seconds: float, idle_s: float, hog: int, record: bool, 
             out["p99_per_min"].append(st["phases_ms"]["lateness"]["p99"])
             out["max_per_min"].append(st["phases_ms"]["lateness"]["max"])
         out["load_end"] = load()
-        out["events"] = []
+        out["probe"] = json.loads(probe.communicate(timeout=seconds + 60)[0])
     finally:
         if hog_proc is not None:
             hog_proc.terminate()
@@ -171,6 +175,11 @@ def _print(o: dict) -> None:
     g = ph.get("gc", {})
     if g:
         print(f"  gc in the slack: {g}")
+    if "probe" in o:
+        p = o["probe"]
+        print(f"  baseline, same time: a bare sleeper (bench/wakeup.py, {'SCHED_FIFO 49' if p['fifo'] else 'normal'}): "
+              f"lateness p50 {p['p50_ms']:.3f}, p99 {p['p99_ms']:.3f}, max {p['max_ms']:.3f} ms, "
+              f"over 0.5 ms {p['over_0_5_ms']} of {p['ticks']}, overruns {p['overruns']}")
     for line in o.get("daemon_says", []):
         print(f"  daemon: {line}")
 

@@ -19,9 +19,29 @@ from daemon.control.steps import StepModel
 from daemon.errors import ConfigError
 
 
-def posterior_sd_um(um_per_count: float, vision_sd_um: float) -> float:
-    """SD of the fused estimate right after a pulse: one encoder cell and one camera frame (µm)."""
-    return 1.0 / math.sqrt(12.0 / um_per_count**2 + 1.0 / vision_sd_um**2)
+def posterior_sd_um(um_per_count: float, vision_sd_um: float, frames: int = 1) -> float:
+    """SD of the fused estimate at one standstill: one encoder cell and ``frames`` camera frames
+    (µm; one frame: right after a pulse)."""
+    return 1.0 / math.sqrt(12.0 / um_per_count**2 + frames / vision_sd_um**2)
+
+
+#: most frames a standstill may average to certify a landing (each is a 0 V hold, one tick)
+MAX_CERTIFY_FRAMES = 8
+
+
+def certify_frames(tolerance_um: float, confidence: float, um_per_count: float, vision_sd_um: float,
+                   aim_fraction: float = 0.7) -> int:
+    """Frames at standstill the better controllers plan to certify a landing with: the fewest
+    (1 .. MAX_CERTIFY_FRAMES) whose fused SD lets the stop rule accept ``aim_fraction`` of the
+    tolerance. 1 at ±20 nm with a 2 nm camera (nothing changes there); several at ±5 nm, where
+    one frame's SD would shrink the band to aim at to a third of the tolerance and every
+    attempt with the motors' smallest step (~40 ± 20 nm) would be three times less likely to land.
+    """
+    z = StopRule(tolerance_um, confidence)
+    for k in range(1, MAX_CERTIFY_FRAMES + 1):
+        if z.band_um(posterior_sd_um(um_per_count, vision_sd_um, k)) >= aim_fraction * tolerance_um:
+            return k
+    return MAX_CERTIFY_FRAMES
 
 
 def build_controllers(
@@ -58,7 +78,9 @@ def build_controllers(
     if controller == "paper":
         return ([make_controller("paper", m, tolerance_um, confidence=confidence) for m in models],
                 (Compensator(), Compensator()))
-    sd = posterior_sd_um(um_per_count, vision_sd_um)
+    k = certify_frames(tolerance_um, confidence, um_per_count, vision_sd_um)
+    sd = posterior_sd_um(um_per_count, vision_sd_um, k)
+    hold_sd = sd if k > 1 else 0.0
     if controller == "dp":
         if dp_policies is None:
             band = StopRule(tolerance_um, confidence).band_um(sd)
@@ -66,8 +88,8 @@ def build_controllers(
         ctrls = [make_controller("dp", m, tolerance_um, confidence=confidence, expected_sd_um=sd, dp_policy=p)
                  for m, p in zip(models, dp_policies)]
     else:
-        ctrls = [make_controller(controller, m, tolerance_um, confidence=confidence, expected_sd_um=sd)
-                 for m in models]
+        ctrls = [make_controller(controller, m, tolerance_um, confidence=confidence, expected_sd_um=sd,
+                                 hold_sd_um=hold_sd) for m in models]
     # the better controllers already expect stalls; compensate only when they repeat
     return ctrls, (Compensator(after_stalls=2), Compensator(after_stalls=2))
 
@@ -96,9 +118,13 @@ def make_positioner_factory(
                                      vision_sd_um=vision_sd_um, um_per_count=um_per_count)
     fused = stop_on == "estimate"
 
+    k = certify_frames(tolerance_um, confidence, um_per_count, vision_sd_um) if fused else 1
+    sd_k = posterior_sd_um(um_per_count, vision_sd_um, k)
+
     def rebuild(axis: int, model: StepModel) -> AxisController:
         return make_controller(controller, model, tolerance_um, confidence=confidence if fused else None,
-                               expected_sd_um=posterior_sd_um(um_per_count, vision_sd_um) if fused else 0.0)
+                               expected_sd_um=sd_k if fused else 0.0,
+                               hold_sd_um=sd_k if fused and k > 1 and controller == "greedy" else 0.0)
 
     def factory(target_um: tuple[float, float], max_pulses: int) -> Positioner:
         return Positioner(target_um, ctrls, models, stop_on=stop_on, max_pulses=max_pulses,

@@ -189,6 +189,9 @@ class GreedyController:
         aim_band_um: b, the band in which ``stop`` will accept the estimate (µm).
         voltage_step_v: spacing of the candidate voltage grid.
         min_probability: below this best P, minimise expected |error| instead.
+        hold_sd_um: while the estimate's SD is above this and the estimate is inside the
+            tolerance, hold (0 V) and measure again rather than pulse: a pulse's smallest step
+            (tens of nm) would throw away a landing that more frames could certify. 0: never.
     """
 
     model: StepModel
@@ -196,6 +199,7 @@ class GreedyController:
     aim_band_um: float
     voltage_step_v: float = 0.01
     min_probability: float = 1e-4
+    hold_sd_um: float = 0.0
     name: str = "greedy"
     _c: _Candidates = field(init=False, repr=False)
 
@@ -223,6 +227,8 @@ class GreedyController:
     def choose(self, error_um: float, error_sd_um: float = 0.0) -> float:
         if self.done(error_um, error_sd_um) or abs(error_um) <= self.aim_band_um:
             return 0.0
+        if error_sd_um > self.hold_sd_um > 0 and abs(error_um) <= self.stop.tolerance_um:
+            return 0.0  # maybe inside already: measure again before a step throws it away
         v, p = self.landing_probability(error_um, error_sd_um)
         i = int(np.argmax(p))
         if p[i] >= self.min_probability:
@@ -391,6 +397,7 @@ def make_controller(
     rule_table: RuleTable | None = None,
     voltage_step_v: float = 0.01,
     dp_policy: DPPolicy | None = None,
+    hold_sd_um: float = 0.0,
     **dp_options: float,
 ) -> AxisController:
     """A controller by name (one of ``CONTROLLERS``).
@@ -406,6 +413,7 @@ def make_controller(
         rule_table: the paper controller's table (default: Table 2 for the model's axis).
         voltage_step_v: candidate-voltage grid spacing (greedy, dp).
         dp_policy: a policy solved before (dp); solved here if None.
+        hold_sd_um: greedy only: hold and re-measure above this SD inside the tolerance.
         dp_options: passed to :meth:`DPPolicy.solve`.
     """
     stop = StopRule(tolerance_um, confidence)
@@ -420,7 +428,7 @@ def make_controller(
             "the stop rule can never be met"
         )
     if name == "greedy":
-        return GreedyController(model, stop, band, voltage_step_v=voltage_step_v)
+        return GreedyController(model, stop, band, voltage_step_v=voltage_step_v, hold_sd_um=hold_sd_um)
     if name == "dp":
         if dp_policy is None:
             dp_policy = DPPolicy.solve(model, band, voltage_step_v=voltage_step_v, expected_sd_um=expected_sd_um, **dp_options)
