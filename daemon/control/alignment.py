@@ -165,8 +165,11 @@ class _Averager:
         self.last_reason = ""
         self.counts: tuple[int, int] | None = None
 
-    def add(self, counts: tuple[int, int], mark: MarkResult | None) -> MarkMeasurement | None:
-        """Add one frame's result; a measurement when k are in, else None. Check ``lost``."""
+    def add(self, counts: tuple[int, int], mark: MarkResult | None,
+            enough: Callable[[np.ndarray, np.ndarray], bool] | None = None) -> MarkMeasurement | None:
+        """Add one frame's result; a measurement when k are in (or, with ``enough(mean_px,
+        cov_px2)``, as soon as it says the mean so far is certain enough), else None. Check
+        ``lost``."""
         if self.counts is not None and counts != self.counts:
             # The stage moved between frames: start over, a mean across positions is meaningless.
             self.centers, self.covs = [], []
@@ -184,11 +187,11 @@ class _Averager:
             return None
         self.centers.append(c)
         self.covs.append(_covariance(mark, self.default_sd_px))
-        if len(self.centers) < self.frames:
-            return None
         k = len(self.centers)
         mean = np.mean(np.asarray(self.centers), axis=0)
         cov = np.sum(self.covs, axis=0) / (k * k)  # mean of k independent measurements
+        if k < self.frames and (enough is None or not enough(mean, cov)):
+            return None
         out = MarkMeasurement(
             counts=counts,
             center_px=(float(mean[0]), float(mean[1])),
@@ -215,7 +218,13 @@ class AlignmentConfig:
         max_iterations: measure → move cycles before giving up.
         max_pulses: pulses (positioning ticks) over the whole alignment before giving up.
         positioning_max_pulses: pulses one positioning may take.
-        frames_per_measurement: frames averaged per measurement at standstill.
+        frames_per_measurement: frames averaged per measurement at standstill (with
+            ``adaptive_frames``: at most).
+        adaptive_frames: end a measurement as soon as its covariance makes the decision it
+            feeds certain — on each axis the residual is inside the band (tolerance − margin)
+            or outside it by more than ``decision_sds`` SDs of the mean — instead of always
+            averaging ``frames_per_measurement`` frames.
+        decision_sds: how many SDs "certain" means.
         max_missed_frames: consecutive frames without a mark before giving up.
         vision_during_positioning: give the positioner a camera-derived position every tick
             (needs a frame per tick); otherwise it runs on the encoder alone.
@@ -228,6 +237,8 @@ class AlignmentConfig:
     max_pulses: int = 300
     positioning_max_pulses: int = 60
     frames_per_measurement: int = 1
+    adaptive_frames: bool = True
+    decision_sds: float = 3.0
     max_missed_frames: int = 5
     vision_during_positioning: bool = True
     default_center_sd_px: float = 0.02
@@ -243,6 +254,8 @@ class AlignmentConfig:
                 raise ConfigError(f"{name} = {v!r}: expected an integer >= 1")
         if not isinstance(self.max_missed_frames, int) or self.max_missed_frames < 0:
             raise ConfigError(f"max_missed_frames = {self.max_missed_frames!r}: expected an integer >= 0")
+        if not (math.isfinite(self.decision_sds) and self.decision_sds > 0):
+            raise ConfigError(f"decision_sds = {self.decision_sds!r}: expected a value > 0")
         if not (math.isfinite(self.default_center_sd_px) and self.default_center_sd_px > 0):
             raise ConfigError(f"default_center_sd_px = {self.default_center_sd_px!r}: expected a value > 0")
 
@@ -406,12 +419,24 @@ class AlignmentStepper:
             self._close_iteration(out)
             # The frame of this tick was taken after the last pulse: it starts the re-measurement.
 
-        measurement = self._avg.add(c, mark)
+        measurement = self._avg.add(c, mark, self.decided if cfg.adaptive_frames else None)
         if measurement is None:
             if self._avg.lost:
                 return self._finish(False, f"mark not found: {self._avg.last_reason}")
             return AwaitFrame("measuring the mark" if mark is not None and mark.found else "waiting for the mark")
         return self._measured(measurement)
+
+    def decided(self, center_px: np.ndarray, cov_px2: np.ndarray) -> bool:
+        """Whether a measurement (mean centre px, its covariance px²) settles what comes next:
+        on each axis the residual lies ``decision_sds`` SDs inside the band (done) or outside it
+        (move), so another frame at this standstill could not change the decision."""
+        cfg = self.config
+        r = np.abs(self.matrix.stage_from_image(self.target_px - np.asarray(center_px)))
+        sd = np.sqrt(np.maximum(np.diag(self.matrix.stage_covariance_from_image(np.asarray(cov_px2))), 0.0))
+        band = cfg.tolerance_um - cfg.margin_um
+        inside = r + cfg.decision_sds * sd <= band
+        outside = r - cfg.decision_sds * sd > band
+        return bool(np.all(inside) or np.any(outside))
 
     def _pulse(self, cmd: PulseCommand) -> PulseCommand:
         self.pulses += 1

@@ -168,8 +168,11 @@ def track_circle(image: np.ndarray, last: FiducialResult, config: VisionConfig |
         if use.sum() < max(cfg.min_edge_points, 8):
             return FiducialResult(False, f"tracking: {int(use.sum())} edge points")
         p, cov, keep, rms = _fit(r, sp, use, cfg.outlier_sd)
+        moved = math.hypot(p[1], p[2])
+        if not (math.isfinite(moved) and moved < half and abs(p[0] - last.radius_px) <= 2.0):
+            return FiducialResult(False, "tracking refused: the mark left the tracking window")
         c, radius = (c[0] + float(p[1]), c[1] + float(p[2])), float(p[0])
-        if math.hypot(p[1], p[2]) <= 2.0:
+        if moved <= 2.0:
             break
     coverage = float(inside.sum()) / n
     outliers = 1.0 - keep.sum() / max(use.sum(), 1)

@@ -166,7 +166,7 @@ def test_alignment_stops_after_bounded_iterations() -> None:
 def test_stepper_protocol_measure_first() -> None:
     stage = _stage(9)
     stage.set_true_position(0.2, 0.0)
-    config = AlignmentConfig(frames_per_measurement=3)
+    config = AlignmentConfig(frames_per_measurement=3, adaptive_frames=False)  # a fixed count
     stepper = AlignmentStepper(CharacteristicMatrix.from_matrix(A_I), stage.camera.center_px_for((0, 0)), paper_positioner_factory(), config)
     locate = _truth_locate(stage)
     counts = stage.read().counts
