@@ -11,7 +11,7 @@ with no coarse search:
 2. per spoke, the edge is first placed at its steepest step of the mark's polarity, then measured
    by the area under the profile between the mask and mark levels over ±(2 + 3 × blur) px of it
    (unbiased for any symmetric blur) and refined by a Gauss-Newton step of a blurred step
-   edge (samples weighted by the edge's slope, as an optimal estimator weighs them); the two
+   edge (its logistic approximation) (samples weighted by the edge's slope, as an optimal estimator weighs them); the two
    levels per spoke are taken just outside that window and smoothed over angle (two harmonics:
    illumination is smooth, noise is not);
 3. the centre and radius are the least-squares circle through the edge points, linearised about
@@ -35,7 +35,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.special import ndtr
 
 from daemon.vision import find_fiducial
 from daemon.vision.config import VisionConfig
@@ -68,19 +67,23 @@ def _spokes(radius_px: float, cfg: VisionConfig, half_window_px: float) -> _Spok
 
 def _sample(img: np.ndarray, c: tuple[float, float], sp: _Spokes) -> tuple[np.ndarray, np.ndarray]:
     """Profiles (n, k) along the spokes (bilinear), and which spokes lie wholly inside the image."""
-    xs = (c[0] + sp.cos[:, None] * sp.radii[None, :]).astype(np.float32)
-    ys = (c[1] + sp.sin[:, None] * sp.radii[None, :]).astype(np.float32)
+    radii = sp.radii.astype(np.float32)
+    cos, sin = sp.cos.astype(np.float32)[:, None], sp.sin.astype(np.float32)[:, None]
+    xs = np.float32(c[0]) + cos * radii
+    ys = np.float32(c[1]) + sin * radii
     h, w = img.shape
-    inside = (xs.min(axis=1) >= 0) & (ys.min(axis=1) >= 0) & (xs.max(axis=1) <= w - 1) & (ys.max(axis=1) <= h - 1)
+    # a spoke is straight: it is inside when both its ends are
+    ends_x, ends_y = xs[:, (0, -1)], ys[:, (0, -1)]
+    inside = ((ends_x >= 0) & (ends_x <= w - 1) & (ends_y >= 0) & (ends_y <= h - 1)).all(axis=1)
     prof = cv2.remap(img, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return prof.astype(np.float64), inside
 
 
 def _smooth_over_angle(values: np.ndarray, basis: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Weighted least-squares fit of ``basis`` (n, m) (a constant and two harmonics in angle) to
-    ``values`` (n,) with weights ``w`` (0 or 1), evaluated at every spoke."""
-    v = np.where(w > 0, values, 0.0)
-    coef = np.linalg.solve((basis * w[:, None]).T @ basis, (basis * w[:, None]).T @ v)
+    each column of ``values`` (n, c) with weights ``w`` (0 or 1), evaluated at every spoke."""
+    bw = (basis * w[:, None]).T
+    coef = np.linalg.solve(bw @ basis, bw @ np.where(w[:, None] > 0, values, 0.0))
     return basis @ coef
 
 
@@ -97,26 +100,27 @@ def _edges(prof: np.ndarray, sp: _Spokes, sign: float, blur_px: float, step: flo
     if ok.sum() < 8:
         return np.full(n, np.nan), np.zeros(n, bool), 0.0
     lo = np.where(ok, lo, g)
-    rows = np.arange(n)[:, None]
-    mark = prof[rows, lo[:, None] - g + np.arange(g)[None, :]].sum(axis=1) / g
-    mask = prof[rows, lo[:, None] + 2 * h + np.arange(g)[None, :]].sum(axis=1) / g
-    w = ok.astype(float)
-    basis = sp.basis
-    a = _smooth_over_angle(mark, basis, w)
-    b = _smooth_over_angle(mask, basis, w)
-    win = lo[:, None] + np.arange(2 * h)[None, :]
-    pw = prof[rows, win]
+    # one gather: each spoke's window with its level samples on both sides, (n, 2h + 2g)
+    win = np.lib.stride_tricks.sliding_window_view(prof, 2 * h + 2 * g, axis=1)[np.arange(n), lo - g]
+    levels = np.stack([win[:, :g].sum(axis=1), win[:, -g:].sum(axis=1)], axis=1) / g
+    a, b = _smooth_over_angle(levels, sp.basis, ok.astype(float)).T  # the mark's level, the mask's
+    pw = win[:, g:g + 2 * h]
     ab = b - a
     ab = np.where(np.abs(ab) > 1e-6, ab, 1e-6)
     # the area between the levels: exact for any symmetric edge profile
-    r = sp.radii[lo] - step / 2 + step * ((b[:, None] - pw) / ab[:, None]).sum(axis=1)
-    # then a Gauss-Newton step of a blurred step edge: samples weighted by the edge's slope
+    r_lo = sp.radii[lo]
+    r = r_lo - step / 2 + step * (b[:, None] - pw).sum(axis=1) / ab
+    # then a Gauss-Newton step of a blurred step edge, samples weighted by the edge's slope. The
+    # edge is the logistic approximation of the Gaussian-blurred step (1 / (1 + exp(-1.702 u)),
+    # within 0.01 of it): symmetric like the true edge, so the step stays unbiased
     s = max(blur_px, 0.3)
-    u = (sp.radii[win] - r[:, None]) / s
-    model = a[:, None] + ab[:, None] * ndtr(u)
-    slope = np.exp(-0.5 * u * u)  # the edge's slope, up to the factor -ab / (s sqrt(2 pi))
-    r = r - (slope * (pw - model)).sum(axis=1) / ((slope * slope).sum(axis=1) * ab / (s * math.sqrt(2 * math.pi)))
-    contrast = float(np.median(np.abs(ab[ok])))
+    u = (r_lo - r)[:, None] / s + np.arange(2 * h) * (step / s)
+    e = np.exp(-1.702 * np.clip(u, -30.0, 30.0))
+    q = 1.0 / (1.0 + e)
+    resid = pw - a[:, None] - ab[:, None] * q
+    slope = e * q * q  # d q / d u / 1.702: the edge's slope, up to the factor -1.702 ab / s
+    r = r - (slope * resid).sum(axis=1) / ((slope * slope).sum(axis=1) * ab * (1.702 / s))
+    contrast = float(np.mean(np.abs(ab[ok])))
     return r, ok & np.isfinite(r), contrast
 
 
