@@ -273,6 +273,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--vision-sd-um", type=float, default=0.002, help="simulated camera position noise SD per axis")
     ap.add_argument("--confidence-20", type=float, default=0.995, help="stop confidence per axis at 20 nm")
     ap.add_argument("--confidence-10", type=float, default=0.99, help="stop confidence per axis at 10 nm")
+    ap.add_argument("--confidence-fine", type=float, default=0.99, help="stop confidence per axis below 10 nm")
+    ap.add_argument("--tolerances-nm", default="20,10", help="e.g. 5,2 for the fine tolerances")
+    ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="arms, e.g. greedy/fused")
+    ap.add_argument("--no-table5", action="store_true")
     ap.add_argument("--max-pulses", type=int, default=150)
     ap.add_argument("--timing-repeats", type=int, default=5)
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
@@ -280,20 +284,24 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     t_start = time.perf_counter()
+    tolerances = tuple(float(t) / 1000 for t in args.tolerances_nm.split(","))
+    kinds = tuple(args.controllers.split(","))
     settings = Settings(
         vision_sd_um=args.vision_sd_um,
-        confidence={0.020: args.confidence_20, 0.010: args.confidence_10},
+        confidence={**{t: args.confidence_fine for t in tolerances},
+                    0.020: args.confidence_20, 0.010: args.confidence_10},
         max_pulses=args.max_pulses,
         sim_config=None,
     )
     jobs = []
     i = 0
-    for tol in TOLERANCES_UM:
+    for tol in tolerances:
         for start, n in ((0.5, args.trials), (5.0, args.trials_wide)):
-            for kind in CONTROLLERS:
+            for kind in kinds:
                 i += 1
-                jobs.append(("arm", (kind, tol, start, n, args.seed + 100 * i, settings)))
-    for j, kind in enumerate(CONTROLLERS):
+                if n > 0:
+                    jobs.append(("arm", (kind, tol, start, n, args.seed + 100 * i, settings)))
+    for j, kind in enumerate(kinds if not args.no_table5 else ()):
         jobs.append(("table5", (kind, args.table5_repeats, args.seed + 10_000 + j, settings)))
     if args.drift_trials > 0:
         for adapt in (False, True):
@@ -309,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         results = [funcs[k](*a) for k, a in jobs]
     t_mc = time.perf_counter() - t_start
-    timing = decision_timing(settings, args.timing_repeats)
+    timing = decision_timing(settings, args.timing_repeats) if args.timing_repeats > 0 else {}
     t_total = time.perf_counter() - t_start
 
     arms = [r for (k, _), r in zip(jobs, results) if k == "arm"]
@@ -317,7 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     drift = [r for (k, _), r in zip(jobs, results) if k == "drift"]
 
     print(f"# Positioning benchmark (seed {args.seed}; vision simulated as truth + N(0, {args.vision_sd_um * 1000:g} nm); "
-          f"stop confidence {args.confidence_20} @20 nm, {args.confidence_10} @10 nm; max {args.max_pulses} pulses)\n")
+          f"stop confidence {args.confidence_20} @20 nm, {args.confidence_10} @10 nm, {args.confidence_fine} below; "
+          f"max {args.max_pulses} pulses)\n")
     print("| controller     | tol   | start    | n     | truly in  | believed | p50  | p90  | p99  | |e| p50 nm | p95 | p99.9 | max |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for a in arms:
