@@ -67,16 +67,20 @@ def _matrix():
     return identify_characteristic_matrix(moves, moves @ A.T)
 
 
-def daemon_toml(policy: str, extra: str, top: str = "") -> str:
-    return (f'{top}\n[realtime]\npolicy = "{policy}"\npriority = 50\ngc_in_slack = true\nidle_vision_hz = 5.0\n'
-            f'roi_tracking = true\n{extra}\n')
+LESS_WORK = "idle_vision_hz = 5.0\nroi_tracking = true\n"
+PLAIN = "idle_vision_hz = 0.0\nroi_tracking = false\n"  # the code's defaults: vision on every frame
+
+
+def daemon_toml(policy: str, extra: str, top: str = "", less_work: bool = True) -> str:
+    return (f'{top}\n[realtime]\npolicy = "{policy}"\npriority = 50\ngc_in_slack = true\n'
+            f'{LESS_WORK if less_work else PLAIN}{extra}\n')
 
 
 def run_arm(policy: str, seconds: float, idle_s: float, hog: int, record: bool, seed: int, extra: str,
-            top: str = "") -> dict:
+            top: str = "", less_work: bool = True) -> dict:
     work = Path(tempfile.mkdtemp(prefix=f"nanoalign-deadlines-{policy}-"))
     save_characteristic_matrix(work / "nanoalign-matrix.json", _matrix())
-    (work / "daemon.toml").write_text(daemon_toml(policy, extra, top))
+    (work / "daemon.toml").write_text(daemon_toml(policy, extra, top, less_work))
     sp, dp = free_port(), free_port()
     stage = spawn_stage(None, sp, seed=seed)
     daemon = spawn_daemon(work / "daemon.toml", sp, dp, cwd=work, record=work / "run.rrd" if record else None)
@@ -152,7 +156,7 @@ def run_arm(policy: str, seconds: float, idle_s: float, hog: int, record: bool, 
 
 
 def _print(o: dict) -> None:
-    print(f"\n## arm {o['policy']}  (load average at start {o['load_start']}, at end {o.get('load_end', '-')})")
+    print(f"\n## arm {o['policy']}{' (vision every frame, full search)' if o.get('plain') else ''}  (load average at start {o['load_start']}, at end {o.get('load_end', '-')})")
     if "cpu_idle" in o:
         print(f"  idle CPU: {100 * o['cpu_idle']:.1f} % of a core")
     if "wall_s" not in o:
@@ -191,6 +195,8 @@ def main() -> int:
     ap.add_argument("--hog", type=int, default=2, help="stress-ng --cpu N meanwhile (0 = none)")
     ap.add_argument("--arms", default="other,fifo")
     ap.add_argument("--no-record", action="store_true")
+    ap.add_argument("--vision-every-frame", action="store_true",
+                    help="the code's defaults: idle vision on every frame, no ROI tracking (the baseline)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--extra-toml", default="", help="more [realtime] lines, e.g. 'others_priority = 10'")
     ap.add_argument("--top-toml", default="", help="top-level daemon TOML, e.g. 'switch_interval_s = 0.001'")
@@ -202,8 +208,9 @@ def main() -> int:
           f"{'off' if args.no_record else 'on'}; {os.cpu_count()} CPUs; Python {sys.version.split()[0]}")
     for policy in args.arms.split(","):
         o = run_arm(policy, args.seconds, args.idle_seconds, args.hog, not args.no_record, args.seed, args.extra_toml,
-                   args.top_toml)
+                   args.top_toml, not args.vision_every_frame)
         o["record"] = not args.no_record
+        o["plain"] = args.vision_every_frame
         _print(o)
         sys.stdout.flush()
     return 0

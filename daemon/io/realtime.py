@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import errno
 import gc
 import math
 import os
@@ -39,7 +40,7 @@ from daemon.schema import check_rules, rule
 PHASES = ("read", "sense", "decide", "act", "record")
 KEYS = (*PHASES, "lateness")  # what PhaseBudget keeps: the phases and the wake-up's lateness
 POLICIES = ("other", "fifo", "rr")
-MCL_CURRENT, MCL_FUTURE = 1, 2
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 PR_SET_TIMERSLACK = 29
 
 
@@ -107,15 +108,23 @@ def _libc() -> ctypes.CDLL:
 
 
 def lock_memory() -> str | None:
-    """mlockall(MCL_CURRENT | MCL_FUTURE); None when done, else why not."""
+    """mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT); None when done, else why not.
+
+    MCL_ONFAULT (Linux 4.4) locks pages as they are first touched instead of populating every
+    mapping at once: without it the threads' stacks and the libraries' arenas (Zenoh's, Rerun's)
+    became resident in full here (3.3 GB RSS for a daemon that uses ~0.3 GB). A page's first
+    touch is then a minor fault (µs); none is ever paged out."""
     try:
         libc = _libc()
-        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
-            err = ctypes.get_errno()
-            return f"mlockall refused ({os.strerror(err)}): memory not locked (LimitMEMLOCK=infinity allows it)"
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0:
+            return None
+        err = ctypes.get_errno()
+        if err == errno.EINVAL and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:  # a kernel before 4.4
+            return None
+        err = ctypes.get_errno()
+        return f"mlockall refused ({os.strerror(err)}): memory not locked (LimitMEMLOCK=infinity allows it)"
     except (OSError, AttributeError) as exc:
         return f"mlockall unavailable ({exc}): memory not locked"
-    return None
 
 
 def _timer_slack_1ns() -> None:
@@ -179,7 +188,7 @@ def apply_realtime(cfg: RealtimeConfig) -> Applied:
             out.say("warn", f"SCHED_FIFO {cfg.others_priority} for the other threads refused ({exc}): normal")
     if cfg.lock_memory:
         why = lock_memory()
-        out.say("warn" if why else "info", why or "memory locked (mlockall MCL_CURRENT|MCL_FUTURE)")
+        out.say("warn" if why else "info", why or "memory locked (mlockall MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT)")
     if cfg.gc_in_slack:
         gc.collect()
         gc.freeze()  # the start-up heap is never scanned again

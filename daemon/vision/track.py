@@ -17,7 +17,7 @@ with no coarse search:
 3. the centre and radius are the least-squares circle through the edge points, linearised about
    the spokes' centre (exact to first order in the offset, and the offset's even harmonics do
    not enter the first-harmonic fit), outliers beyond ``outlier_sd`` robust SDs left out; after
-   a move of more than 2 px the spokes are re-centred on the result and steps 1-3 run once more.
+   a move of more than 3.5 px (1 µm) the spokes are re-centred on the result and steps 1-3 run once more.
 
 The result is a ``FiducialResult`` in full-frame coordinates with the same covariance model as
 the full search (residual variance through the fit). It is refused — and the caller falls back
@@ -162,7 +162,7 @@ def track_circle(image: np.ndarray, last: FiducialResult, config: VisionConfig |
     c = (float(last.center_px[0]), float(last.center_px[1]))
     radius = float(last.radius_px)
     half = cfg.edge_window_px + cfg.edge_window_sigmas * blur
-    for _ in range(2):  # a second pass, re-centred, only after a move of more than 2 px
+    for _ in range(2):  # a second pass, re-centred, only after a move of more than 3.5 px
         sp = _spokes(radius, cfg, half)
         prof, inside = _sample(image, c, sp)
         with np.errstate(divide="ignore", invalid="ignore"):  # a flat spoke gives NaN: left out
@@ -176,7 +176,7 @@ def track_circle(image: np.ndarray, last: FiducialResult, config: VisionConfig |
         if not (math.isfinite(moved) and moved < half and abs(p[0] - last.radius_px) <= 2.0):
             return FiducialResult(False, "tracking refused: the mark left the tracking window")
         c, radius = (c[0] + float(p[1]), c[1] + float(p[2])), float(p[0])
-        if moved <= 2.0:
+        if moved <= 3.5:
             break
     coverage = float(inside.sum()) / n
     outliers = 1.0 - keep.sum() / max(use.sum(), 1)
