@@ -222,3 +222,55 @@ def test_tracker_falls_back_to_the_full_search_when_the_mark_jumps() -> None:
     assert far.found and tr.searched == 2
     assert np.allclose(far.center_px, truth.center_px, atol=0.05)
     assert not tr.find(np.zeros_like(img)).found and tr.last is None  # lost: search next time
+
+
+# --------------------------------------------------- the daemon in lock-step, less work on
+def _lockstep_align(tmp_path, seed: int):
+    from daemon.control import identify_characteristic_matrix
+    from daemon.io.calibration import save_characteristic_matrix
+    from daemon.loop import open_daemon
+    from daemon.sim.link import LockstepLink, run_lockstep
+    from daemon.sim.stage import load_sim_config
+
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0]])
+    save_characteristic_matrix(tmp_path / "m.json", identify_characteristic_matrix(moves, moves @ A.T))
+    cfg, _ = load_daemon_config(None, {"calibration": {"matrix_file": str(tmp_path / "m.json"), "characterization_file": ""},
+                                       "realtime": {"idle_vision_hz": 5.0, "roi_tracking": True}})
+
+    class Ticks:
+        def __init__(self):
+            self.ticks = []
+
+        def log_static(self, r):
+            pass
+
+        def wants_image(self):
+            return False
+
+        def log_tick(self, r):
+            self.ticks.append(r)
+
+        def close(self, timeout_s=5.0):
+            pass
+
+    link, rec = LockstepLink(load_sim_config({}), seed=seed), Ticks()
+    d = open_daemon(cfg, None, stage=link, recorder=rec, clock=link.clock.now, wall_ns=link.clock.wall_ns)
+    run_lockstep(d, link, 20)
+    idle_visions = sum(r.vision is not None for r in rec.ticks)
+    d.submit("align", b'{"target_px": [390.0, 240.0]}')
+    run_lockstep(d, link, 400, until=lambda d: d.mode in ("idle", "fault") and d._procedure is None and d._tick > 22)
+    trace = [(r.tick, r.mode, r.counts, r.command and (r.command.vx, r.command.vy), r.vision and r.vision.center_px)
+             for r in rec.ticks]
+    return d, trace, idle_visions, d.sensing.tracker
+
+
+def test_lockstep_daemon_with_idle_rate_and_tracking_is_reproducible(tmp_path) -> None:
+    d, trace_a, idle_visions, tracker = _lockstep_align(tmp_path / "a", 3)
+    _, trace_b, _, _ = _lockstep_align(tmp_path / "b", 3)
+    assert trace_a == trace_b
+    assert d.last_result["success"], d.last_result
+    assert idle_visions <= 5  # 20 idle ticks (0.6 s) at 5 Hz, not 20
+    assert tracker.tracked > tracker.searched >= 1  # found once, then tracked
+    st = d.status()
+    assert set(st.phases_ms) >= {"read", "sense", "decide", "act", "record", "lateness", "gc"}
