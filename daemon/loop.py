@@ -500,7 +500,8 @@ class AlignFactory:
 def daemon_status(d: Daemon) -> Status:
     """The daemon's status as published (docs/api.md)."""
     st, v = d.stage.state, d.mark
-    lat = sorted(d.lateness_ms)
+    phases = d.phase_clock.budget.summary()  # cached: refreshed every 33 ticks, not sorted per status
+    lat = phases["lateness"] if d.phase_clock.budget.ticks else None
     return Status(
         software=f"nanoalign {__version__}", station=d.config.station, mode=d.mode,
         fault=d.fault_reason, tick=d._tick, stage_alive=bool(d.stage.alive),
@@ -510,11 +511,8 @@ def daemon_status(d: Daemon) -> Status:
         mark={"found": v.found, "reason": v.reason, "center_px": list(v.center_px) if v.found else None,
               "radius_px": v.radius_px if v.found else None} if v else None,
         last_result=d.last_result,
-        lateness_ms={"p50": lat[len(lat) // 2], "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))],
-                     "max": lat[-1]}
-        if lat else None,
-        overruns=d._timer.overruns, counters=dict(d.counters),
-        phases_ms={**d.phase_clock.budget.summary(), "gc": d.slack.summary()})
+        lateness_ms={"p50": lat["p50"], "p99": lat["p99"], "max": lat["max"]} if lat else None,
+        overruns=d._timer.overruns, counters=dict(d.counters), phases_ms={**phases, "gc": d.slack.summary()})
 
 
 def static_record(d: Daemon) -> StaticRecord:
