@@ -77,12 +77,16 @@ def daemon_toml(policy: str, extra: str, top: str = "", less_work: bool = True) 
 
 
 def run_arm(policy: str, seconds: float, idle_s: float, hog: int, record: bool, seed: int, extra: str,
-            top: str = "", less_work: bool = True) -> dict:
+            top: str = "", less_work: bool = True, stage_priority: int = 0) -> dict:
     work = Path(tempfile.mkdtemp(prefix=f"nanoalign-deadlines-{policy}-"))
     save_characteristic_matrix(work / "nanoalign-matrix.json", _matrix())
     (work / "daemon.toml").write_text(daemon_toml(policy, extra, top, less_work))
     sp, dp = free_port(), free_port()
     stage = spawn_stage(None, sp, seed=seed)
+    if stage_priority:
+        # the stage process stands in for hardware, which a CPU hog does not slow down
+        subprocess.run(["chrt", "-a", "-f", "-p", str(stage_priority), str(stage.pid)], check=False,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     daemon = spawn_daemon(work / "daemon.toml", sp, dp, cwd=work, record=work / "run.rrd" if record else None)
     session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}",)))
     ctl = DaemonClient(session, "sim1")
@@ -122,6 +126,10 @@ def run_arm(policy: str, seconds: float, idle_s: float, hog: int, record: bool, 
             out["ok"] += bool(st["last_result"].get("success"))
             if st["mode"] == "fault":
                 out["faults"] += 1
+                why = st.get("fault", "")
+                out.setdefault("fault_reasons", {})
+                key = why.split(":")[0][:60]
+                out["fault_reasons"][key] = out["fault_reasons"].get(key, 0) + 1
                 ctl.request("reset")
                 st = ctl.wait_mode(("idle",), 10.0, after_tick=st["tick"])
             if time.monotonic() >= next_sample:
@@ -170,6 +178,8 @@ def _print(o: dict) -> None:
           f"{statistics.median(o['p99_per_min']):.3f}, worst {max(o['p99_per_min']):.3f} ms "
           f"({', '.join(f'{x:.2f}' for x in o['p99_per_min'])}); max per minute "
           f"({', '.join(f'{x:.2f}' for x in o['max_per_min'])})")
+    if o.get("fault_reasons"):
+        print(f"  faults: {o['fault_reasons']}")
     print(f"  CPU aligning (recording {'on' if o.get('record') else 'off'}): {100 * o['cpu_aligning']:.1f} % of a core")
     print("  | phase | p50 ms | p99 ms | max (last min) | max since start | budget | over budget |")
     print("  | --- | --- | --- | --- | --- | --- | --- |")
@@ -195,6 +205,8 @@ def main() -> int:
     ap.add_argument("--hog", type=int, default=2, help="stress-ng --cpu N meanwhile (0 = none)")
     ap.add_argument("--arms", default="other,fifo")
     ap.add_argument("--no-record", action="store_true")
+    ap.add_argument("--stage-priority", type=int, default=0,
+                    help="run the simulated stage process at SCHED_FIFO this priority (it stands in for hardware)")
     ap.add_argument("--vision-every-frame", action="store_true",
                     help="the code's defaults: idle vision on every frame, no ROI tracking (the baseline)")
     ap.add_argument("--seed", type=int, default=1)
@@ -208,7 +220,7 @@ def main() -> int:
           f"{'off' if args.no_record else 'on'}; {os.cpu_count()} CPUs; Python {sys.version.split()[0]}")
     for policy in args.arms.split(","):
         o = run_arm(policy, args.seconds, args.idle_seconds, args.hog, not args.no_record, args.seed, args.extra_toml,
-                   args.top_toml, not args.vision_every_frame)
+                   args.top_toml, not args.vision_every_frame, args.stage_priority)
         o["record"] = not args.no_record
         o["plain"] = args.vision_every_frame
         _print(o)
