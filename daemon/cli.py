@@ -7,6 +7,9 @@
     nanoalign stage --config FILE       serve a station's stage (drivers from the TOML) until SIGTERM/SIGINT
     nanoalign conformance --station S   check a running stage process against docs/protocol.md
     nanoalign characterize --out F     characterise the motors (Section 3.1), save a Table 1-like file
+    nanoalign replay RUN.rrd            re-run a recording through the control code, compare every command
+    nanoalign router --listen EP        a Zenoh router for a fleet of stations (docs/fleet.md)
+    nanoalign fleet [--watch]           list every live station through a router
     nanoalign version
 """
 
@@ -299,6 +302,22 @@ def run_characterize(
     return result
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from daemon.replay import run_replay_cli
+
+    return run_replay_cli(str(args.recording), str(args.config) if args.config else None, vision=args.vision,
+                          as_json=args.json)
+
+
+def _add_replay_parser(sub) -> None:
+    p = sub.add_parser("replay", help="re-run a recording through the same control code and compare every command")
+    p.add_argument("recording", type=Path, help="the .rrd file (docs/recording.md)")
+    p.add_argument("--vision", action="store_true", help="re-run vision on the recorded decision frames too")
+    p.add_argument("--config", type=Path, help="a daemon TOML merged over the recorded config: a what-if")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=cmd_replay)
+
+
 def _add_conformance_parser(sub) -> None:
     p = sub.add_parser("conformance", help="check a running stage process against docs/protocol.md (small moves)")
     p.add_argument("--station", default="sim1")
@@ -323,6 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=cmd_stage)
 
     _add_conformance_parser(sub)
+    _add_replay_parser(sub)
 
     p = sub.add_parser("demo", help="stage process + daemon: home, identify the matrix, align, over Zenoh")
     p.add_argument("--config", type=Path, help="simulation TOML (default: built-in defaults)")

@@ -21,6 +21,8 @@ tick decides lives in ``daemon.procedures`` and ``daemon.supervisor``.
 from __future__ import annotations
 
 import collections
+import dataclasses
+import json
 import threading
 import time
 from collections.abc import Callable
@@ -62,7 +64,15 @@ from daemon.procedures import (
     Procedure,
     Pulse,
 )
-from daemon.records import CommandRecord, StaticRecord, TickRecord, VisionRecord
+from daemon.records import (
+    CommandRecord,
+    RequestRecord,
+    StageEventRecord,
+    StateRecord,
+    StaticRecord,
+    TickRecord,
+    VisionRecord,
+)
 from daemon.supervisor import Fault, Pending, Supervisor
 from daemon.vision import FiducialResult, find_fiducial
 from daemon.vision.overlay import display_overlay
@@ -102,6 +112,9 @@ class Ports:
     clock: Callable[[], float] = time.monotonic  # s, monotonic: deadlines and timeouts
     wall_ns: Callable[[], int] = time.time_ns  # ns, the stamps' clock (CLOCK_REALTIME)
     notifier: Notifier = field(default_factory=Notifier)
+    #: vision on a frame: (frame, vision config, keep intermediates) -> (FiducialResult, VisionRecord);
+    #: a replay hands in the recorded results instead
+    vision: Callable[..., Any] = field(default_factory=lambda: locate)
 
 
 class Daemon:
@@ -115,7 +128,7 @@ class Daemon:
         self.target_px: tuple[float, float] | None = None
         self.counters = collections.Counter[str]()
         self.lateness_ms: collections.deque[float] = collections.deque(maxlen=2000)  # ~1 min of ticks
-        self.admission = Admission(self)  # requests arrive on the endpoint's thread
+        self.admission = TakenAdmission(self)  # requests arrive on the endpoint's thread
         self._stop = threading.Event()
         self._procedure: Procedure | None = None
         self._procedure_request = 0
@@ -229,7 +242,7 @@ class Daemon:
             self.target_px = (t[0], t[1]) if t else ((w - 1) / 2.0, (h - 1) / 2.0)
         # intermediates only for frames whose image is recorded: they are for display
         keep = self.ports.recorder is not None and self.ports.recorder.wants_image()
-        vision, vrec = locate(frame, self.config.vision, keep)
+        vision, vrec = self.ports.vision(frame, self.config.vision, keep)
         self.counters["vision_errors"] += vision.reason.startswith("vision error")
         self.mark = vision
         return vision, vrec
@@ -354,6 +367,16 @@ class Daemon:
         return rec
 
 
+class TakenAdmission(Admission):
+    """Admission that remembers the requests the tick took last (for the recording and replay)."""
+
+    taken: list[Request] = []
+
+    def take(self) -> list[Request]:
+        self.taken = super().take()
+        return self.taken
+
+
 def watch_idle(d: Daemon, now: float, state) -> None:
     """Idle, the stage must stay put: motion nobody here commanded is said, and the last result
     (an alignment the stage no longer holds) is marked invalid."""
@@ -463,7 +486,27 @@ def static_record(d: Daemon) -> StaticRecord:
         stage_from_image=tuple(map(tuple, np.linalg.inv(np.asarray(d.matrix.matrix)).tolist()))
         if d.matrix else None,
         target_px=d.target_px, tolerance_um=d.config.align.tolerance_um,
-        controller=d.config.align.controller, config_toml=d.config_text)
+        controller=d.config.align.controller, config_toml=d.config_text, **replay_static(d))
+
+
+def replay_static(d: Daemon) -> dict[str, Any]:
+    """What a replay needs of the start: the effective config, the calibration files in force
+    (verbatim), the software, the stage link's sender name and, for a simulated stage, its setup."""
+    def text(path, in_force: bool) -> str:
+        try:
+            return Path(path).read_text(encoding="utf-8") if in_force and path and Path(path).exists() else ""
+        except OSError:
+            return ""
+
+    cal, sim = d.ports.calibration, getattr(d.stage, "stage", None)
+    simulation = ""
+    if sim is not None and dataclasses.is_dataclass(getattr(sim, "config", None)):
+        simulation = json.dumps({"seed": sim.seed, "config": dataclasses.asdict(sim.config)})
+    return dict(software=f"nanoalign {__version__}", config_json=json.dumps(dataclasses.asdict(d.config)),
+                matrix_json=text(cal.matrix_file, d.matrix is not None),
+                characterization_json=text(cal.characterization_file, d.align_factory.source != "Table 1 (paper)"),
+                step_models=d.align_factory.source, stage_src=str(getattr(d.stage, "src", "")),
+                simulation_json=simulation)
 
 
 def make_procedure(d: Daemon, req: Request, um_per_count: float) -> tuple[Procedure, str]:
@@ -508,7 +551,31 @@ def tick_record(d: Daemon, t0, lateness_s, state, frame, vision, vrec, crec) -> 
         frame_seq=frame.seq if frame else None, image=frame.image if vrec is not None else None,
         vision=vrec, target_px=d.target_px, error_um=error_um,
         estimate_um=est[0] if est else None, estimate_sd_um=est[1] if est else None,
-        command=crec, events=tuple(d._events))
+        command=crec, events=tuple(d._events), **replay_inputs(d, state, frame, vision))
+
+
+def replay_inputs(d: Daemon, state, frame, vision) -> dict[str, Any]:
+    """The TickRecord fields a replay feeds back (docs/recording.md): the state read, every field;
+    the frame's stamp and size; the vision result; the frame a decision was taken on (the
+    supervisor's evidence used it this tick); the requests taken; the stage events since the last
+    tick; the last result."""
+    events = list(getattr(d.stage, "events", ()))
+    seen = getattr(d, "_replay_event_seq", -1)
+    if events and events[-1].seq < seen:  # the stage restarted its numbering
+        seen = -1
+    new = [e for e in events if e.seq > seen]
+    d._replay_event_seq = max([seen, *(e.seq for e in new)])  # type: ignore[attr-defined]
+    used = vision is not None and frame is not None and d._supervisor.used_frame_seq == frame.seq
+    return dict(
+        state=StateRecord(**{f.name: getattr(state, f.name) for f in dataclasses.fields(StateRecord)})
+        if state is not None else None,
+        stage_alive=bool(d.stage.alive), frame_stamp_ns=frame.stamp_ns if frame is not None else None,
+        frame_size_px=(frame.image.shape[1], frame.image.shape[0]) if frame is not None else None,
+        vision_result=vision, decision_image=frame.image if used else None,
+        requests=tuple(RequestRecord(r.op, r.id, r.target_px, r.repetitions, r.who) for r in d.admission.taken),
+        stage_events=tuple(StageEventRecord(e.seq, e.stamp_ns, e.kind, e.message, e.cmd_seq, getattr(e, "src", ""),
+                                            getattr(e, "reason", "")) for e in new),
+        last_result=d.last_result or None)
 
 
 def locate(frame, config, keep_intermediates: bool) -> tuple[FiducialResult, VisionRecord]:
@@ -575,5 +642,5 @@ def open_daemon(config: DaemonConfig, session=None, *, stage: StageLink | None =
     return d
 
 
-__all__ = ["AlignFactory", "Daemon", "Ports", "RecorderLike", "StageLink", "open_daemon", "tick_record",
-           "vision_record"]
+__all__ = ["AlignFactory", "Daemon", "Ports", "RecorderLike", "StageLink", "locate", "open_daemon", "static_record",
+           "tick_record", "vision_record"]

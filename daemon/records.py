@@ -8,6 +8,7 @@ the names; ``None`` where a tick had nothing of that kind (no new frame, no comm
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -47,6 +48,49 @@ class CommandRecord:
 
 
 @dataclass(frozen=True)
+class StateRecord:
+    """The stage state a tick read, every field (see daemon.io.messages.StageState)."""
+
+    seq: int
+    stamp_ns: int
+    t_s: float
+    counts: tuple[int, int]
+    um_per_count: float
+    at_min: tuple[bool, bool]
+    at_max: tuple[bool, bool]
+    homed: bool
+    output_v: tuple[float, float]
+    cmd_seq: int
+    pulses: int
+    fault: str = ""
+    owner: str = ""
+
+
+@dataclass(frozen=True)
+class RequestRecord:
+    """An operator request the tick took from the queue: its verb, id and body."""
+
+    op: str
+    id: int
+    target_px: tuple[float, float] | None = None
+    repetitions: int | None = None
+    who: str = ""
+
+
+@dataclass(frozen=True)
+class StageEventRecord:
+    """A stage event that arrived since the previous tick (see daemon.io.messages.StageEvent)."""
+
+    seq: int
+    stamp_ns: int
+    kind: str
+    message: str
+    cmd_seq: int = -1
+    src: str = ""
+    reason: str = ""
+
+
+@dataclass(frozen=True)
 class TickRecord:
     """One tick of the control loop.
 
@@ -78,6 +122,16 @@ class TickRecord:
     # decide / act
     command: CommandRecord | None = None
     events: tuple[str, ...] = ()  # human-readable events of this tick (mode changes, faults)
+    # what the tick decided from, for replay (daemon.replay; docs/recording.md)
+    state: StateRecord | None = None  # the stage state read, every field
+    stage_alive: bool | None = None  # the stage's liveliness as read
+    frame_stamp_ns: int | None = None  # the newest frame's exposure stamp
+    frame_size_px: tuple[int, int] | None = None  # its (width, height)
+    vision_result: Any = None  # the daemon.vision.FiducialResult sensed this tick (no intermediates)
+    decision_image: np.ndarray | None = field(default=None, repr=False)  # the frame a decision used
+    requests: tuple[RequestRecord, ...] = ()  # taken from the queue this tick
+    stage_events: tuple[StageEventRecord, ...] = ()  # arrived since the previous tick
+    last_result: dict[str, Any] | None = None  # the daemon's last procedure result after the tick
 
 
 @dataclass(frozen=True)
@@ -93,3 +147,11 @@ class StaticRecord:
     tolerance_um: float
     controller: str
     config_toml: str  # the daemon's effective configuration, as text
+    # for replay (docs/recording.md)
+    software: str = ""  # "nanoalign <version>"
+    config_json: str = ""  # the effective DaemonConfig (every field, overrides included), as JSON
+    matrix_json: str = ""  # the characteristic-matrix file in force at start, verbatim ("" = none)
+    characterization_json: str = ""  # the characterisation file in force at start, verbatim
+    step_models: str = ""  # where the step models come from (a file, or "Table 1 (paper)")
+    stage_src: str = ""  # the daemon's sender name on the stage link (stage events name it)
+    simulation_json: str = ""  # a simulated stage's SimConfig and seed, as JSON ("" = not known)

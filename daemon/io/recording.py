@@ -387,10 +387,19 @@ class Recorder:
                     else:
                         self._write_tick(item[0], item[1])
                         self.logged += 1
+                    self._write_replay(item)
                 except Exception:  # the recorder must never take the daemon down
                     self.errors += 1
                     if self.errors == 1:
                         _log.exception("recording: logging a record failed (further failures are counted)")
+
+    def _write_replay(self, item: Any) -> None:
+        """What the tick decided from, for ``nanoalign replay`` (daemon.io.replay_record)."""
+        from daemon.io.replay_record import ReplayLog
+
+        if getattr(self, "_replay", None) is None:
+            self._replay = ReplayLog(self._rec, frames=getattr(self.config, "decision_frames", True))
+        self._replay.write(item[1] if item[0] == "static" else item[0])  # type: ignore[union-attr]
 
     def _scalar(self, path: str, value: float | int | None) -> None:
         if value is not None:
