@@ -217,6 +217,9 @@ def replay_recording(path: str | Path | Recording, overrides: Mapping[str, Any] 
         changes = config_changes(raw, json.loads(json.dumps(_asdict(config))))
         if changes:
             notes.append("what-if: " + "; ".join(changes))
+        if rec.truncated:
+            notes.append(f"the recording has no footer (its writer was killed): replaying its "
+                         f"{len(ticks)} complete ticks")
         if rec.gaps:
             ticks = [t for t in ticks if t["tick"] < rec.gaps[0]]
             notes.append(f"the recording misses tick {rec.gaps[0]} ({len(rec.gaps)} ticks missing: dropped by the "

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -124,13 +125,14 @@ class ReplayLog:
 class Recording:
     """A recording's replay data: ``static`` (dict), ``ticks`` (dicts in tick order, each with
     ``last_result`` filled in from the last change), ``frames`` (tick -> image), ``gaps`` (ticks
-    missing between the first and the last: the recorder dropped them, or the file ends early)."""
+    missing between the first and the last: the recorder dropped them), ``truncated``."""
 
     path: str
     static: dict[str, Any]
     ticks: list[dict[str, Any]]
     frames: dict[int, np.ndarray] = field(default_factory=dict)
     gaps: list[int] = field(default_factory=list)
+    truncated: bool = False  # no RRD footer: the writer was killed; read up to its last complete chunk
 
 
 def _text(row: dict[str, Any]) -> str | None:
@@ -180,9 +182,12 @@ def read_recording(path: str | Path, frames: bool = True) -> Recording:
     ticks: dict[int, dict[str, Any]] = {}
     images: dict[int, np.ndarray] = {}
     try:
-        stream = RrdReader(path).stream()
+        with warnings.catch_warnings(record=True) as caught:  # a file without its footer warns
+            warnings.simplefilter("always")
+            stream = RrdReader(path).stream()
     except Exception as exc:  # Rerun's own error for a file that is not an RRD
         raise ReplayFormatError(f"{path}: not a readable Rerun recording ({exc})") from exc
+    truncated = any("footer" in str(w.message) for w in caught)
     for chunk in stream:
         entity = chunk.entity_path.lstrip("/")
         if entity not in (STATIC_PATH, TICK_PATH, FRAME_PATH) or (entity == FRAME_PATH and not frames):
@@ -214,7 +219,7 @@ def read_recording(path: str | Path, frames: bool = True) -> Recording:
         else:
             doc["last_result"] = last
         out.append(doc)
-    return Recording(path, static, out, images, gaps)
+    return Recording(path, static, out, images, gaps, truncated)
 
 
 def vision_result(doc: dict[str, Any] | None) -> Any:
