@@ -318,6 +318,50 @@ def _add_replay_parser(sub) -> None:
     p.set_defaults(func=cmd_replay)
 
 
+def cmd_router(args: argparse.Namespace) -> int:
+    from daemon.io.router import run_router
+
+    return run_router(args.listen or ["tcp/127.0.0.1:7447"], str(args.config or ""), str(args.users or ""))
+
+
+def cmd_fleet(args: argparse.Namespace) -> int:
+    """List every live station through the router (once, or live with --watch)."""
+    from daemon.io.config import ZenohConfig
+    from daemon.io.fleet import Fleet, print_fleet
+    from daemon.io.zenoh_session import open_session
+
+    session = open_session(ZenohConfig(mode="client", listen=(), connect=tuple(args.connect or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])),
+                                       config_file=str(args.zenoh_config or "")))
+    done = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    fleet = Fleet(session)
+    try:
+        done.wait(args.settle)  # the liveliness tokens alive now arrive within a few ms
+        print_fleet(fleet, args.watch, args.seconds, done, out=lambda line: print(line, flush=True))
+    finally:
+        fleet.close()
+        session.close()
+    return 0
+
+
+def _add_fleet_parsers(sub) -> None:
+    p = sub.add_parser("router", help="run the Zenoh router a fleet of stations joins (docs/fleet.md)")
+    p.add_argument("--listen", action="append", help="endpoint to listen on (default tcp/127.0.0.1:7447)")
+    p.add_argument("--config", type=Path, help="a Zenoh JSON5 file: access control, user/password, TLS "
+                                               "(configs/zenoh/router.json5)")
+    p.add_argument("--users", type=Path, help="the user:password dictionary file (overrides the config's)")
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("fleet", help="list every live station through the router: mode, last result, stage, lateness")
+    p.add_argument("--connect", action="append", help="the router's endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 config (credentials, TLS): configs/zenoh/console.json5")
+    p.add_argument("--watch", action="store_true", help="keep the list live (every second) until Ctrl-C")
+    p.add_argument("--seconds", type=float, default=0.0, help="with --watch: stop after this long (0: until Ctrl-C)")
+    p.add_argument("--settle", type=float, default=0.3, help="seconds to gather the stations' tokens first")
+    p.set_defaults(func=cmd_fleet)
+
+
 def _add_conformance_parser(sub) -> None:
     p = sub.add_parser("conformance", help="check a running stage process against docs/protocol.md (small moves)")
     p.add_argument("--station", default="sim1")
@@ -343,6 +387,7 @@ def main(argv: list[str] | None = None) -> int:
 
     _add_conformance_parser(sub)
     _add_replay_parser(sub)
+    _add_fleet_parsers(sub)
 
     p = sub.add_parser("demo", help="stage process + daemon: home, identify the matrix, align, over Zenoh")
     p.add_argument("--config", type=Path, help="simulation TOML (default: built-in defaults)")
