@@ -124,6 +124,11 @@ def test_four_stations_through_a_router(fleet_net) -> None:
     assert table[0].startswith("station") and "late p50/p99 ms" in table[0]
     rows = {line.split()[0]: line.split() for line in table[1:]}
     assert sorted(rows) == names and all(r[1:4] == ["up", "up", "idle"] for r in rows.values())
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["fleet", "--connect", fleet_net["endpoint"], "--watch", "--seconds", "1.5"]) == 0
+    tables = out.getvalue().split("\n\n")
+    assert len(tables) >= 2 and all(sum(n in t for n in names) == 4 for t in tables if t.strip())
 
     # commands reach only their station: align p1 (a process) and l3 (in this process)
     before = {v.name: v.status["counts"] for v in fleet.refresh()}
