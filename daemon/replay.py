@@ -271,7 +271,7 @@ def replay_recording(path: str | Path | Recording, overrides: Mapping[str, Any] 
                 divergences += 1
                 if first is None:
                     first = Divergence(t["tick"], t["mode"], out.mode, a, b,
-                                       _why(t, out, refused, changes, a, b))
+                                       _why(t, out, refused, changes, static.get("software", "")))
         d.shutdown()
         report = ReplayReport(rec.path, len(ticks), divergences, first, rec_pulses, rep_pulses,
                               [results[k] for k in sorted(results)], notes)
@@ -304,7 +304,9 @@ def _summary(r: Mapping[str, Any]) -> dict[str, Any]:
     return {k: r[k] for k in ("success", "pulses", "residual_nm", "reason") if k in r}
 
 
-def _why(t: Mapping[str, Any], out, refused: list[str], changes: list[str], a, b) -> str:
+def _why(t: Mapping[str, Any], out, refused: list[str], changes: list[str], software: str) -> str:
+    """Why the tick decided differently, as far as the record tells."""
+    a, b = _cmd(t.get("command")), _cmd(out.command.__dict__ if out.command else None)
     parts = list(refused)
     rec_ev, rep_ev = list(t.get("events", ())), list(out.events)
     if rec_ev != rep_ev:
@@ -321,8 +323,8 @@ def _why(t: Mapping[str, Any], out, refused: list[str], changes: list[str], a, b
     elif changes:
         parts.append("settings differ: " + "; ".join(changes))
     if not parts:
-        parts.append("same inputs, another command: the control code differs from the recording's "
-                     f"({t.get('software', 'version recorded in replay/static')})")
+        parts.append(f"same inputs, another command: the control code differs from the recording's "
+                     f"({software or 'an older nanoalign'}; replayed with nanoalign {__version__})")
     return "; ".join(parts)
 
 

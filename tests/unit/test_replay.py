@@ -123,3 +123,14 @@ def test_replay_link_gives_pulses_the_recorded_sequence_number() -> None:
     assert link.frame.image.shape == (48, 64) and link.state.counts == (0, 0)
     assert link.stop() == 1 and link.pulse(0.5, 0.0) == 7 and link.stop() == 8
     assert link.dropped(6).kind == "expired"
+
+
+def test_a_command_that_differs_from_the_recording_is_the_first_divergence(paper_run) -> None:
+    rec = read_recording(paper_run, frames=False)
+    t = [t for t in rec.ticks if t["command"] and t["command"]["op"] == "pulse"][3]
+    t["command"]["vx"] = 0.123  # as if the recorded daemon had decided otherwise
+    report = replay_recording(rec)
+    assert report.first is not None and report.first.tick == t["tick"]
+    assert report.first.recorded["vx"] == 0.123 and report.first.replayed["vx"] != 0.123
+    assert "same inputs, another command" in report.first.why
+    assert report.lines()[0].startswith(f"first divergence at tick {t['tick']} (mode recorded aligning")
