@@ -636,6 +636,7 @@ class Recorder:
                     self._guard(self._write_static, item[1], self._streams)
                 elif self._guard(self._write_tick, item[0], item[1]):
                     self.logged += 1
+                self._guard(self._write_replay, item)
             if time.monotonic() - self._last_write >= self.config.flush_tick_s:
                 self._guard(self._write_series)
                 if self._due_rotation():
@@ -650,6 +651,24 @@ class Recorder:
             if self.errors == 1:
                 _log.exception("recording: logging failed (further failures are counted)")
             return False
+
+    def _write_replay(self, item: Any) -> None:
+        """What the tick decided from, for ``nanoalign replay`` (daemon.io.replay_record), in the
+        file (each rotated file starts with the run's static replay record, so it replays alone)."""
+        from daemon.io.replay_record import ReplayLog
+
+        if self._file is None:
+            return
+        if getattr(self, "_replay_file", None) is not self._file:
+            self._replay = ReplayLog(self._file, frames=getattr(self.config, "decision_frames", True))
+            self._replay_file = self._file
+            if item[0] != "static" and self._static is not None:
+                self._replay.write(self._static)
+        if item[0] == "static":
+            self._replay.write(item[1])
+        else:
+            self._at(item[0])
+            self._replay.write(item[0])
 
     def _add(self, path: str, r: TickRecord, value: Any) -> None:
         s = self._series.get(path)
