@@ -81,6 +81,34 @@ def _describe_matrix(path: str) -> str:
     return f"{p} (identified {age} ago)"
 
 
+class _DroppingStream:
+    """stdout for a long-running process whose reader may go away (a parent that died, a closed
+    pipe): a failed write is dropped instead of raising in the middle of a shutdown, which
+    then never reaches its end (0 V, the recording's footer) and leaves the process hanging."""
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+        self.broken = False
+
+    def write(self, text: str) -> int:
+        if not self.broken:
+            try:
+                return self._stream.write(text)
+            except (BrokenPipeError, OSError, ValueError):
+                self.broken = True
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.broken:
+            try:
+                self._stream.flush()
+            except (BrokenPipeError, OSError, ValueError):
+                self.broken = True
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
 def cmd_daemon(args: argparse.Namespace) -> int:
     from daemon.io.daemon_config import load_daemon_config, resolve_state_paths
     from daemon.io.systemd import log_line
@@ -104,6 +132,7 @@ def cmd_daemon(args: argparse.Namespace) -> int:
         over["calibration"] = {"state_dir": str(args.state_dir)}
     config, text = load_daemon_config(args.config, over)
     config = resolve_state_paths(config)
+    sys.stdout = _DroppingStream(sys.stdout)  # type: ignore[assignment]
     sys.setswitchinterval(config.switch_interval_s)
     session = open_session(config.zenoh)
     recorder = None

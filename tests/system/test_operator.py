@@ -159,3 +159,30 @@ def test_characterize_prints_the_derived_rules_next_to_table_2(tmp_path: Path) -
     assert "Table 1 mean" in text and "next to the paper's Table 2" in text
     assert text.count("     derived ") == 4 and text.count("     Table 2 ") == 4  # P and V rows, both axes
     assert "-0.680" in text and "+0.760" in text  # Table 2's outer thresholds, x and y
+
+
+def test_daemon_whose_output_reader_went_away_still_stops_cleanly(tmp_path: Path, verify_rrd) -> None:
+    import os
+    import signal
+
+    # its parent (a terminal, a supervisor) is gone: the next line it prints has no reader
+    sp, dp = free_port(), free_port()
+    stage = spawn_stage(None, sp)
+    d = subprocess.Popen([sys.executable, "-m", "daemon.cli", "daemon", "--state-dir", str(tmp_path),
+                          "--connect", f"tcp/127.0.0.1:{sp}", "--listen", f"tcp/127.0.0.1:{dp}",
+                          "--record", str(tmp_path / "r.rrd")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True)
+    try:
+        assert d.stdout is not None
+        for line in d.stdout:
+            if "stage up" in line:
+                break
+        d.stdout.close()
+        os.kill(d.pid, signal.SIGTERM)
+        assert d.wait(timeout=30) == 0
+    finally:
+        if d.poll() is None:
+            d.kill()
+            d.wait()
+        end_process(stage)
+    verify_rrd(tmp_path / "r.rrd")  # the shutdown went to its end: footer written
