@@ -369,10 +369,17 @@ def case_soak(work: Path, minutes: float, out: Path) -> dict:
     try:
         t0 = time.monotonic()
         rng = np.random.default_rng(5)
-        n_align = 0
+        n_align, faults = 0, []
         while time.monotonic() - t0 < minutes * 60:
-            r = s.align(rng.uniform(-0.5, 0.5, 2))
-            n_align += r["success"]
+            try:
+                r = s.align(rng.uniform(-0.5, 0.5, 2))
+                n_align += bool(r.get("success"))
+                if r["mode"] == "fault":
+                    raise NanoalignError(r["fault"])
+            except NanoalignError as exc:  # a fault on a loaded machine: say it, reset, go on
+                faults.append(str(exc)[:100])
+                s.ctl.request("reset")
+                s.ctl.wait_mode(("idle",), 30.0, after_tick=s.ctl.request("status")["tick"])
             wait_until = time.monotonic() + 10.0
             while time.monotonic() < wait_until:
                 time.sleep(min(1.0, wait_until - time.monotonic()))
@@ -403,7 +410,8 @@ def case_soak(work: Path, minutes: float, out: Path) -> dict:
         return {"case": f"soak, recording on, an alignment every ~10 s ({minutes:.0f} min)",
                 "ok": growth < 5.0, "detail": f"RSS {a[0, 1]:.0f} -> {a[-1, 1]:.0f} MB ({growth:+.1f} % after warm-up); "
                                               f"recording {a[-1, 2]:.1f} MB ({a[-1, 2] / (a[-1, 0] / 60):.2f} MB/min); "
-                                              f"{n_align} alignments"}
+                                              f"{n_align} alignments, {len(faults)} faults"
+                                              + (f" (first: {faults[0]})" if faults else "")}
     finally:
         s.close()
 

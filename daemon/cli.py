@@ -282,9 +282,8 @@ def cmd_watch(args: argparse.Namespace) -> int:
             return
         print("        " + format_status_line(st), flush=True)
 
-    root = station.keys.root
-    subs = [station.session.declare_subscriber(f"{root}/daemon/event", on_event),
-            station.session.declare_subscriber(f"{root}/daemon/status", on_status)]
+    subs = [station.session.declare_subscriber(station.keys.daemon_event, on_event),
+            station.session.declare_subscriber(station.keys.daemon_status, on_status)]
     signal.signal(signal.SIGINT, lambda *_: done.set())
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     try:
@@ -523,6 +522,8 @@ def _friendly(exc: NanoalignError) -> tuple[str, int]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from daemon.io.messages import API_OPS
+
     parser = argparse.ArgumentParser(prog="nanoalign", description="Nanometre alignment with vision and piezo motors")
     parser.add_argument("--version", action="version", version=f"nanoalign {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -558,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=cmd_daemon)
 
     p = sub.add_parser("ctl", help="send a request to a running daemon")
-    p.add_argument("op", choices=("status", "align", "identify", "characterize", "home", "stop", "reset", "target"))
+    p.add_argument("op", choices=API_OPS)
     p.add_argument("--repetitions", type=int, help="characterize: recorded pulses per voltage and axis")
     p.add_argument("--target", type=float, nargs=2, metavar=("X_PX", "Y_PX"), help="target point in image px")
     p.add_argument("--station", default="sim1")

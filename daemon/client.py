@@ -40,9 +40,10 @@ from pathlib import Path
 from typing import Any
 
 from daemon.errors import NanoalignError
+from daemon.io.messages import API_OPS, client_attachment
 
 #: the operations of the daemon's API (docs/api.md)
-OPS = ("status", "align", "identify", "characterize", "home", "stop", "reset", "target")
+OPS = API_OPS  # every op a client may ask (daemon.io.messages)
 
 
 @dataclass(frozen=True)
@@ -248,8 +249,8 @@ class Station:
         self._status: dict[str, Any] | None = None
         self._cond = threading.Condition()
         self._event_queues: list[queue.Queue] = []
-        self._subs = [session.declare_subscriber(f"{self.keys.root}/daemon/status", self._on_status),
-                      session.declare_subscriber(f"{self.keys.root}/daemon/event", self._on_event)]
+        self._subs = [session.declare_subscriber(self.keys.daemon_status, self._on_status),
+                      session.declare_subscriber(self.keys.daemon_event, self._on_event)]
 
     @classmethod
     def connect(cls, station: str = "sim1", endpoint: str | Sequence[str] | None = "tcp/127.0.0.1:7448",
@@ -308,7 +309,7 @@ class Station:
         """One raw request; the daemon's JSON reply. NanoalignError when refused or unanswered."""
         if op not in OPS:
             raise NanoalignError(f"unknown op {op!r}: expected one of {', '.join(OPS)}")
-        key = f"{self.keys.root}/api/{op}"
+        key = self.keys.api(op)
         payload = json.dumps(body).encode() if body else None
         deadline = time.monotonic() + timeout_s
         pause = threading.Event()
@@ -317,7 +318,7 @@ class Station:
             # once with no reply. Ask again until the deadline (a request is only ever acted on
             # once: it either got a reply or reached no daemon).
             left = deadline - time.monotonic()
-            for reply in self.session.get(key, payload=payload, timeout=max(0.05, left)):
+            for reply in self.session.get(key, payload=payload, timeout=max(0.05, left), attachment=client_attachment()):
                 if reply.ok is not None:
                     return json.loads(reply.ok.payload.to_bytes())
                 text = reply.err.payload.to_string()

@@ -64,6 +64,7 @@ from daemon.procedures import (
     ModeMachine,
     Observation,
     Procedure,
+    Progress,
     Pulse,
 )
 from daemon.records import (
@@ -134,7 +135,7 @@ class Daemon:
         self.admission = TakenAdmission(self)  # requests arrive on the endpoint's thread
         self._stop = threading.Event()
         self._procedure: Procedure | None = None
-        self._procedure_request = 0
+        self._procedure_request, self.progress = 0, Progress()
         self._saving: Saving | None = None  # a calibration being written, and its result
         self._supervisor = Supervisor(config.faults)
         self._last_frame_seq = -1
@@ -290,7 +291,7 @@ class Daemon:
         if req.op == "align" and req.target_px is not None:
             self.target_px = req.target_px
         self._procedure, why = make_procedure(self, req, state.um_per_count if state else paper.ENCODER_UM_PER_COUNT)
-        self._procedure_request = req.id
+        self._procedure_request, self.progress = req.id, Progress(phase=why)
         self._supervisor.restart(self._last_frame_seq)  # only frames from now on
         self._fire(req.op, why)
 
@@ -308,7 +309,7 @@ class Daemon:
         mark = self._supervisor.evidence(frame, vision)
         if mark is None and proc.wants_frame and self._supervisor.frame_due(now, self.config.align.wait_for_frame_s):
             return None
-        out = proc.next(Observation(state, mark))
+        out = self.progress.note(proc.next(Observation(state, mark)))
         if isinstance(out, (Pulse, Home)):
             return out
         if isinstance(out, Done):
@@ -549,7 +550,10 @@ def daemon_status(d: Daemon) -> Status:
               "radius_px": v.radius_px if v.found else None} if v else None,
         last_result=d.last_result,
         lateness_ms={"p50": lat["p50"], "p99": lat["p99"], "max": lat["max"]} if lat else None,
-        overruns=d._timer.overruns, counters=dict(d.counters), phases_ms={**phases, "gc": d.slack.summary()})
+        overruns=d._timer.overruns, counters=dict(d.counters), phases_ms={**phases, "gc": d.slack.summary()},
+        progress={"pulses": d.progress.pulses, "phase": d.progress.phase,
+                  "error_nm": [v * 1e3 for v in e] if (e := mark_error_um(d)) else None}
+        if d._procedure is not None else None)
 
 
 def static_record(d: Daemon) -> StaticRecord:
@@ -608,13 +612,18 @@ def step_models(characterization: CharacterizationResult | None) -> tuple[StepMo
     return (characterization.to_step_model("x"), characterization.to_step_model("y"))
 
 
+def mark_error_um(d: Daemon) -> tuple[float, float] | None:
+    """target − mark through the matrix (µm), from the newest vision result; None without one."""
+    v = d.mark
+    if v is None or not v.found or d.matrix is None or d.target_px is None:
+        return None
+    e = d.matrix.stage_from_image(np.asarray(d.target_px) - np.asarray(v.center_px))
+    return (float(e[0]), float(e[1]))
+
+
 def tick_record(d: Daemon, t0, lateness_s, state, frame, vision, vrec, crec) -> TickRecord:
     """One record of everything the tick read, sensed, decided and did."""
-    error_um = None
-    v = d.mark
-    if v is not None and v.found and d.matrix and d.target_px:
-        e = d.matrix.stage_from_image(np.asarray(d.target_px) - np.asarray(v.center_px))
-        error_um = (float(e[0]), float(e[1]))
+    error_um = mark_error_um(d)
     est = getattr(d._procedure, "estimate", None)
     now_ns = d.ports.wall_ns()
     return TickRecord(

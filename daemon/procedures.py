@@ -180,6 +180,23 @@ class Failed:
 Step = Pulse | Home | Wait | Done | Failed
 
 
+@dataclass
+class Progress:
+    """What a status shows of a running procedure: the pulses it asked for, what it does now."""
+
+    pulses: int = 0
+    phase: str = ""
+
+    def note(self, step: Step) -> Step:
+        if isinstance(step, Pulse):
+            self.pulses += 1
+        elif isinstance(step, Wait):
+            self.phase = step.why
+        elif isinstance(step, Home):
+            self.phase = "finding the reference mark"
+        return step
+
+
 class Procedure(Protocol):
     verb: str  # the request that started it: home, characterize, identify, align
 
@@ -390,6 +407,6 @@ def run_procedure(stage: LockstepStage, procedure: Procedure, locate: Callable[[
 
 __all__ = [
     "AlignProcedure", "CalibrationCheck", "CharacterizeProcedure", "Done", "EVENTS", "Failed", "Home", "HomeProcedure",
-    "IdentifyProcedure", "Mode", "ModeMachine", "Observation", "PROCEDURE_MODE", "Procedure", "Pulse",
+    "IdentifyProcedure", "Mode", "ModeMachine", "Observation", "PROCEDURE_MODE", "Procedure", "Progress", "Pulse",
     "Refusal", "Refused", "Step", "TRANSITIONS", "Wait", "run_procedure",
 ]

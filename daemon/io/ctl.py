@@ -17,8 +17,9 @@ import zenoh
 
 from daemon.errors import NanoalignError
 from daemon.io.keys import StationKeys
+from daemon.io.messages import API_OPS, client_attachment
 
-OPS = ("status", "align", "identify", "characterize", "home", "stop", "reset", "target")
+OPS = API_OPS  # every op a client may ask (daemon.io.messages)
 
 
 class DaemonClient:
@@ -29,7 +30,7 @@ class DaemonClient:
         self.keys = StationKeys(station)
         self.status: dict[str, Any] | None = None
         self._cond = threading.Condition()
-        self._sub = session.declare_subscriber(f"{self.keys.root}/daemon/status", self._on_status)
+        self._sub = session.declare_subscriber(self.keys.daemon_status, self._on_status)
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
@@ -48,8 +49,8 @@ class DaemonClient:
         if op not in OPS:
             raise NanoalignError(f"unknown op {op!r}: expected one of {', '.join(OPS)}")
         payload = json.dumps(body).encode() if body else None
-        key = f"{self.keys.root}/api/{op}"
-        replies = self.session.get(key, payload=payload, timeout=timeout_s)
+        key = self.keys.api(op)
+        replies = self.session.get(key, payload=payload, timeout=timeout_s, attachment=client_attachment())
         for reply in replies:
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())

@@ -401,6 +401,19 @@ START_OPS = ("home", "characterize", "identify", "align")  # the requests that s
 _MAX_BODY_BYTES = 4096
 
 
+def client_attachment(user: str | None = None) -> bytes:
+    """What a console says of itself with each request (the audit log's "who"): ``{"user": ...}``,
+    by default the login name. A claim, not a credential: Zenoh's access control decides."""
+    import getpass
+
+    if user is None:
+        try:
+            user = getpass.getuser()
+        except (KeyError, OSError):
+            user = ""
+    return json.dumps({"user": user[:64]}).encode()
+
+
 def short(value: Any, limit: int = 40) -> str:
     """``repr(value)`` cut to ``limit`` characters: error replies never echo a huge input."""
     try:
@@ -513,6 +526,8 @@ class Status:
     #: per phase (read, sense, decide, act, record): {"p50", "p99", "max", "max_ever", "budget",
     #: "over"} in ms over the last ~1 min of ticks, and "gc": the collector's work in the slack
     phases_ms: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: while a procedure runs: {"pulses": n, "phase": "...", "error_nm": [x, y] | null}
+    progress: dict[str, Any] | None = None
 
 
 def encode_status(s: Status) -> bytes:
@@ -522,7 +537,7 @@ def encode_status(s: Status) -> bytes:
 def decode_status(payload: bytes | str) -> Status:
     o = _obj(payload, "status")
     names = {f for f in Status.__dataclass_fields__}
-    missing = sorted(names - set(o) - {"counters", "phases_ms"})
+    missing = sorted(names - set(o) - {"counters", "phases_ms", "progress"})
     if missing:
         raise ProtocolError(f"status is missing {missing[0]!r}")
     vals = {k: o[k] for k in names if k in o}

@@ -33,8 +33,9 @@ TARGET = [401.25, 238.5]
 
 
 def spawn(args: list[str], cwd: Path | None = None) -> subprocess.Popen:
+    env = {**os.environ, "STATE_DIRECTORY": str(cwd)} if cwd is not None else None  # calibration in cwd
     proc = subprocess.Popen([sys.executable, "-m", "daemon.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, cwd=cwd)
+                            stderr=subprocess.STDOUT, text=True, cwd=cwd, env=env)
     proc.output = OutputDrain(proc.stdout)  # type: ignore[attr-defined]
     return proc
 
