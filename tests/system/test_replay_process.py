@@ -40,8 +40,10 @@ def test_a_daemon_killed_mid_alignment_replays_up_to_its_last_tick(tmp_path: Pat
         first = ctl.request("align", {"target_px": [401.25, 238.5]})
         st = ctl.wait_result(first["request"], 60.0)
         assert st["last_result"]["success"], st
-        ctl.request("align", {"target_px": [370.0, 255.0]})
-        ctl.wait_status(lambda s: s["mode"] == "aligning" and s["counts"] != st["counts"], 30.0, "motion")
+        second = ctl.request("align", {"target_px": [320.0, 205.0]})  # ~20 µm away: a long alignment
+        moving = ctl.wait_status(lambda s: s["mode"] == "aligning" and s["counts"] != st["counts"], 30.0, "motion")
+        # the recorder writes about two flush ticks behind the loop: let it catch up past the request
+        ctl.wait_status(lambda s: s["tick"] >= moving["tick"] + 20, 30.0, "20 ticks of the alignment")
         os.kill(daemon.pid, signal.SIGKILL)
         daemon.wait(10)
     finally:
@@ -53,7 +55,7 @@ def test_a_daemon_killed_mid_alignment_replays_up_to_its_last_tick(tmp_path: Pat
         verify_rrd(tmp_path / "run.rrd")  # no footer: the process never closed the file
     rec = read_recording(tmp_path / "run.rrd", frames=False)
     assert rec.ticks and not rec.gaps
-    assert any(q["op"] == "align" and q["id"] == 2 for t in rec.ticks for q in t["requests"])
+    assert any(q["op"] == "align" and q["id"] == second["request"] for t in rec.ticks for q in t["requests"])
     report = replay_recording(rec)
     assert report.first is None and report.divergences == 0, report.lines()
     assert report.ticks == len(rec.ticks) and report.recorded_pulses > 10
