@@ -335,7 +335,8 @@ def _sim_config(static: Mapping[str, Any]) -> tuple[Any, int, str]:
     sim = static.get("simulation")
     if sim:
         return load_sim_config(sim["config"]), int(sim["seed"]), f"the recorded simulated stage (seed {sim['seed']})"
-    return load_sim_config(None), 0, "the default simulated stage, seed 0 (the station's own stage is not a simulator)"
+    return load_sim_config(None), 0, ("the default simulated stage, seed 0 (the station's stage ran in its own process: its "
+                                     "setup is not in the recording)")
 
 
 def resimulate(rec: Recording, config: DaemonConfig, max_ticks: int | None = None) -> dict[str, Any]:
