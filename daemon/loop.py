@@ -559,11 +559,12 @@ def replay_inputs(d: Daemon, state, frame, vision) -> dict[str, Any]:
     the frame's stamp and size; the vision result; the frame a decision was taken on (the
     supervisor's evidence used it this tick); the requests taken; the stage events since the last
     tick; the last result."""
-    events = list(getattr(d.stage, "events", ()))
+    events = getattr(d.stage, "events", None)
     seen = getattr(d, "_replay_event_seq", -1)
-    if events and events[-1].seq < seen:  # the stage restarted its numbering
+    newest = events[-1].seq if events else seen  # O(1): most ticks have no new stage event
+    if newest < seen:  # the stage restarted its numbering
         seen = -1
-    new = [e for e in events if e.seq > seen]
+    new = [e for e in list(events) if e.seq > seen] if events is not None and newest > seen else []
     d._replay_event_seq = max([seen, *(e.seq for e in new)])  # type: ignore[attr-defined]
     used = vision is not None and frame is not None and d._supervisor.used_frame_seq == frame.seq
     return dict(
