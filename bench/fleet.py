@@ -90,6 +90,12 @@ def rtt_pair(a, b, queries: int) -> tuple[list[float], list[float]]:
     return out
 
 
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (/proc/<pid>/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q)) if xs else float("nan")
 
@@ -110,10 +116,13 @@ def scale_level(n: int, seconds: float, queries: int, work: Path, miss_fraction:
         # settle: the other stations' start-up (imports, first frames) is over
         time.sleep(2.0)
         before = {v.name: v.status for v in fleet.refresh()}
+        cpu0 = [cpu_s(p.pid) for p in procs]
         t0 = time.monotonic()
         reqs = {name: fleet.request(name, "align", {"target_px": [401.25, 238.5]}) for name in names}
         time.sleep(max(0.0, seconds - (time.monotonic() - t0)))  # the measurement window
         after = {v.name: v.status for v in fleet.refresh()}
+        wall = time.monotonic() - t0
+        cores = [(cpu_s(p.pid) - c) / wall for p, c in zip(procs, cpu0)]  # procs: router, then stage, daemon, ...
         rows = []
         for name in names:
             b, a = before[name], after[name]
@@ -123,7 +132,7 @@ def scale_level(n: int, seconds: float, queries: int, work: Path, miss_fraction:
                          "p50_ms": (a.get("lateness_ms") or {}).get("p50", float("nan")),
                          "aligned": lr.get("request") == reqs[name]["request"] and bool(lr.get("success"))})
         fleet.close()
-        return {"n": n, "rows": rows,
+        return {"n": n, "rows": rows, "router_cores": cores[0], "station_cores": sum(cores[1:]) / n,
                 "misses": any(r["overruns"] > miss_fraction * max(r["ticks"], 1) or not r["aligned"] for r in rows)}
     finally:
         if session is not None:
@@ -179,12 +188,18 @@ def main() -> int:
         worst = max(lv["rows"], key=lambda r: (r["overruns"], r["p99_ms"]))
         print(f"  {n} station(s): overruns in window max {worst['overruns']} of {worst['ticks']} ticks, lateness p99 max "
               f"{max(r['p99_ms'] for r in lv['rows']):.2f} ms, p50 max {max(r['p50_ms'] for r in lv['rows']):.2f} ms, "
-              f"aligned {sum(r['aligned'] for r in lv['rows'])}/{n}" + ("  <- misses deadlines" if lv["misses"] else ""),
+              f"aligned {sum(r['aligned'] for r in lv['rows'])}/{n}; CPU per station {lv['station_cores']:.2f} cores, "
+              f"router {lv['router_cores']:.3f} cores" + ("  <- misses deadlines" if lv["misses"] else ""),
               flush=True)
         if lv["misses"]:
             break
         capacity = n
     p2p, via_router = round_trips(args.queries, work)
+    per_station = statistics.median(lv["station_cores"] for lv in levels)
+    router_per_station = statistics.median(lv["router_cores"] / lv["n"] for lv in levels)
+    print(f"CPU: a station (stage + daemon processes) {per_station:.2f} cores, the router {router_per_station:.4f} "
+          f"cores per station: {os.cpu_count()} idle cores would carry ~{os.cpu_count() / per_station:.1f} stations; "
+          f"one router core ~{1 / router_per_station:.0f} stations")
     print(f"stations per router before the loop misses deadlines: {capacity}"
           + (f" (at {capacity + 1} it does)" if levels[-1]["misses"] else f" (no miss up to {capacity}; try more)"))
     print(f"api/status round trip: peer to peer p50 {pct(p2p, 50):.3f} ms p99 {pct(p2p, 99):.3f} ms; through the "
