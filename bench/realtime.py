@@ -138,7 +138,7 @@ def main() -> None:
     targets = _targets(args.alignments, args.range_um, args.seed)
     t0 = time.perf_counter()
     base = lockstep(targets, config)
-    rt = realtime(targets, args.record, args.daemon_config)
+    rt = realtime(targets, args.record, args.daemon_config.resolve() if args.daemon_config else None)
     print(f"{args.alignments} alignments, starts within ±{args.range_um} µm, controller {config.align.controller}, "
           f"tolerance {config.align.tolerance_um * 1e3:.0f} nm, recording {'on' if args.record else 'off'}")
     _summary("lock-step", base)

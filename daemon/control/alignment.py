@@ -220,10 +220,12 @@ class AlignmentConfig:
         positioning_max_pulses: pulses one positioning may take.
         frames_per_measurement: frames averaged per measurement at standstill (with
             ``adaptive_frames``: at most).
-        adaptive_frames: end a measurement as soon as its covariance makes the decision it
-            feeds certain — on each axis the residual is inside the band (tolerance − margin)
-            or outside it by more than ``decision_sds`` SDs of the mean — instead of always
-            averaging ``frames_per_measurement`` frames.
+        adaptive_frames: end a measurement as soon as its covariance makes a move certain —
+            on some axis the residual is outside the band (tolerance − margin) by more than
+            ``decision_sds`` SDs of the mean — instead of always averaging
+            ``frames_per_measurement`` frames. The end of an alignment ("within tolerance") is
+            always claimed on all ``frames_per_measurement`` frames: a wrong move costs a
+            pulse, a wrong end is a misaligned part.
         decision_sds: how many SDs "certain" means.
         max_missed_frames: consecutive frames without a mark before giving up.
         vision_during_positioning: give the positioner a camera-derived position every tick
@@ -427,16 +429,14 @@ class AlignmentStepper:
         return self._measured(measurement)
 
     def decided(self, center_px: np.ndarray, cov_px2: np.ndarray) -> bool:
-        """Whether a measurement (mean centre px, its covariance px²) settles what comes next:
-        on each axis the residual lies ``decision_sds`` SDs inside the band (done) or outside it
-        (move), so another frame at this standstill could not change the decision."""
+        """Whether a measurement (mean centre px, its covariance px²) already settles that the
+        stage must move: on some axis the residual lies ``decision_sds`` SDs outside the band,
+        so more frames at this standstill could not change that (the move itself is then
+        planned from the positioner's fused estimate, frame by frame)."""
         cfg = self.config
         r = np.abs(self.matrix.stage_from_image(self.target_px - np.asarray(center_px)))
         sd = np.sqrt(np.maximum(np.diag(self.matrix.stage_covariance_from_image(np.asarray(cov_px2))), 0.0))
-        band = cfg.tolerance_um - cfg.margin_um
-        inside = r + cfg.decision_sds * sd <= band
-        outside = r - cfg.decision_sds * sd > band
-        return bool(np.all(inside) or np.any(outside))
+        return bool(np.any(r - cfg.decision_sds * sd > cfg.tolerance_um - cfg.margin_um))
 
     def _pulse(self, cmd: PulseCommand) -> PulseCommand:
         self.pulses += 1

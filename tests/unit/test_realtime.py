@@ -126,10 +126,10 @@ def test_standstill_frames_end_when_the_decision_is_certain() -> None:
     cov_1nm = np.eye(2) * (0.001 * 3.5) ** 2  # ~1 nm through the matrix
     centre = np.array([383.5, 246.5])
     assert st.decided(centre - A @ [0.5, 0.0], cov_1nm)  # 500 nm off: move, one frame is enough
-    assert st.decided(centre - A @ [0.002, -0.003], cov_1nm)  # well inside: done
-    assert not st.decided(centre - A @ [0.0175, 0.0], cov_1nm)  # at the band's edge: more frames
-    cov_10nm = cov_1nm * 100
-    assert not st.decided(centre - A @ [0.005, 0.0], cov_10nm)  # inside, but not certainly
+    assert st.decided(centre - A @ [0.002, 0.030], cov_1nm)  # one axis certainly out: move
+    assert not st.decided(centre - A @ [0.002, -0.003], cov_1nm)  # inside: the end takes all frames
+    assert not st.decided(centre - A @ [0.0185, 0.0], cov_1nm)  # at the band's edge: more frames
+    assert not st.decided(centre - A @ [0.030, 0.0], cov_1nm * 100)  # out, but not certainly
 
 
 def test_adaptive_frames_take_one_frame_far_from_the_band_and_all_at_its_edge() -> None:
@@ -200,7 +200,7 @@ def test_roi_tracking_equals_the_full_search() -> None:
         full = find_fiducial(img)
         tracked = track_circle(img, last)
         assert tracked.found, tracked.reason
-        assert abs(tracked.radius_px - full.radius_px) < 0.05
+        assert abs(tracked.radius_px - full.radius_px) < 0.15  # one pass after a move: ~d²/4R low
         d_track.append(np.subtract(tracked.center_px, truth.center_px))
         d_full.append(np.subtract(full.center_px, truth.center_px))
         assert np.all(np.isfinite(tracked.covariance)) and tracked.covariance[0, 0] > 0
