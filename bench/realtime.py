@@ -95,6 +95,7 @@ def realtime(targets, record: bool, daemon_config: Path | None = None) -> dict[s
             out["s"].append(time.perf_counter() - t0)
             out["ticks"].append(st["tick"] - tick0)
             if st["mode"] == "fault":
+                out.setdefault("faults", []).append(st.get("fault", ""))
                 out["pulses"].append(float("nan"))
                 out["ok"].append(0.0)
                 out["err_nm"].append(float("nan"))
@@ -143,6 +144,8 @@ def main() -> None:
           f"tolerance {config.align.tolerance_um * 1e3:.0f} nm, recording {'on' if args.record else 'off'}")
     _summary("lock-step", base)
     _summary("real time", rt)
+    for why in rt.get("faults", []):
+        print(f"  real-time fault: {why}")
     pr = statistics.median([x for x in rt["pulses"] if x == x]) / statistics.median(base["pulses"])
     print(f"  ratio real-time / lock-step pulses (medians): {pr:.2f}; ticks per alignment median "
           f"{statistics.median(rt['ticks']):.0f}; loop lateness p50 {rt['lateness_p50_ms'][0]:.2f} ms, "
