@@ -101,7 +101,7 @@ def _edges(prof: np.ndarray, sp: _Spokes, sign: float, blur_px: float, step: flo
         return np.full(n, np.nan), np.zeros(n, bool), 0.0
     lo = np.where(ok, lo, g)
     # one gather: each spoke's window with its level samples on both sides, (n, 2h + 2g)
-    win = np.lib.stride_tricks.sliding_window_view(prof, 2 * h + 2 * g, axis=1)[np.arange(n), lo - g]
+    win = np.take_along_axis(prof, (lo - g)[:, None] + np.arange(2 * h + 2 * g), axis=1)
     levels = np.stack([win[:, :g].sum(axis=1), win[:, -g:].sum(axis=1)], axis=1) / g
     a, b = _smooth_over_angle(levels, sp.basis, ok.astype(float)).T  # the mark's level, the mask's
     pw = win[:, g:g + 2 * h]
@@ -135,8 +135,8 @@ def _fit(r: np.ndarray, sp: _Spokes, use: np.ndarray, outlier_sd: float
         A = Jk.T @ J
         p = np.linalg.solve(A, Jk.T @ np.where(keep, r, 0.0))
         res = r - J @ p
-        rk = res[keep]
-        mad = 1.4826 * float(np.median(np.abs(rk - np.median(rk))))
+        rk = np.abs(res[keep])  # the least-squares residuals have mean 0: their median |r| is the MAD
+        mad = 1.4826 * float(np.partition(rk, rk.size // 2)[rk.size // 2])
         new = use & (np.abs(res) <= outlier_sd * max(mad, 1e-3))
         if np.array_equal(new, keep):
             break
