@@ -388,7 +388,8 @@ def case_soak(work: Path, minutes: float, out: Path) -> dict:
         a = np.asarray(samples)
         warm = a[a[:, 0] >= min(60.0, a[-1, 0] / 3)]
         growth = (warm[-1, 1] - warm[0, 1]) / warm[0, 1] * 100 if len(warm) > 1 else float("nan")
-        np.savetxt(out / "soak.csv", a, delimiter=",", header="t_s,rss_mb,recording_mb", comments="")
+        np.savetxt(out / "reliability-soak.csv", a, delimiter=",", header="t_s,rss_mb,recording_mb", comments="",
+                   fmt="%.1f")
         try:
             import matplotlib
 
@@ -404,7 +405,7 @@ def case_soak(work: Path, minutes: float, out: Path) -> dict:
             ax2.set_ylabel("recording (MB)")
             fig.legend(loc="upper left")
             fig.tight_layout()
-            fig.savefig(out / "soak.png", dpi=100)
+            fig.savefig(out / "reliability-soak.png", dpi=100)
         except Exception as exc:  # the figures stand without the plot
             print("plot:", exc)
         return {"case": f"soak, recording on, an alignment every ~10 s ({minutes:.0f} min)",
@@ -434,7 +435,7 @@ def main() -> int:
         "foreign": lambda: case_foreign(work), "matrix": lambda: case_wrong_matrix(work),
         "frozen": lambda: case_frozen_stage(work), "storm": lambda: case_stop_storm(work, args.storm),
         "fuzz": lambda: case_fuzz(work, args.fuzz), "load": lambda: case_load(work, args.clients, args.load_s),
-        "soak": lambda: case_soak(work, args.soak_min, out),
+        "soak": lambda: case_soak(work, args.soak_min, Path(__file__).resolve().parents[1] / "docs"),
     }
     chosen = args.only.split(",") if args.only else list(cases)
     rows = []
@@ -465,7 +466,7 @@ def write_docs(rows, args, load0) -> None:
              "", "| case | result | what happened |", "| --- | --- | --- |"]
     for r in rows:
         lines.append(f"| {r['case']} | {'pass' if r['ok'] else '**FAIL**'} | {r['detail']} |")
-    lines += ["", "Soak: `bench/out/soak.csv` (t_s, rss_mb, recording_mb) and `bench/out/soak.png`.", ""]
+    lines += ["", "Soak: `docs/reliability-soak.csv` (t_s, rss_mb, recording_mb) and `docs/reliability-soak.png`.", ""]
     path.write_text("\n".join(lines) + "\n")
 
 
