@@ -143,6 +143,9 @@ class RerunConfig:
     keep_files: int = rule(288, min=0, max=1_000_000)
     #: the coarse search's thresholded image (vision/binary), for debugging the vision: large
     vision_binary: bool = False
+    #: the frames a decision was taken on, lossless (replay/frame, for ``nanoalign replay
+    #: --vision``): ~210 KB each, ~4 MB per alignment; off, a replay uses the recorded vision results
+    decision_frames: bool = False
     #: send the default blueprint (camera view with overlays, time series, events, calibration)
     blueprint: bool = True
 
@@ -660,7 +663,7 @@ class Recorder:
         if self._file is None:
             return
         if getattr(self, "_replay_file", None) is not self._file:
-            self._replay = ReplayLog(self._file, frames=getattr(self.config, "decision_frames", True))
+            self._replay = ReplayLog(self._file, frames=self.config.decision_frames)
             self._replay_file = self._file
             if item[0] != "static" and self._static is not None:
                 self._replay.write(self._static)

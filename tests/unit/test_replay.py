@@ -38,7 +38,8 @@ def record_lockstep(tmp: Path, controller: str = "paper", seed: int = 4, frames:
     cfg, text = load_daemon_config(None, {"calibration": {"matrix_file": str(tmp / "m.json"),
                                                           "characterization_file": ""},
                                           "align": {"controller": controller}})
-    rec = Recorder({"path": str(tmp / "run.rrd"), "image_every_n": 0, "blueprint": False}, station="sim1")
+    rec = Recorder({"path": str(tmp / "run.rrd"), "image_every_n": 0, "blueprint": False,
+                    "decision_frames": frames}, station="sim1")
     d = open_daemon(cfg, None, stage=link, recorder=rec, config_text=text, clock=link.clock.now,
                     wall_ns=link.clock.wall_ns)
     rec.log_static(static_record(d))
