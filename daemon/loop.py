@@ -636,6 +636,7 @@ def tick_record(d: Daemon, t0, lateness_s, state, frame, vision, vrec, crec) -> 
         vision=vrec, target_px=d.target_px, error_um=error_um,
         estimate_um=est[0] if est else None, estimate_sd_um=est[1] if est else None,
         command=crec, events=tuple(d._events), phases_ms=d.phase_clock.laps_ms(),
+        goal_um=getattr(d._procedure, "goal_um", None),
         **replay_inputs(d, state, frame, vision))
 
 

@@ -355,6 +355,12 @@ class AlignProcedure:
         return self._stepper.estimate
 
     @property
+    def goal_um(self) -> tuple[float, float] | None:
+        """The running positioning's goal (µm, the scale's frame): with the camera's error it
+        places the mark's position on the scale for the viewer (goal − error)."""
+        return self._stepper.goal_um
+
+    @property
     def stepper(self) -> AlignmentStepper:
         return self._stepper
 

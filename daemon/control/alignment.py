@@ -394,6 +394,14 @@ class AlignmentStepper:
         )
         return self.result
 
+    @property
+    def goal_um(self) -> tuple[float, float] | None:
+        """The running positioning's goal in the scale's frame (µm), or None between them."""
+        c = self._current
+        if c is None or c.target_um is None:
+            return None
+        return (float(c.target_um[0]), float(c.target_um[1]))
+
     def _close_iteration(self, positioning: PositioningResult | None) -> None:
         if self._current is not None:
             self._history[-1] = AlignmentIteration(

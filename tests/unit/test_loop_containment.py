@@ -165,6 +165,8 @@ def test_motion_nobody_here_commanded_is_said_and_invalidates_the_last_result(tm
     d.submit("align", b'{"target_px": [400.0, 250.0]}')
     run_lockstep(d, link, 400, until=lambda d: d.mode != "aligning")
     assert d.mode == "idle" and d.last_result["success"]
+    goals = [r.goal_um for r in rec.ticks if r.goal_um is not None]  # the viewer's camera position
+    assert goals and all(len(g) == 2 for g in goals)
     x, y = link.stage.truth().position_um
     link.stage.set_true_position(x + 0.5, y)  # someone moves the stage: 25 counts
     run_lockstep(d, link, 3)
