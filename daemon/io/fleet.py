@@ -239,7 +239,9 @@ class LocalStation:
         self.server.start()
         cal = {"matrix_file": str(Path(workdir) / f"{station}-matrix.json"),
                "characterization_file": str(Path(workdir) / f"{station}-characterization.json")}
-        config, _ = load_daemon_config(None, merge({"station": station, "calibration": cal}, daemon_overrides or {}))
+        audit = {"file": str(Path(workdir) / f"{station}-audit.jsonl")}  # beside its calibration
+        config, _ = load_daemon_config(None, merge({"station": station, "calibration": cal, "audit": audit},
+                                                   daemon_overrides or {}))
         self.daemon = open_daemon(config, session)
         self._thread = threading.Thread(target=self.daemon.run, name=f"daemon-{station}", daemon=True)
         self._thread.start()
