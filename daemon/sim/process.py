@@ -14,7 +14,6 @@ import zenoh
 
 from daemon.sim.drivers import SimCamera, SimMotion
 from daemon.sim.stage import SimConfig, SimulatedStage
-from daemon.stage.config import ServerConfig
 from daemon.stage.server import StageServer
 
 
@@ -24,7 +23,5 @@ class StageProcess(StageServer):
     def __init__(self, config: SimConfig, session: zenoh.Session, seed: int | None = None):
         self.stage = SimulatedStage(config, seed=seed)
         lock = threading.Lock()
-        p = config.process
         super().__init__(session, config.station, SimMotion(self.stage, lock), SimCamera(self.stage, lock),
-                         ServerConfig(state_rate_hz=p.state_rate_hz, default_ttl_s=p.default_ttl_s,
-                                      max_on_s=p.max_on_s, publish_truth=p.publish_truth))
+                         config.process)

@@ -35,6 +35,7 @@ from daemon import paper
 from daemon.errors import ConfigError, StageError
 from daemon.io.config import ZenohConfig, read_toml
 from daemon.schema import check_rules, load_section, merge, rule
+from daemon.stage.config import ServerConfig
 from daemon.sim.camera import Camera, CameraConfig, FrameTruth
 
 AXES = ("x", "y")
@@ -100,27 +101,12 @@ class StageConfig:
 
 
 @dataclass(frozen=True)
-class ProcessConfig:
-    """The stage process: rates and its dead-man stop."""
-
-    state_rate_hz: float = rule(100.0, gt=0.0, max=2000.0)
-    #: default time-to-live of a command when it carries none (s)
-    default_ttl_s: float = rule(0.1, gt=0.0, max=10.0)
-    #: the longest on-time a single command may ask for (s)
-    max_on_s: float = rule(1.0, gt=0.0, max=10.0)
-    publish_truth: bool = True
-
-    def __post_init__(self) -> None:
-        check_rules(self, "process")
-
-
-@dataclass(frozen=True)
 class SimConfig:
     stage: StageConfig
     station: str = rule("sim1")
     seed: int = rule(0, min=0)
     camera: CameraConfig = CameraConfig()
-    process: ProcessConfig = ProcessConfig()
+    process: ServerConfig = ServerConfig()  # the stage server's [process] section
     #: listens where the daemon connects by default (configs/daemon.toml), loopback only
     zenoh: ZenohConfig = ZenohConfig(listen=("tcp/127.0.0.1:7447",))
 

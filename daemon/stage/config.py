@@ -67,17 +67,12 @@ class StationConfig:
     sim: Mapping[str, Any] = field(default_factory=dict)
 
 
-_SIM_PROCESS_KEYS = ("state_rate_hz", "default_ttl_s", "max_on_s", "publish_truth")
-
-
 def sim_view(raw: Mapping[str, Any]) -> dict[str, Any]:
-    """A station file without what only the stage server reads (driver choices, their option
-    tables, server-only [process] keys): the simulator's own configuration."""
+    """A station file without what only the stage server reads (driver choices and their option
+    tables): the simulator's own configuration."""
     out = {k: v for k, v in raw.items() if k != "motion"}
     if isinstance(out.get("camera"), Mapping):
         out["camera"] = {k: v for k, v in out["camera"].items() if k != "driver" and not isinstance(v, Mapping)}
-    if isinstance(out.get("process"), Mapping):
-        out["process"] = {k: v for k, v in out["process"].items() if k in _SIM_PROCESS_KEYS}
     return out
 
 

@@ -207,7 +207,7 @@ class Conformance:
         base = self.c.state
         e0 = self._last_event_seq()
         a = self.c.pulse(0.0, 0.0, ttl_s=1e-6)  # cannot start within 1 µs of receipt
-        ev_a = self._event_after(e0, lambda e: e.kind == "expired" and e.cmd_seq == a, 2.0, "expired (1 µs ttl)")
+        self._event_after(e0, lambda e: e.kind == "expired" and e.cmd_seq == a, 2.0, "expired (1 µs ttl)")
         # a pulse queued behind a 0 V pulse of 0.3 s, with a ttl of 0.05 s, cannot start in time
         hold = self.c.pulse(0.0, 0.0, on_s=0.3, ttl_s=1.0)
         t = time.monotonic()
@@ -373,7 +373,7 @@ class Conformance:
                 raise
             t = time.monotonic()
             other.close()  # the session ends: its owner token goes
-            st = self.c.wait_for(lambda c: c.state if c.state.output_v == ZERO else None, 2.0, "0 V on lease loss")
+            self.c.wait_for(lambda c: c.state if c.state.output_v == ZERO else None, 2.0, "0 V on lease loss")
             times.append(time.monotonic() - t)
             self.c.wait_for(lambda c: c.state.owner == "", 2.0, "the lease released")
             t = time.monotonic()
