@@ -45,6 +45,7 @@ class Admission:
         self.lock = threading.Lock()  # held by the loop while it sends a command, so stop wins
         self._last_id = 0
         self.stopping = False  # a stop arrived: no pulse may leave until the tick has taken it
+        self.taken: list[Request] = []  # what the last tick took (the recording keeps it for replay)
 
     def submit(self, op: str, payload: bytes = b"", who: str = "") -> Request:
         """Validate and queue a request, or raise NanoalignError saying why not."""
@@ -62,9 +63,9 @@ class Admission:
     def take(self) -> list[Request]:
         """Every request queued since the last call, in order (the loop's tick)."""
         with self.lock:
-            out, self._queue = list(self._queue), collections.deque()
+            self.taken, self._queue = list(self._queue), collections.deque()
             self.stopping = False
-            return out
+            return self.taken
 
     def _check(self, req: Request) -> None:
         v = self._view

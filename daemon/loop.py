@@ -132,7 +132,7 @@ class Daemon:
         self.target_px: tuple[float, float] | None = None
         self.counters = collections.Counter[str]()
         self.lateness_ms: collections.deque[float] = collections.deque(maxlen=2000)  # ~1 min of ticks
-        self.admission = TakenAdmission(self)  # requests arrive on the endpoint's thread
+        self.admission = Admission(self)  # requests arrive on the endpoint's thread
         self._stop = threading.Event()
         self._procedure: Procedure | None = None
         self._procedure_request, self.progress = 0, Progress()
@@ -368,16 +368,6 @@ class Daemon:
             if self.counters["record_errors"] == 1:
                 self._event("warn", "recording or status publication failed (counted from now on)")
         return rec
-
-
-class TakenAdmission(Admission):
-    """Admission that remembers the requests the tick took last (for the recording and replay)."""
-
-    taken: list[Request] = []
-
-    def take(self) -> list[Request]:
-        self.taken = super().take()
-        return self.taken
 
 
 def watch_idle(d: Daemon, now: float, state) -> None:
