@@ -46,6 +46,7 @@ class StageServer:
         self.camera = camera
         self.config = config or ServerConfig()
         self._lock = threading.Lock()  # guards self.rules between the Zenoh callbacks and the output tick
+        self._pub_lock = threading.Lock()  # orders event publishing between the threads
         self._inbox: collections.deque[tuple[bytes, float]] = collections.deque(maxlen=256)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -206,10 +207,12 @@ class StageServer:
 
     # ------------------------------------------------------------------ publishing
     def _publish_events(self) -> None:
-        with self._lock:
-            events = self.rules.drain_events()
-        for e in events:
-            self._pub_event.put(msg.encode_event(e))
+        # one publisher at a time, so events leave in their seq order whichever thread drains them
+        with self._pub_lock:
+            with self._lock:
+                events = self.rules.drain_events()
+            for e in events:
+                self._pub_event.put(msg.encode_event(e))
 
     def _publish_state(self) -> None:
         r = self._reading
