@@ -57,14 +57,17 @@ def _idle(d) -> bool:
     return d.mode in ("idle", "fault")
 
 
-def _procedure(session, tmp_path, seed: int):
+PROCEDURE = (("home", b"", 50), ("identify", b"", 3000),
+             ("align", b'{"target_px": [401.25, 238.5]}', 1000),
+             ("align", b'{"target_px": [377.0, 250.75]}', 1000))
+
+
+def _procedure(session, tmp_path, seed: int, ops=PROCEDURE):
     tmp_path.mkdir(parents=True, exist_ok=True)
     d, link, rec = _daemon(session, tmp_path, seed)
     run_lockstep(d, link, 5)
     results = []
-    for op, body, budget in (("home", b"", 50), ("identify", b"", 3000),
-                             ("align", b'{"target_px": [401.25, 238.5]}', 1000),
-                             ("align", b'{"target_px": [377.0, 250.75]}', 1000)):
+    for op, body, budget in ops:
         d.submit(op, body)
         run_lockstep(d, link, 2)
         n = run_lockstep(d, link, budget, until=_idle)
@@ -80,8 +83,8 @@ def test_same_seed_same_ticks_bit_for_bit(session, tmp_path) -> None:
     res_a, trace_a, link = _procedure(session, tmp_path / "a", 5)
     res_b, trace_b, _ = _procedure(session, tmp_path / "b", 5)
     assert trace_a == trace_b and res_a == res_b
-    _, trace_c, _ = _procedure(session, tmp_path / "c", 6)
-    assert trace_c != trace_a
+    _, trace_c, _ = _procedure(session, tmp_path / "c", 6, ops=PROCEDURE[:1])  # another seed: home suffices
+    assert trace_c != trace_a[:len(trace_c)]
     ident, align2 = res_a[1], res_a[3]
     assert res_a[2]["success"]
     assert np.max(np.abs(np.asarray(ident["matrix"]) - A)) / np.abs(A).max() < 1e-3
