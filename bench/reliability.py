@@ -156,9 +156,9 @@ def case_foreign(work: Path) -> dict:
                 intruder.pulse(0.8, 0.8)
             except StageOwnedError:
                 refused += 1
-        # and raw commands, forged with a huge sequence number
-        forged = msg.encode_command(msg.StageCommand(seq=10**15, op="jog", vx=0.9, vy=0.9, ttl_s=5.0,
-                                                     src="nanoalign-daemon-" + STATION))
+        # and raw commands in the owner's exact name (every state shows it), with a huge seq
+        owner = intruder.wait_for(lambda c: c.state is not None and c.state.owner, 5.0, "the owner's name")
+        forged = msg.encode_command(msg.StageCommand(seq=10**15, op="jog", vx=0.9, vy=0.9, ttl_s=5.0, src=owner))
         for _ in range(20):
             intr_session.put(StationKeys(STATION).stage_cmd, forged)
         time.sleep(0.5)
@@ -168,7 +168,7 @@ def case_foreign(work: Path) -> dict:
         intr_session.close()
         return {"case": "foreign commands (client refused by the lease, forged raw commands)",
                 "ok": st["counts"] == c0 and refused == 20 and after["success"],
-                "detail": f"{refused}/20 client pulses refused ('owned by ...'), 20 forged jogs: counts "
+                "detail": f"{refused}/20 client pulses refused ('owned by ...'), 20 jogs forged in the owner's name: counts "
                           f"{c0} -> {st['counts']}; the next align: {after['success']}"}
     finally:
         s.close()

@@ -292,7 +292,7 @@ class Daemon:
             self.target_px = req.target_px
         self._procedure, why = make_procedure(self, req, state.um_per_count if state else paper.ENCODER_UM_PER_COUNT)
         self._procedure_request, self.progress = req.id, Progress(phase=why)
-        self._supervisor.restart(self._last_frame_seq)  # only frames from now on
+        self._supervisor.restart(self._last_frame_seq, state)  # only frames from now on
         self._fire(req.op, why)
 
     def _step(self, now: float, state, frame, vision):
@@ -309,7 +309,7 @@ class Daemon:
         mark = self._supervisor.evidence(frame, vision)
         if mark is None and proc.wants_frame and self._supervisor.frame_due(now, self.config.align.wait_for_frame_s):
             return None
-        out = self.progress.note(proc.next(Observation(state, mark)))
+        out = self.progress.note(proc.next(Observation(state, mark, limits_judged=True)))
         if isinstance(out, (Pulse, Home)):
             return out
         if isinstance(out, Done):
@@ -371,13 +371,20 @@ class Daemon:
 
 
 def watch_idle(d: Daemon, now: float, state) -> None:
-    """Idle, the stage must stay put: motion nobody here commanded is said, and the last result
-    (an alignment the stage no longer holds) is marked invalid."""
-    moved = d._supervisor.foreign_motion(now, state) if d.stage.alive else None
+    """Idle, the stage must stay put. Motion nobody here commanded is a fault (0 V at once: a
+    stop is obeyed from anyone, so it also ends a stranger's jog); a restarted stage (its clock went
+    back, its counts begin again) is said as what it is. Either way the last result (an alignment
+    the stage no longer holds) is marked invalid."""
+    sup = d._supervisor
+    moved = sup.foreign_motion(now, state) if d.stage.alive else None
+    for why in (sup.restarted, moved):
+        if why and d.last_result:
+            d.last_result = {**d.last_result, "valid": False, "invalidated": why}
+    if sup.restarted:
+        d._event("warn", f"{sup.restarted}; home it before aligning")
+        sup.restarted = ""
     if moved is not None:
-        d._event("warn", moved)
-        if d.last_result:
-            d.last_result = {**d.last_result, "valid": False, "invalidated": moved}
+        d.fault(moved)
 
 
 def run_loop(d: Daemon, max_ticks: int | None = None) -> None:

@@ -142,6 +142,13 @@ class Reading(Protocol):
 class Observation:
     state: Reading  # the state that confirmed the last command
     mark: MarkResult | None = None  # a vision result exposed after it (None: no new frame)
+    #: the limit switches were judged already (the daemon's supervisor lets a procedure drive off
+    #: a limit it started at); False: any limit ends the procedure (the lock-step runner)
+    limits_judged: bool = False
+
+    @property
+    def at_limit(self) -> bool:
+        return not self.limits_judged and (any(self.state.at_min) or any(self.state.at_max))
 
 
 @dataclass(frozen=True)
@@ -276,7 +283,7 @@ class IdentifyProcedure:
         return self._stepper.wants_frame
 
     def next(self, obs: Observation) -> Step:
-        if any(obs.state.at_min) or any(obs.state.at_max):
+        if obs.at_limit:
             return Failed("identification failed: the stage hit a travel limit; start nearer the middle",
                           {"op": self.verb, "success": False})
         try:
@@ -368,7 +375,7 @@ class AlignProcedure:
         wrong = self._check.check(obs.state.counts, obs.mark)
         if wrong is not None:
             return Failed(wrong, {"op": self.verb, "success": False})
-        if any(obs.state.at_min) or any(obs.state.at_max):
+        if obs.at_limit:
             out = self._stepper.abort("travel limit")
         else:
             out = self._stepper.next(obs.state.counts, obs.mark)

@@ -70,6 +70,11 @@ class Supervisor:
     rest_counts: tuple[int, int] | None = None  # where the stage came to rest after our last command
     settle_until_s: float = float("-inf")  # after a stop, a pulse in flight may still finish
     warnings: list[str] = field(default_factory=list)  # said this tick (dropped pulses)
+    #: travel limits already set when the procedure started: (side, axis) -> the least deep count
+    #: seen there (moving off such a limit is allowed; moving further into it is a fault)
+    start_limits: dict[tuple[str, int], int] = field(default_factory=dict)
+    stage_t_s: float = float("-inf")  # the stage's own clock in its newest state
+    restarted: str = ""  # set when the stage's clock went back (a new stage process); read and cleared by the daemon
 
     def sent(self, seq: int, now_s: float, counts: tuple[int, int] | None = None, moves: bool = False) -> None:
         """A command went out: wait for its confirmation before the next decision."""
@@ -83,15 +88,43 @@ class Supervisor:
         if now_s is not None:
             self.rest_counts, self.settle_until_s = None, now_s + settle_s
 
-    def restart(self, newest_frame_seq: int) -> None:
-        """A procedure starts: nothing pending, a fresh stall count, only frames after this one."""
+    def restart(self, newest_frame_seq: int, state: Any = None) -> None:
+        """A procedure starts: nothing pending, a fresh stall count, only frames after this one;
+        a travel limit the stage is already at may be left, not pushed further."""
         self.clear()
         self.used_frame_seq = newest_frame_seq
+        self.start_limits = {k: state.counts[k[1]] for k in _limits(state)} if state is not None else {}
+
+    def _limit_fault(self, state: Any) -> Fault | None:
+        """A limit switch that is new since the procedure started, or one it started at that the
+        stage has been driven further into, is a fault; moving off a limit is what recovers."""
+        now = _limits(state)
+        self.start_limits = {k: v for k, v in self.start_limits.items() if k in now}  # left: forgotten
+        tol = self.faults.foreign_motion_counts
+        for side, axis in sorted(now):
+            least = self.start_limits.get((side, axis))
+            c = state.counts[axis]
+            deeper = least is None or (c < least - tol if side == "min" else c > least + tol)
+            if deeper:
+                return Fault(f"travel limit reached (at_min={tuple(state.at_min)}, at_max={tuple(state.at_max)}; "
+                             f"send reset, then home or align away from it)")
+            self.start_limits[(side, axis)] = max(least, c) if side == "min" else min(least, c)
+        return None
 
     def foreign_motion(self, now_s: float, state: Any) -> str | None:
         """Why the stage moved without a command of ours (None: it did not). Call on ticks with no
         command pending: the encoder counts must stay where our last command left them."""
-        if state is None or self.pending is not None or now_s < self.settle_until_s:
+        if state is None:
+            return None
+        t_s = getattr(state, "t_s", None)
+        if t_s is not None:
+            if t_s < self.stage_t_s:  # the stage's own clock went back: a new stage process
+                self.restarted = (f"the stage restarted (its clock went back {self.stage_t_s - t_s:.1f} s): its "
+                                  f"counts start again at {tuple(state.counts)} and it is "
+                                  f"{'homed' if getattr(state, 'homed', False) else 'not homed'}")
+                self.rest_counts = None
+            self.stage_t_s = t_s
+        if self.pending is not None or now_s < self.settle_until_s:
             return None
         counts = tuple(state.counts)
         if self.rest_counts is None or tuple(state.output_v) != (0.0, 0.0):
@@ -152,7 +185,9 @@ class Supervisor:
         if self.pending is not None:
             p = self.pending
             drop = dropped(p.seq)
-            if state.cmd_seq >= p.seq and tuple(state.output_v) == (0.0, 0.0):
+            # a refusal of our command is what it is, whatever cmd_seq the state shows
+            if (drop is None or drop.kind in _BENIGN_DROPS) and state.cmd_seq >= p.seq \
+                    and tuple(state.output_v) == (0.0, 0.0):
                 self.pending = None
                 self.confirmed_stamp_ns, self.confirmed_at_s = state.stamp_ns, now_s
                 self.rest_counts = tuple(state.counts)  # type: ignore[assignment]
@@ -182,8 +217,9 @@ class Supervisor:
                 return Fault(moved)
         if state.fault:
             return Fault(f"stage fault: {state.fault}")
-        if any(state.at_min) or any(state.at_max):
-            return Fault(f"travel limit reached (at_min={tuple(state.at_min)}, at_max={tuple(state.at_max)})")
+        limit = self._limit_fault(state)
+        if limit is not None:
+            return limit
         return Ready(confirmed)
 
     def _account_motion(self, sent: _Sent, counts: tuple[int, int]) -> Fault | None:
@@ -200,3 +236,9 @@ class Supervisor:
 
 
 __all__ = ["Fault", "Faults", "Pending", "Ready", "Supervisor", "Verdict"]
+
+
+def _limits(state: Any) -> set[tuple[str, int]]:
+    """The limit switches a state reports set: (side, axis)."""
+    return ({("min", a) for a, f in enumerate(state.at_min) if f}
+            | {("max", a) for a, f in enumerate(state.at_max) if f})

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from daemon.errors import ConfigError
 
 PREFIX = "nanoalign"
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 
 _FORBIDDEN = set("/*$?#@ ")
 

@@ -1,6 +1,6 @@
-"""Wire messages, encoded and decoded in one place (protocol version 2; see docs/protocol.md).
+"""Wire messages, encoded and decoded in one place (protocol version 3; see docs/protocol.md).
 
-Small messages are UTF-8 JSON objects with ``"v": 2`` and a ``"type"``; frames are a 40-byte
+Small messages are UTF-8 JSON objects with ``"v": 3`` and a ``"type"``; frames are a 40-byte
 little-endian header followed by the raw pixels. Every message carries a sequence number and
 ``stamp_ns``, its time of validity (the sender's CLOCK_REALTIME in ns). ``decode_*`` functions
 validate everything and raise ``ProtocolError`` naming the bad field: a malformed message
@@ -9,11 +9,13 @@ changes nothing.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import math
 import struct
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -91,7 +93,9 @@ class StageCommand:
     until ``ttl_s`` after receipt unless refreshed by another jog (the dead-man); ``stop``
     goes to 0 V now and drops queued pulses; ``home`` finds the scales' reference.
     A pulse not started within ``ttl_s`` of receipt expires unexecuted.
-    ``src`` names the sender so that a restarted sender may begin its ``seq`` again.
+    ``src`` names the sender so that a restarted sender may begin its ``seq`` again; ``mac``
+    signs the command with the key its sender gave the stage in its claim (``sign_command``):
+    the stage takes a command as its owner's only with a valid signature.
     """
 
     seq: int
@@ -102,6 +106,7 @@ class StageCommand:
     ttl_s: float = 0.1
     stamp_ns: int = 0
     src: str = ""
+    mac: str = ""
 
     def __post_init__(self) -> None:
         # Validate on construction as well, so a bad command cannot even be built.
@@ -112,7 +117,35 @@ def encode_command(cmd: StageCommand) -> bytes:
     d = asdict(cmd)
     if any(isinstance(v, float) and not math.isfinite(v) for v in d.values()):
         raise ProtocolError(f"command {cmd!r}: non-finite value")
+    if not d["mac"]:
+        del d["mac"]
     return _dump({"v": PROTOCOL_VERSION, "type": "cmd", **d})
+
+
+LEASE_KEY_HEX = 32  # a lease key: 16 random bytes, hex
+
+
+def signed_text(cmd: StageCommand) -> str:
+    """What a command's signature covers: ``src|seq|op|vx|vy|on_s|ttl_s|stamp_ns``, the numbers
+    as fixed-point with 9 decimals (C's ``%.9f``; a negative zero counts as zero), so that any
+    language reproduces it from the values it sent (docs/protocol.md)."""
+    f = [f"{v + 0.0:.9f}" for v in (cmd.vx, cmd.vy, cmd.on_s, cmd.ttl_s)]
+    return f"{cmd.src}|{cmd.seq}|{cmd.op}|{f[0]}|{f[1]}|{f[2]}|{f[3]}|{cmd.stamp_ns}"
+
+
+def command_mac(key: str, cmd: StageCommand) -> str:
+    """The signature of ``cmd`` under a lease key: the first 32 hex digits (128 bits) of
+    HMAC-SHA256(key bytes, ``signed_text(cmd)``)."""
+    return hmac.new(bytes.fromhex(key), signed_text(cmd).encode(), hashlib.sha256).hexdigest()[:32]
+
+
+def sign_command(key: str, cmd: StageCommand) -> StageCommand:
+    """``cmd`` with its ``mac`` under the lease key ``key``."""
+    return replace(cmd, mac=command_mac(key, cmd))
+
+
+def mac_valid(key: str, cmd: StageCommand) -> bool:
+    return bool(key) and hmac.compare_digest(command_mac(key, cmd), cmd.mac)
 
 
 def decode_command(payload: bytes | str, max_on_s: float = 10.0) -> StageCommand:
@@ -123,7 +156,10 @@ def decode_command(payload: bytes | str, max_on_s: float = 10.0) -> StageCommand
     src = o.get("src", "")
     if not isinstance(src, str) or len(src) > 64:
         raise ProtocolError(f"src = {src!r}: expected a string of at most 64 characters")
-    known = {"v", "type", "seq", "op", "vx", "vy", "on_s", "ttl_s", "stamp_ns", "src"}
+    mac = o.get("mac", "")
+    if not isinstance(mac, str) or len(mac) > 64:
+        raise ProtocolError(f"mac = {str(mac)[:40]!r}: expected a hex string of at most 64 characters")
+    known = {"v", "type", "seq", "op", "vx", "vy", "on_s", "ttl_s", "stamp_ns", "src", "mac"}
     extra = sorted(set(o) - known)
     if extra:
         raise ProtocolError(f"unknown field {extra[0]!r} in command")
@@ -137,6 +173,7 @@ def decode_command(payload: bytes | str, max_on_s: float = 10.0) -> StageCommand
         ttl_s=_num(o, "ttl_s", 0.0, MAX_TTL_S, default=0.1, lo_open=True),
         stamp_ns=_int(o, "stamp_ns") if "stamp_ns" in o else 0,
         src=src,
+        mac=mac,
     )
     for k, v in vals.items():
         object.__setattr__(cmd, k, v)
@@ -275,16 +312,23 @@ class LeaseReply:
     message: str = ""
 
 
-def encode_claim(src: str) -> bytes:
-    return _dump({"v": PROTOCOL_VERSION, "type": "claim", "src": src, "stamp_ns": time.time_ns()})
+def encode_claim(src: str, key: str) -> bytes:
+    """A claim of the stage's lease by ``src``, giving the stage the key its commands will be
+    signed with (a query's payload reaches the stage's queryable only, never a subscriber)."""
+    return _dump({"v": PROTOCOL_VERSION, "type": "claim", "src": src, "key": key, "stamp_ns": time.time_ns()})
 
 
-def decode_claim(payload: bytes | str) -> str:
+def decode_claim(payload: bytes | str) -> tuple[str, str]:
+    """(src, key) of a claim."""
     o = _obj(payload, "claim")
     src = o.get("src")
     if not isinstance(src, str) or not valid_owner(src):
-        raise ProtocolError(f"src = {src!r}: expected 1-64 characters without / * $ ? # @ or spaces")
-    return src
+        raise ProtocolError(f"src = {str(src)[:80]!r}: expected 1-64 characters without / * $ ? # @ or spaces")
+    key = o.get("key")
+    if not (isinstance(key, str) and len(key) == LEASE_KEY_HEX and all(c in "0123456789abcdef" for c in key)):
+        raise ProtocolError(f"key = {str(key)[:40]!r}: expected {LEASE_KEY_HEX} lower-case hex digits "
+                            "(16 random bytes the claimer signs its commands with)")
+    return src, key
 
 
 def encode_lease(r: LeaseReply) -> bytes:

@@ -5,7 +5,7 @@ caller except ``claim()`` (one query, also made by the first motion command when
 does not hold the stage's lease yet) and the explicit ``wait_*`` helpers, which wait on a
 condition with a deadline.
 
-Ownership (protocol version 2): each client has a fresh ``src`` per run
+Ownership (protocol version 3: the lease of version 2, its commands signed): each client has a fresh ``src`` per run
 (``<name>-<pid>-<random>``), so a restarted daemon is never taken for its predecessor. Motion
 (``pulse``, ``jog``, ``home``) needs the stage's lease: ``claim()`` declares the owner's
 liveliness token ``nanoalign/<station>/stage/owner/<src>`` and asks ``stage/claim``; the lease
@@ -91,6 +91,7 @@ class StageClient(StageCommands):
         self.station = station
         self.keys = StationKeys(station)
         self.src = fresh_src(src or station)
+        self.key = secrets.token_hex(16)  # signs this client's commands; the stage learns it from the claim
         self.auto_claim = auto_claim
         self.lease: msg.LeaseReply | None = None  # the last granted claim
         self._lease_at = -1e9
@@ -144,7 +145,7 @@ class StageClient(StageCommands):
         if self._owner_token is None:
             self._owner_token = self.session.liveliness().declare_token(self.keys.stage_owner(self.src))
         reply: msg.LeaseReply | None = None
-        for r in self.session.get(self.keys.stage_claim, payload=msg.encode_claim(self.src), timeout=timeout_s):
+        for r in self.session.get(self.keys.stage_claim, payload=msg.encode_claim(self.src, self.key), timeout=timeout_s):
             if r.ok is not None:
                 reply = msg.decode_lease(r.ok.payload.to_bytes())
                 break
@@ -242,11 +243,15 @@ class StageClient(StageCommands):
         """
         if op in MOTION_OPS and self.auto_claim:
             self._ensure_lease()
-        cmd = msg.StageCommand(seq=self._seq + 1, op=op, vx=vx, vy=vy, on_s=on_s, ttl_s=ttl_s,
-                               stamp_ns=time.time_ns(), src=self.src)
+        cmd = self.sign(msg.StageCommand(seq=self._seq + 1, op=op, vx=vx, vy=vy, on_s=on_s, ttl_s=ttl_s,
+                                         stamp_ns=time.time_ns(), src=self.src))
         self._seq += 1
         self._pub.put(msg.encode_command(cmd))
         return cmd.seq
+
+    def sign(self, cmd: msg.StageCommand) -> msg.StageCommand:
+        """``cmd`` signed with this client's lease key (the stage obeys its owner's signed commands only)."""
+        return msg.sign_command(self.key, cmd)
 
     # ------------------------------------------------------------------ waiting
     def wait_for(self, predicate: Callable[["StageClient"], Any], timeout_s: float, what: str = "condition") -> Any:

@@ -65,7 +65,8 @@ class Conformance:
         self._raw.put(payload if isinstance(payload, bytes) else json.dumps(payload).encode())
 
     def _cmd(self, seq: int, op: str, **kw: Any) -> bytes:
-        return msg.encode_command(msg.StageCommand(seq=seq, op=op, stamp_ns=time.time_ns(), src=self.c.src, **kw))
+        return msg.encode_command(self.c.sign(msg.StageCommand(seq=seq, op=op, stamp_ns=time.time_ns(),
+                                                               src=self.c.src, **kw)))
 
     def _event_after(self, seq0: int, pred: Callable[[msg.StageEvent], bool], timeout_s: float = 2.0,
                      what: str = "an event") -> msg.StageEvent:
@@ -344,14 +345,25 @@ class Conformance:
             except StageOwnedError as exc:
                 refused = str(exc)
             seen = intruder.wait_for(lambda c: c.dropped(seq), 2.0, "the intruder to see its refusal")
+            # a forger in the owner's exact name (every state shows it), unsigned, with a huge seq
+            e0 = self._last_event_seq()
+            forged = 10**15
+            other.put(self.c.keys.stage_cmd, msg.encode_command(msg.StageCommand(
+                seq=forged, op="jog", vx=JOG_V, ttl_s=1.0, stamp_ns=time.time_ns(), src=self.c.src)))
+            fev = self._event_after(e0, lambda e: e.cmd_seq == forged, 2.0, "the forged command's refusal")
             intruder.close()
         finally:
             other.close()
         after = self._quiet()
+        # the owner is not locked out by the forged seq: its next command runs
+        done = self.c.wait_done(self.c.pulse(0.0, 0.0), 2.0)
         ok = (ev.reason == "not the owner" and bool(refused) and self.c.src in refused
-              and after.pulses == base.pulses and seen.reason == "not the owner")
-        return RuleResult("ownership: motion only from the owner", ok,
-                          f"intruder's pulse rejected (not the owner); its claim refused: {refused!r}",
+              and after.pulses == base.pulses and seen.reason == "not the owner"
+              and fev.reason == "not the owner" and done.owner == self.c.src)
+        return RuleResult("ownership: motion only from the owner, signed", ok,
+                          f"intruder's pulse rejected (not the owner); its claim refused: {refused!r}; a jog "
+                          f"forged in the owner's name with seq 10^15 refused ({fev.reason}), the owner's next "
+                          f"command ran",
                           "" if after.pulses == base.pulses else "the intruder's pulse ran")
 
     def rule_lease_loss(self) -> RuleResult:

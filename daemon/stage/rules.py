@@ -11,8 +11,10 @@ Rules (each is tested by ``nanoalign conformance`` against a running stage proce
 
 - validation: a malformed command is ``rejected`` (reason ``malformed``) and changes nothing;
 - ``stop`` from anyone is obeyed at once, whatever its seq: 0 V, queue and jog dropped;
-- ownership: motion (``pulse``, ``jog``, ``home``) only from the lease's owner; others are
-  ``rejected`` (reason ``not the owner``); the lease ends when its owner's token goes (0 V now);
+- ownership: motion (``pulse``, ``jog``, ``home``) only from the lease's owner, signed with the key
+  of its claim; others (another ``src``, or the owner's ``src`` without that signature: a forger)
+  are ``rejected`` (reason ``not the owner``) and change nothing, not even the seq; the lease ends
+  when its owner's token goes (0 V now);
 - order: an owner's command whose seq is not above the last accepted one is ``stale``;
 - ``pulse``: queued (at most ``max_pending``; more ``rejected``, reason ``queue full``); one
   that has not started within its ``ttl_s`` of receipt ``expired`` unexecuted;
@@ -47,6 +49,7 @@ class Lease:
     since_ns: int = 0
     granted_at_s: float = 0.0
     token_seen: bool = False
+    key: str = ""  # the owner's signing key (hex), from its claim
 
 
 @dataclass(frozen=True)
@@ -98,21 +101,23 @@ class StageRules:
     def owner_text(self) -> str:
         return msg.owner_text(self.lease.owner, self.lease.since_ns)
 
-    def claim(self, src: str, now: float) -> msg.LeaseReply:
-        """A claim query: granted when the lease is free or already ``src``'s."""
+    def claim(self, src: str, now: float, key: str = "") -> msg.LeaseReply:
+        """A claim query: granted when the lease is free, or already ``src``'s under the same key
+        (a claim in the owner's name with another key is a forger's, and refused)."""
         lease = self.lease
         if not msg.valid_owner(src):
             return msg.LeaseReply(granted=False, owner=lease.owner, since_ns=lease.since_ns,
                                   message=f"src = {src!r}: an owner needs 1-64 characters without / * $ ? # @ or spaces")
-        if lease.owner and lease.owner != src:
+        if lease.owner and (lease.owner != src or key != lease.key):
             return msg.LeaseReply(granted=False, owner=lease.owner, since_ns=lease.since_ns,
                                   message=f"owned by {self.owner_text()}")
         if not lease.owner:
-            self._grant(src, now, "claimed")
+            self._grant(src, now, "claimed", key)
         return msg.LeaseReply(granted=True, owner=src, since_ns=self.lease.since_ns, message="granted")
 
-    def _grant(self, src: str, now: float, how: str) -> None:
-        self.lease = Lease(owner=src, since_ns=self.wall_ns(), granted_at_s=now, token_seen=src in self.tokens)
+    def _grant(self, src: str, now: float, how: str, key: str) -> None:
+        self.lease = Lease(owner=src, since_ns=self.wall_ns(), granted_at_s=now, token_seen=src in self.tokens,
+                           key=key)
         # a new owner starts its seq afresh, and the state's cmd_seq speaks of its commands only
         self.last_seq = -1
         self.cmd_seq = -1
@@ -132,10 +137,7 @@ class StageRules:
         self.tokens.setdefault(src, now)
         if self.lease.owner == src:
             self.lease.token_seen = True
-        elif not self.lease.owner and len(self.tokens) == 1:
-            # a free stage adopts the only owner token present (after a stage restart, the
-            # running daemon keeps its lease without asking again)
-            self._grant(src, now, "adopted from its token")
+        # a free stage adopts no token: a restarted stage knows no key, so its owner claims again
 
     def token_gone(self, src: str, now: float) -> None:
         self.tokens.pop(src, None)
@@ -165,7 +167,7 @@ class StageRules:
             self.event("rejected", f"malformed command: {exc}", reason="malformed")
             return
         owner = self.lease.owner
-        is_owner = bool(owner) and cmd.src == owner
+        is_owner = bool(owner) and cmd.src == owner and msg.mac_valid(self.lease.key, cmd)
         if cmd.op == "stop":  # always obeyed, from anyone, whatever its seq
             self._cancel_all("stopped", f"stop from {cmd.src or 'an anonymous sender'}")
             if is_owner:
@@ -175,6 +177,8 @@ class StageRules:
             return
         if not is_owner:
             who = f"owned by {self.owner_text()}" if owner else "no owner: claim the stage first"
+            if owner and cmd.src == owner:  # the owner's name without its signature: a forger
+                who += ", and the command is not signed with the owner's lease key"
             self.event("rejected", f"not the owner: {cmd.op} {cmd.seq} from {cmd.src!r} refused ({who})",
                        cmd.seq, src=cmd.src, reason="not the owner")
             return

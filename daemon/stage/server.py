@@ -146,13 +146,13 @@ class StageServer:
     def _on_claim(self, query: zenoh.Query) -> None:
         with query:
             try:
-                src = msg.decode_claim(query.payload.to_bytes() if query.payload is not None else b"")
+                src, key = msg.decode_claim(query.payload.to_bytes() if query.payload is not None else b"")
             except ProtocolError as exc:
                 query.reply_err(msg.encode_lease(msg.LeaseReply(False, self.rules.lease.owner,
                                                                 self.rules.lease.since_ns, f"malformed claim: {exc}")))
                 return
             with self._lock:
-                reply = self.rules.claim(src, time.monotonic())
+                reply = self.rules.claim(src, time.monotonic(), key)
             query.reply(query.key_expr, msg.encode_lease(reply))
 
     def _on_info(self, query: zenoh.Query) -> None:

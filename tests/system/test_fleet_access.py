@@ -99,7 +99,7 @@ def test_an_operator_commands_only_its_line_and_an_observer_only_reads(lines) ->
     got = threading.Event()
     sub = station_a.declare_subscriber("nanoalign/linea/stage/cmd", lambda _s: got.set())
     try:
-        cmd = b'{"v":2,"type":"cmd","seq":1,"op":"stop","src":"intruder"}'
+        cmd = b'{"v":3,"type":"cmd","seq":1,"op":"stop","src":"intruder"}'
         for s in (op.session, obs.session, station_b):
             s.put("nanoalign/linea/stage/cmd", cmd)
         assert not got.wait(0.5)  # a deadline for something that must not happen

@@ -3,6 +3,8 @@ docs/protocol.md alone (zenoh, json and struct; nothing of nanoalign imported)."
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import os
 import signal
@@ -40,6 +42,7 @@ class Client:
         self.frame: tuple | None = None
         self.alive = False
         self.seq = 0
+        self.key = os.urandom(16).hex()  # given to the stage in the claim; signs our commands
         self.pub = self.s.declare_publisher(f"{self.root}/stage/cmd")
         self.subs = [self.s.declare_subscriber(f"{self.root}/stage/state", lambda x: self._put("state", json.loads(x.payload.to_bytes()))),
                      self.s.declare_subscriber(f"{self.root}/stage/event", lambda x: self._put("event", json.loads(x.payload.to_bytes()))),
@@ -72,8 +75,12 @@ class Client:
 
     def send(self, op: str, **kw) -> int:
         self.seq += 1
-        self.pub.put(json.dumps({"v": 2, "type": "cmd", "seq": self.seq, "op": op, "src": self.src,
-                                 "stamp_ns": time.time_ns(), **kw}).encode())
+        cmd = {"v": 3, "type": "cmd", "seq": self.seq, "op": op, "src": self.src, "stamp_ns": time.time_ns(), **kw}
+        # the signature, as docs/protocol.md gives it: HMAC-SHA256 over src|seq|op|vx|vy|on_s|ttl_s|stamp_ns
+        nums = [f"{float(cmd.get(k, d)) + 0.0:.9f}" for k, d in (("vx", 0), ("vy", 0), ("on_s", 0.01), ("ttl_s", 0.1))]
+        text = "|".join([cmd["src"], str(cmd["seq"]), op, *nums, str(cmd["stamp_ns"])])
+        cmd["mac"] = hmac.new(bytes.fromhex(self.key), text.encode(), hashlib.sha256).hexdigest()[:32]
+        self.pub.put(json.dumps(cmd).encode())
         return self.seq
 
     def get(self, key: str, payload: dict | None = None) -> dict:
@@ -99,17 +106,17 @@ def test_a_client_from_the_protocol_page_alone(tmp_path) -> None:
     try:
         c.wait(lambda: c.alive and c.state, 30.0, "the stage's token and a state")
         info = c.get("stage/info")
-        assert info["v"] == 2 and info["kind"] == "simulated" and info["um_per_count"] == 0.02
+        assert info["v"] == 3 and info["kind"] == "simulated" and info["um_per_count"] == 0.02
         # frames: the 40-byte header, magic and version
         magic, version, fmt, _, _, w, h, stride, _ = c.wait(lambda: c.frame, 5.0, "a frame")
-        assert (magic, version, fmt, w, h, stride) == (b"NAFR", 2, 0, 768, 494, 768)
+        assert (magic, version, fmt, w, h, stride) == (b"NAFR", 3, 0, 768, 494, 768)
         # motion before claiming: refused, naming the reason
         seq = c.send("pulse", vx=0.5)
         ev = c.event(lambda e: e["kind"] == "rejected" and e["cmd_seq"] == seq and e["src"] == c.src, "a refusal")
         assert ev["reason"] == "not the owner"
         # claim: token first, then the query
         token = c.s.liveliness().declare_token(f"{c.root}/stage/owner/{c.src}")
-        lease = c.get("stage/claim", {"v": 2, "type": "claim", "src": c.src, "stamp_ns": time.time_ns()})
+        lease = c.get("stage/claim", {"v": 3, "type": "claim", "src": c.src, "key": c.key, "stamp_ns": time.time_ns()})
         assert lease["type"] == "lease" and lease["granted"] and lease["owner"] == c.src
         c.wait(lambda: c.state["owner"] == c.src, 5.0, "a state naming us the owner")
         seq = c.send("pulse", vx=1.0, vy=-1.0)

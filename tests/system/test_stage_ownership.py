@@ -1,6 +1,6 @@
 """One owner per stage, over real processes: a daemon killed with SIGKILL releases the stage at once
 (0 V, no wait for a time-to-live), a restarted daemon is not locked out, and while a daemon owns the
-stage nobody else can move it."""
+stage nobody else can move it, not even in its name."""
 
 from __future__ import annotations
 
@@ -12,8 +12,10 @@ import textwrap
 
 import pytest
 
+from daemon.io import messages as msg
 from daemon.io.config import ZenohConfig
 from daemon.io.ctl import DaemonClient
+from daemon.io.keys import StationKeys
 from daemon.io.processes import end_process, spawn_daemon
 from daemon.io.stage_client import StageClient, StageOwnedError
 from daemon.io.zenoh_session import free_port, open_session
@@ -81,6 +83,16 @@ def test_a_restarted_daemon_takes_the_stage_back_and_others_are_refused(stage_pr
                 assert owner.startswith("nanoalign-daemon-t1-")
                 with pytest.raises(StageOwnedError, match=f"owned by {owner}"):
                     other.pulse(0.5, 0.5)
+                if run == 1:  # a forger in the owner's exact name (every state shows it), seq 10^15
+                    counts = other.state.counts
+                    for op in ("jog", "stop", "jog"):
+                        forged = msg.StageCommand(seq=10**15, op=op, vx=0.9 * (op == "jog"), ttl_s=5.0, src=owner)
+                        session.put(StationKeys("t1").stage_cmd, msg.encode_command(forged))
+                    other.wait_for(lambda c: sum(e.reason == "not the owner" and "not signed" in e.message
+                                                 for e in c.events) >= 2, 5.0, "the forgeries refused")
+                    assert other.state.counts == counts and other.state.output_v == (0.0, 0.0)
+                    st = ctl.wait_result(ctl.request("home")["request"], 30.0)  # not locked out
+                    assert st["last_result"]["success"] and st["mode"] == "idle", st
                 if run == 0:  # a crash: the next daemon must not be locked out
                     os.kill(daemon.pid, signal.SIGKILL)
                     daemon.wait(10)

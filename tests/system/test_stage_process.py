@@ -21,7 +21,7 @@ def test_info_home_pulses_and_truth(client) -> None:
     client.wait_for(lambda c: c.state.cmd_seq >= seq and c.state.homed, 5.0, "homing")
     start = client.state.counts
     for _ in range(5):
-        done = client.wait_done(client.pulse(1.0, -1.0), timeout_s=5.0)
+        done = client.wait_done(client.pulse(1.0, -1.0, ttl_s=2.0), timeout_s=5.0)
     assert done.counts[0] > start[0] + 50 and done.counts[1] < start[1] - 50
     assert done.pulses == 5
     # the encoder reading agrees with the simulator's ground truth to within one count
@@ -43,10 +43,10 @@ def test_frames_arrive_decoded_with_truth(client) -> None:
 def test_malformed_stale_and_expired_commands_change_nothing(client) -> None:
     before = client.wait_for(lambda c: c.state, 5.0, "a state")
     pub = client.session.declare_publisher(client.keys.stage_cmd)
-    pub.put(b'{"v":2,"type":"cmd","seq":99,"op":"pulse","vx":NaN}')
+    pub.put(b'{"v":3,"type":"cmd","seq":99,"op":"pulse","vx":NaN}')
     ev = client.wait_event("rejected", 5.0)
     assert "vx" in ev.message
-    pub.put(json.dumps({"v": 2, "type": "cmd", "seq": 5, "op": "pulse", "vx": 2.0}).encode())
+    pub.put(json.dumps({"v": 3, "type": "cmd", "seq": 5, "op": "pulse", "vx": 2.0}).encode())
     assert "vx" in client.wait_event("rejected", 5.0, after_seq=ev.seq).message
     # an old seq from the same sender is ignored
     client._seq = 10

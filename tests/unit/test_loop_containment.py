@@ -160,7 +160,7 @@ def test_every_accepted_request_ends_in_a_result(tmp_path) -> None:
     assert "stage gone" in d.last_result["reason"]
 
 
-def test_motion_nobody_here_commanded_is_said_and_invalidates_the_last_result(tmp_path) -> None:
+def test_motion_nobody_here_commanded_is_a_fault_at_0_v_and_invalidates_the_last_result(tmp_path) -> None:
     d, link, rec = _daemon(tmp_path)
     d.submit("align", b'{"target_px": [400.0, 250.0]}')
     run_lockstep(d, link, 400, until=lambda d: d.mode != "aligning")
@@ -170,7 +170,8 @@ def test_motion_nobody_here_commanded_is_said_and_invalidates_the_last_result(tm
     x, y = link.stage.truth().position_um
     link.stage.set_true_position(x + 0.5, y)  # someone moves the stage: 25 counts
     run_lockstep(d, link, 3)
-    assert d.mode == "idle"
+    assert d.mode == "fault" and "without a command from this daemon" in d.fault_reason
+    assert link.events[-1].kind == "stopped"  # 0 V commanded: a stranger's jog ends too
     assert d.last_result["valid"] is False and "without a command from this daemon" in d.last_result["invalidated"]
     assert any("moved (+25, +0) counts without a command" in e for e in _events(rec))
 
@@ -185,3 +186,28 @@ def test_motion_nobody_here_commanded_during_an_alignment_is_a_fault(tmp_path) -
     link.stage.set_true_position(x, y - 1.0)
     run_lockstep(d, link, 30, until=lambda d: d.mode == "fault")
     assert d.mode == "fault" and "without a command from this daemon" in d.fault_reason
+
+
+def test_a_travel_limit_faults_and_an_alignment_away_from_it_recovers(tmp_path) -> None:
+    """At a limit switch the stage may only be driven off it: reset, then align away, succeeds."""
+    moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0]])
+    save_characteristic_matrix(tmp_path / "m.json", identify_characteristic_matrix(moves, moves @ A.T))
+    link = LockstepLink(load_sim_config({"stage": {"x": {"travel_um": [-0.6, 30.0]}}}), seed=3)
+    cfg, _ = load_daemon_config(None, {"calibration": {"matrix_file": str(tmp_path / "m.json"),
+                                                       "characterization_file": ""}})
+    d = open_daemon(cfg, None, stage=link, recorder=Ticks(), clock=link.clock.now, wall_ns=link.clock.wall_ns)
+    run_lockstep(d, link, 5)
+    cx, cy = d.mark.center_px
+    px_per_um = A @ np.array([1.0, 0.0])  # the mark's image motion per µm of x
+    toward = (cx - 2.0 * px_per_um[0], cy - 2.0 * px_per_um[1])  # 2 µm of -x: past the -0.6 µm end
+    d.submit("align", json.dumps({"target_px": list(toward)}).encode())
+    run_lockstep(d, link, 400, until=lambda d: d.mode == "fault")
+    assert "travel limit reached" in d.fault_reason and link.state.at_min[0]
+    d.submit("reset")
+    run_lockstep(d, link, 3)
+    assert d.mode == "idle"
+    away = (cx + 0.5 * px_per_um[0], cy + 0.5 * px_per_um[1])  # 0.5 µm of +x from the start: off the limit
+    d.submit("align", json.dumps({"target_px": list(away)}).encode())
+    run_lockstep(d, link, 600, until=lambda d: d.mode != "aligning" and d.last_result.get("op") == "align")
+    assert d.mode == "idle" and d.last_result["success"], (d.fault_reason, d.last_result)
+    assert not link.state.at_min[0]

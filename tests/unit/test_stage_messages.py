@@ -11,7 +11,8 @@ from daemon.io.stage_client import fresh_src
 
 
 def test_claim_lease_state_and_event_round_trip() -> None:
-    assert m.decode_claim(m.encode_claim("d-1-ab")) == "d-1-ab"
+    key = "ab" * 16
+    assert m.decode_claim(m.encode_claim("d-1-ab", key)) == ("d-1-ab", key)
     r = m.LeaseReply(granted=False, owner="d-1-ab", since_ns=1_765_000_000_123_000_000, message="owned by …")
     assert m.decode_lease(m.encode_lease(r)) == r
     s = m.StageState(seq=1, stamp_ns=2, t_s=0.1, counts=(1, 2), um_per_count=0.02, at_min=(False, False),
@@ -25,7 +26,23 @@ def test_claim_lease_state_and_event_round_trip() -> None:
 @pytest.mark.parametrize("src", ["", "a/b", "a b", "x*", "n" * 65])
 def test_a_claim_needs_a_src_that_names_a_token(src: str) -> None:
     with pytest.raises(ProtocolError, match="src ="):
-        m.decode_claim(m.encode_claim(src))
+        m.decode_claim(m.encode_claim(src, "ab" * 16))
+
+
+@pytest.mark.parametrize("key", ["", "ab", "AB" * 16, "g" * 32, 5])
+def test_a_claim_needs_a_key_of_sixteen_random_bytes(key) -> None:
+    with pytest.raises(ProtocolError, match="key ="):
+        m.decode_claim(m.encode_claim("d-1", key))
+
+
+def test_a_signature_covers_every_field_and_survives_the_wire() -> None:
+    key = "5a" * 16
+    c = m.sign_command(key, m.StageCommand(seq=7, op="pulse", vx=0.3, vy=-0.1 / 3, on_s=0.01, src="d-1"))
+    back = m.decode_command(m.encode_command(c))
+    assert back == c and m.mac_valid(key, back) and not m.mac_valid("5b" * 16, back)
+    for change in ({"seq": 8}, {"vx": 0.31}, {"src": "d-2"}, {"op": "jog"}):
+        assert not m.mac_valid(key, m.StageCommand(**{**c.__dict__, **change}))
+    assert not m.mac_valid("", c)
 
 
 def test_fresh_src_is_unique_per_client_and_a_valid_key_chunk() -> None:

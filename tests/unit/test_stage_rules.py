@@ -14,16 +14,20 @@ from daemon.stage.rules import StageRules
 
 Q = 0.01
 OWNER = "daemon-1-aa"
+KEY = "0123456789abcdef" * 2  # the owner's lease key, given in its claim
 
 
-def cmd(seq: int, op: str = "pulse", src: str = OWNER, **kw) -> bytes:
-    return m.encode_command(m.StageCommand(seq=seq, op=op, src=src, **kw))
+def cmd(seq: int, op: str = "pulse", src: str = OWNER, key: str | None = KEY, **kw) -> bytes:
+    """A command, signed with ``key`` (None: unsigned)."""
+    c = m.StageCommand(seq=seq, op=op, src=src, **kw)
+    return m.encode_command(m.sign_command(key, c) if key else c)
 
 
 def owned() -> StageRules:
     r = StageRules(quantum_s=Q)
-    r.token_put(OWNER, 0.0)  # the only token on a free stage: adopted
-    assert r.lease.owner == OWNER
+    r.token_put(OWNER, 0.0)
+    assert r.lease.owner == ""  # a token alone takes no lease: a restarted stage knows no key
+    assert r.claim(OWNER, 0.0, KEY).granted and r.lease.owner == OWNER
     r.drain_events()
     return r
 
@@ -34,7 +38,7 @@ def kinds(r: StageRules) -> list[tuple[str, str]]:
 
 def test_malformed_is_rejected_and_changes_nothing() -> None:
     r = owned()
-    r.command(b'{"v":2,"type":"cmd","seq":1,"op":"pulse","vx":NaN}', 0.0)
+    r.command(b'{"v":3,"type":"cmd","seq":1,"op":"pulse","vx":NaN}', 0.0)
     r.command(json.dumps({"v": 1, "type": "cmd", "seq": 2, "op": "pulse"}).encode(), 0.0)
     assert kinds(r) == [("rejected", "malformed")] * 2
     assert r.tick(0.0).output is None and r.last_seq == -1
@@ -55,11 +59,29 @@ def test_only_the_owner_moves_and_anyone_stops() -> None:
 def test_claims_refuse_a_second_owner_by_name() -> None:
     r = StageRules(quantum_s=Q)
     r.wall_ns = lambda: 1_765_000_000_000_000_000
-    assert r.claim("a-1", 0.0).granted
-    refused = r.claim("b-2", 0.1)
+    assert r.claim("a-1", 0.0, KEY).granted
+    refused = r.claim("b-2", 0.1, KEY)
     assert not refused.granted and refused.owner == "a-1" and "a-1 since 2025-12-06T" in refused.message
-    assert r.claim("a-1", 0.2).granted  # the owner may ask again
-    assert not r.claim("bad/src", 0.3).granted
+    assert r.claim("a-1", 0.2, KEY).granted  # the owner may ask again
+    assert not r.claim("a-1", 0.2, "f" * 32).granted  # in the owner's name with another key: a forger
+    assert r.lease.key == KEY
+    assert not r.claim("bad/src", 0.3, KEY).granted
+
+
+def test_a_forger_using_the_owners_name_is_refused_and_changes_nothing() -> None:
+    """The owner's src is public (every state names it); its key is not: a command in the owner's
+    name without the owner's signature is refused and leaves the seq alone, so no forged seq of
+    10^15 can lock the owner out."""
+    r = owned()
+    for key in (None, "e" * 32):
+        r.command(cmd(10**15, "jog", key=key, vx=0.9, ttl_s=5.0), 0.0)
+        ev = r.drain_events()[0]
+        assert (ev.kind, ev.reason) == ("rejected", "not the owner") and "not signed" in ev.message
+    r.command(cmd(10**15, "stop", key=None), 0.0)  # a stop is obeyed from anyone ...
+    assert r.last_seq == -1 and r.cmd_seq == -1  # ... but moves no seq unless it is the owner's
+    r.drain_events()
+    r.command(cmd(1, vx=0.3), 0.01)
+    assert r.tick(0.02).output == (0.3, 0.0) and r.drain_events() == []
 
 
 def test_stale_seq_and_queue_limit() -> None:
@@ -104,12 +126,12 @@ def test_owner_token_gone_releases_the_lease_at_once_and_frees_the_stage() -> No
     r.token_gone(OWNER, 0.015)
     assert r.output_v == (0.0, 0.0) and r.tick(0.02).output is None and r.lease.owner == ""
     assert ("owner", "released") in kinds(r)
-    assert r.claim("new-2", 0.03).granted and r.last_seq == -1  # the next owner starts its seq afresh
+    assert r.claim("new-2", 0.03, KEY).granted and r.last_seq == -1  # the next owner starts its seq afresh
 
 
 def test_a_claim_without_its_token_is_released_after_the_grace() -> None:
     r = StageRules(quantum_s=Q, claim_grace_s=1.0)
-    assert r.claim("ghost-1", 0.0).granted
+    assert r.claim("ghost-1", 0.0, KEY).granted
     r.tick(0.5)
     assert r.lease.owner == "ghost-1"
     r.tick(1.5)

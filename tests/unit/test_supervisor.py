@@ -84,6 +84,47 @@ def test_an_expired_pulse_is_a_pulse_that_did_not_move_and_a_refusal_is_a_fault(
     assert isinstance(out, Fault) and out.reason.startswith("stage refused command 4 (stale")
 
 
+def test_a_refusal_is_a_fault_even_when_the_state_seems_to_confirm() -> None:
+    """A state's cmd_seq above ours (someone else's seq) must not pass for our confirmation when
+    the stage said it refused our command."""
+    sup = Supervisor(FaultConfig())
+    sup.sent(5, 10.0, (0, 0), moves=True)
+    out = _check(sup, State(cmd_seq=10**15), dropped=lambda s: Drop("stale", "seq 5 <= 10**15") if s == 5 else None)
+    assert isinstance(out, Fault) and out.reason.startswith("stage refused command 5 (stale")
+
+
+def test_a_limit_the_procedure_started_at_may_be_left_not_pushed_further() -> None:
+    sup = Supervisor(FaultConfig(foreign_motion_counts=2))
+    at = State(counts=(-1500, 0), at_min=(True, False))
+
+    def pulse_to(seq: int, counts, **flags):
+        sup.sent(seq, 10.0, sup.rest_counts, moves=True)
+        return _check(sup, replace(at, cmd_seq=seq, counts=counts, **flags))
+
+    sup.restart(0, at)
+    assert _check(sup, at) == Ready()  # at the limit it started at
+    assert pulse_to(1, (-1490, 0)) == Ready(confirmed=True)  # moving off it
+    f = pulse_to(2, (-1495, 0))  # and back into it
+    assert isinstance(f, Fault) and "travel limit reached" in f.reason and "send reset" in f.reason
+    sup.restart(0, at)
+    assert pulse_to(3, (-1400, 0), at_min=(False, False)) == Ready(confirmed=True)  # off it: forgotten
+    assert "travel limit" in pulse_to(4, (-1300, 0), at_min=(False, False), at_max=(False, True)).reason  # a new one
+
+
+def test_a_restarted_stage_is_said_as_such_not_as_foreign_motion() -> None:
+    @dataclass(frozen=True)
+    class Timed(State):
+        t_s: float = 0.0
+        homed: bool = False
+
+    sup = Supervisor(FaultConfig(foreign_motion_counts=2))
+    assert sup.foreign_motion(10.0, Timed(counts=(150, 24), t_s=500.0)) is None  # arms the watch
+    assert sup.foreign_motion(10.1, Timed(counts=(0, 0), t_s=0.4)) is None and "the stage restarted" in sup.restarted
+    sup.restarted = ""
+    assert sup.foreign_motion(10.2, Timed(counts=(0, 0), t_s=0.5)) is None
+    assert "moved (+9, +0)" in sup.foreign_motion(10.3, Timed(counts=(9, 0), t_s=0.6))
+
+
 def test_a_run_of_pulses_without_motion_is_a_stall() -> None:
     sup = Supervisor(FaultConfig(stall_pulses=3))
     for seq in range(1, 3):
