@@ -7,7 +7,7 @@ import os
 import signal
 import textwrap
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +36,8 @@ class Station:
     daemon: object
     stage: object
     workdir: Path
+    stage_port: int = 0
+    spawned: list = field(default_factory=list)  # processes a test started: ended with the station
 
 
 def _write_matrix(path: Path) -> None:
@@ -65,12 +67,13 @@ def station(tmp_path: Path, request) -> Iterator[Station]:
         observer.wait_alive(30.0)
         if opts.get("wait_frame", True):
             ctl.wait_status(lambda s: s["target_px"] is not None, 30.0, "a first frame")
-        yield Station(ctl, observer, daemon, stage, tmp_path)
+        st = Station(ctl, observer, daemon, stage, tmp_path, sp)
+        yield st
     finally:
         ctl.close()
         observer.close()
         session.close()
-        for p in (daemon, stage):
+        for p in (daemon, stage, *(st.spawned if "st" in locals() else ())):
             end_process(p)
 
 
@@ -145,6 +148,11 @@ def test_stage_killed_mid_alignment_faults_and_says_so(station: Station) -> None
         ctl.request("align")
     ctl.request("reset")
     assert ctl.wait_mode(("idle",), 10.0)["mode"] == "idle"
+    # a new stage process on the same port: free (it knows no key), the daemon claims it again
+    station.spawned.append(spawn_stage(station.workdir / "sim.toml", station.stage_port, seed=2))
+    ctl.wait_status(lambda s: s["stage_alive"] and s["counts"] is not None, 60.0, "the new stage")
+    st = ctl.wait_result(ctl.request("align", {"target_px": [390.0, 250.0]})["request"], 60.0)
+    assert st["mode"] == "idle" and st["last_result"]["success"], st
 
 
 @pytest.mark.parametrize("station", [{"stage_toml": "[stage]\nstart_um = [300.0, 0.0]\n"}], indirect=True)
