@@ -6,8 +6,10 @@ mode does not allow (the mode machine's table), a second start while one is queu
 queue (the new request is refused, nothing queued is ever dropped), an align without a matrix,
 a target outside the image or too near its edge for the mark, a start while the stage is down.
 
-``stop`` is safety, not a queued request: it commands 0 V on the spot, and until the loop has
-taken it no pulse leaves (``stopping``).
+``stop`` is safety, not a queued request: it commands 0 V on the spot, before its body is even
+read, and until the loop has taken it no pulse leaves (``stopping``). Whatever its body, it is
+never refused: an optional ``{"reason": ...}`` is kept, anything else ignored and said so
+(``Request.ignored``).
 """
 
 from __future__ import annotations
@@ -50,11 +52,11 @@ class Admission:
     def submit(self, op: str, payload: bytes = b"", who: str = "") -> Request:
         """Validate and queue a request, or raise NanoalignError saying why not."""
         with self.lock:
-            req = parse_request(op, payload, self._last_id + 1, who)
-            if req.op == "stop":
+            if op == "stop":  # safety first: 0 V before a byte of its body is read
                 self.stopping = True
                 self._view.stage.stop()
-            else:
+            req = parse_request(op, payload, self._last_id + 1, who)  # a stop is never refused
+            if req.op != "stop":
                 self._check(req)
             self._last_id = req.id
             self._queue.append(req)

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from daemon import __version__
-from daemon.errors import CalibrationError, NanoalignError
+from daemon.errors import CalibrationError, NanoalignError, RequestRefused
 
 
 
@@ -218,7 +218,12 @@ def cmd_ctl(args: argparse.Namespace) -> int:
             body = {"target_px": list(args.target)}
         if args.repetitions is not None:
             body = {"repetitions": args.repetitions}
-        reply = station.request(args.op, body, timeout_s=args.timeout)
+        try:
+            reply = station.request(args.op, body, timeout_s=args.timeout)
+        except RequestRefused as exc:
+            if args.json:  # the daemon's JSON on stdout, for scripts; the line on stderr as ever
+                print(json.dumps(exc.reply, indent=2), flush=True)
+            raise
         procedure = args.op in ("home", "identify", "characterize", "align")
         if not (args.wait and procedure):
             if args.json:
@@ -252,17 +257,20 @@ def cmd_ctl(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
-    """Print the daemon's events (and a status line per second) until Ctrl-C."""
+    """Print the daemon's events (and a status line per second) until Ctrl-C or --seconds; say
+    once per silence when the daemon is lost, and when it is back."""
     import json
     import time
 
     from daemon.client import parse_event
-    from daemon.io.ctl import format_event, format_status_line
+    from daemon.io.ctl import SilenceWatch, format_event, format_status_line
 
     station = _station(args)
     done = threading.Event()
     last = {"t": 0.0}
     heard = threading.Event()
+    silence = SilenceWatch(args.timeout)
+    where = f"station {args.station!r} at {', '.join(args.connect or ['tcp/127.0.0.1:7448'])}"
 
     def on_event(sample) -> None:
         try:
@@ -272,6 +280,9 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
     def on_status(sample) -> None:
         heard.set()
+        back = silence.heard()
+        if back is not None:
+            print(f"[info ] daemon on {where} is back (silent for {back:.0f} s)", flush=True)
         now = time.monotonic()
         if now - last["t"] < args.every:
             return
@@ -282,21 +293,31 @@ def cmd_watch(args: argparse.Namespace) -> int:
             return
         print("        " + format_status_line(st), flush=True)
 
+    def answers() -> bool:  # a daemon that publishes its status rarely still answers a query
+        try:
+            station.status_raw(timeout_s=1.0)
+        except NanoalignError:
+            return False
+        silence.heard()
+        return True
+
     subs = [station.session.declare_subscriber(station.keys.daemon_event, on_event),
             station.session.declare_subscriber(station.keys.daemon_status, on_status)]
     signal.signal(signal.SIGINT, lambda *_: done.set())
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     try:
-        if not heard.wait(args.timeout):
-            try:  # a daemon that publishes its status rarely still answers a query
-                station.status_raw(timeout_s=1.0)
-            except NanoalignError:
-                print(f"nanoalign watch: no daemon on station {args.station!r} at "
-                      f"{', '.join(args.connect or ['tcp/127.0.0.1:7448'])} (nothing heard for {args.timeout:g} s): "
-                      f"is it running (`systemctl status nanoalign`), with this station name and port?",
-                      file=sys.stderr)
-                return 2
-        done.wait(args.seconds if args.seconds > 0 else None)
+        if not heard.wait(args.timeout) and not answers():
+            print(f"nanoalign watch: no daemon on {where} (nothing heard for {args.timeout:g} s): "
+                  f"is it running (`systemctl status nanoalign`), with this station name and port?",
+                  file=sys.stderr)
+            return 2
+        end = time.monotonic() + args.seconds if args.seconds > 0 else float("inf")
+        while not done.wait(min(0.5, args.timeout / 4, max(0.0, end - time.monotonic()))):
+            if time.monotonic() >= end:
+                break
+            if silence.check() and not answers():
+                print(f"[warn ] no daemon on {where}: nothing heard for {args.timeout:g} s (stopped, crashed, "
+                      f"or unreachable); still watching", flush=True)
     finally:
         for sub_ in subs:
             sub_.undeclare()

@@ -40,7 +40,8 @@ from pathlib import Path
 from typing import Any
 
 from daemon.errors import NanoalignError
-from daemon.io.messages import API_OPS, client_attachment
+from daemon.io.api import querier_identity
+from daemon.io.messages import API_OPS, refusal
 
 #: the operations of the daemon's API (docs/api.md)
 OPS = API_OPS  # every op a client may ask (daemon.io.messages)
@@ -318,17 +319,13 @@ class Station:
             # once with no reply. Ask again until the deadline (a request is only ever acted on
             # once: it either got a reply or reached no daemon).
             left = deadline - time.monotonic()
-            for reply in self.session.get(key, payload=payload, timeout=max(0.05, left), attachment=client_attachment()):
+            for reply in self.session.get(key, payload=payload, timeout=max(0.05, left), **querier_identity(self.session)):
                 if reply.ok is not None:
                     return json.loads(reply.ok.payload.to_bytes())
                 text = reply.err.payload.to_string()
                 if text.strip() == "Timeout":
                     break
-                try:
-                    text = json.loads(text).get("error", text)
-                except (ValueError, AttributeError):
-                    pass
-                raise NanoalignError(f"{op} refused: {text}")
+                raise refusal(op, text)
             if time.monotonic() + 0.1 >= deadline:
                 break
             pause.wait(0.1)

@@ -8,7 +8,9 @@ NanoalignError                  base of everything raised on purpose
 ├── CalibrationError            a calibration or characterisation file is corrupt, or an
 │                               identification result is refused (ill-conditioned, mirrored, ...)
 ├── FitError                    a geometric fit is ill-posed (fewer than 3 points, collinear)
-└── StageError                  the stage refused or failed a command (limit, not homed, gone)
+├── StageError                  the stage refused or failed a command (limit, not homed, gone)
+└── RequestRefused              the daemon refused an operator request; ``reply`` is its JSON
+                                error reply (``{"ok": false, "error": ...}``)
 
 "No fiducial found" is *not* an exception: vision returns a result with ``found=False`` and a
 reason. I/O failures surface once in the loop, which puts the stage in a safe state (0 V).
@@ -37,3 +39,11 @@ class FitError(NanoalignError, ValueError):
 
 class StageError(NanoalignError, RuntimeError):
     """The stage refused or failed a command."""
+
+
+class RequestRefused(NanoalignError):
+    """The daemon refused an operator request (its error reply is ``reply``)."""
+
+    def __init__(self, message: str, reply: dict | None = None):
+        super().__init__(message)
+        self.reply = reply if reply is not None else {"ok": False, "error": message}

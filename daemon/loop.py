@@ -46,11 +46,13 @@ from daemon.io.clock import Deadlines
 from daemon.io.daemon_config import DaemonConfig
 from daemon.io.realtime import PhaseBudget, PhaseClock, Slack, apply_realtime, restore_gc
 from daemon.io.messages import (
+    STATUS_COUNTERS,
     Event,
     Request,
     Status,
     encode_daemon_event,
     encode_status,
+    shape_result,
 )
 from daemon.io.systemd import Notifier, log_line, status_text
 from daemon.procedures import (
@@ -130,7 +132,7 @@ class Daemon:
         self.modes = ModeMachine()
         self.last_result: dict[str, Any] = {}
         self.target_px: tuple[float, float] | None = None
-        self.counters = collections.Counter[str]()
+        self.counters = collections.Counter[str](dict.fromkeys(STATUS_COUNTERS, 0))  # all there from the start
         self.lateness_ms: collections.deque[float] = collections.deque(maxlen=2000)  # ~1 min of ticks
         self.admission = Admission(self)  # requests arrive on the endpoint's thread
         self._stop = threading.Event()
@@ -191,7 +193,8 @@ class Daemon:
 
     def _end(self, result: dict[str, Any], event: tuple[str, str] | None) -> None:
         """End the running procedure with ``result`` (its op the verb, tagged with its request)."""
-        self.last_result = {**result, "op": self._procedure.verb, "request": self._procedure_request}  # type: ignore[union-attr]
+        self.last_result = shape_result({"pulses": self.progress.pulses, **result, "op": self._procedure.verb,  # type: ignore[union-attr]
+                                         "request": self._procedure_request})
         self._procedure, self._saving = None, None  # a calibration still being written stays unreported
         if event is not None:
             self._fire(*event)
@@ -270,22 +273,7 @@ class Daemon:
 
     def _take_requests(self, state, now: float) -> None:
         for req in self.admission.take():
-            if req.op == "stop":
-                self._supervisor.clear(now)
-                if self._procedure is not None:
-                    self._end({"success": False, "reason": "stopped by the operator"}, ("stop", "stop requested: 0 V"))
-                continue
-            why = self.modes.refusal(req.op)
-            if why is not None:  # the mode changed since it was accepted: its result says why
-                self.last_result = {"op": req.op, "success": False, "reason": f"refused: {why}", "request": req.id}
-                self._event("warn", f"request {req.id} ({req.op}) refused at the tick: {why}")
-            elif req.op == "reset":
-                self._fire("reset", "fault reset by the operator")
-            elif req.op == "target":
-                self.target_px = req.target_px
-                self._event("info", f"target set to {req.target_px} px")
-            else:
-                self._start(req, state)
+            take_request(self, req, state, now)
 
     def _start(self, req: Request, state) -> None:
         if req.op == "align" and req.target_px is not None:
@@ -368,6 +356,35 @@ class Daemon:
             if self.counters["record_errors"] == 1:
                 self._event("warn", "recording or status publication failed (counted from now on)")
         return rec
+
+
+def take_request(d: Daemon, req: Request, state, now: float) -> None:
+    """One request the tick took: every accepted request ends in an event (and a procedure in a
+    result): a stop or a reset with nothing to stop or clear says so too."""
+    if req.op == "stop":
+        d._supervisor.clear(now)
+        why = f" ({req.reason})" if req.reason else ""
+        if d._procedure is not None:
+            d._end({"success": False, "reason": "stopped by the operator" + (f": {req.reason}" if req.reason else "")},
+                   ("stop", f"stop requested: 0 V{why}"))
+        else:
+            d._event("info", f"stop: 0 V, nothing was running{why}")
+        return
+    why = d.modes.refusal(req.op)
+    if why is not None:  # the mode changed since it was accepted: its result says why
+        d.last_result = shape_result({"op": req.op, "success": False, "reason": f"refused: {why}", "pulses": 0,
+                                      "request": req.id})
+        d._event("warn", f"request {req.id} ({req.op}) refused at the tick: {why}")
+    elif req.op == "reset":
+        if d.mode == "fault":
+            d._fire("reset", "fault reset by the operator")
+        else:
+            d._event("info", "reset: nothing to clear")
+    elif req.op == "target":
+        d.target_px = req.target_px
+        d._event("info", f"target set to {req.target_px} px")
+    else:
+        d._start(req, state)
 
 
 def watch_idle(d: Daemon, now: float, state) -> None:

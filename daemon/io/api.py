@@ -20,8 +20,8 @@ import zenoh
 
 from daemon.io.keys import StationKeys
 from daemon.errors import NanoalignError
-from daemon.io.audit import AuditLog, sender
-from daemon.io.messages import Status, encode_reply, encode_status
+from daemon.io.audit import AuditLog, sender, who_text
+from daemon.io.messages import Status, client_attachment, encode_reply, encode_status
 
 #: queue a request (op, payload, sender) -> the accepted request (its ``.id``), or raise NanoalignError
 Submit = Callable[[str, bytes, str], Any]
@@ -53,11 +53,11 @@ class OperatorEndpoint:
     def _on_query(self, query: zenoh.Query) -> None:
         op = str(query.key_expr).rsplit("/", 1)[-1]
         with query:
-            payload, who = b"", {}
+            payload, who = b"", sender(None)
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
                 who = _sender(query)
-                ok, body = self._handle(op, payload, who.get("user", "") or who.get("zid", ""))
+                ok, body = self._handle(op, payload, who_text(who))
             except NanoalignError as exc:
                 self._refused()
                 ok, body = False, encode_reply(False, error=str(exc))
@@ -77,7 +77,8 @@ class OperatorEndpoint:
         if op == "status":
             return True, encode_status(self._status())
         req = self._submit(op, payload, who)
-        return True, encode_reply(True, request=req.id, op=op)
+        said = {k: v for k in ("reason", "ignored") if (v := getattr(req, k, ""))}  # a stop's
+        return True, encode_reply(True, request=req.id, op=op, **said)
 
     def publish_status(self, payload: bytes) -> None:
         self._pub_status.put(payload)
@@ -95,12 +96,30 @@ class OperatorEndpoint:
             self._audit.close()
 
 
-def _sender(query: zenoh.Query) -> dict[str, str]:
-    """Who sent the query: the user its client claims, its session id where Zenoh says it."""
+def _sender(query: zenoh.Query) -> dict[str, Any]:
+    """Who sent the query: what its attachment claims (user, host, pid, session id) and the
+    session id Zenoh's source info carries, when the querier set it (``nanoalign ctl`` and
+    ``daemon.Station`` do; a plain ``session.get`` does not)."""
     info = query.source_info
     zid = str(info.source_id.zid) if info is not None else ""
     attachment = query.attachment.to_bytes() if query.attachment is not None else None
     return sender(attachment, zid)
+
+
+def querier_identity(session: zenoh.Session) -> dict[str, Any]:
+    """The ``get`` arguments by which a console says who it is: the attachment (user, host, pid,
+    session id) and Zenoh's source info (this session's id), for the audit log's "who"."""
+    global _query_sn
+    _query_sn += 1
+    zid = str(session.zid())
+    try:
+        info: zenoh.SourceInfo | None = zenoh.SourceInfo(session.id, _query_sn)
+    except (AttributeError, TypeError, zenoh.ZError):  # an unstable part of Zenoh's API: the attachment still says it
+        info = None
+    return {"attachment": client_attachment(zid=zid), "source_info": info}
+
+
+_query_sn = 0
 
 
 class LocalEndpoint:
@@ -120,4 +139,4 @@ class LocalEndpoint:
         pass
 
 
-__all__ = ["Endpoint", "LocalEndpoint", "OperatorEndpoint", "Submit"]
+__all__ = ["Endpoint", "LocalEndpoint", "OperatorEndpoint", "Submit", "querier_identity"]

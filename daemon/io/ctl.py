@@ -16,8 +16,9 @@ from typing import Any
 import zenoh
 
 from daemon.errors import NanoalignError
+from daemon.io.api import querier_identity
 from daemon.io.keys import StationKeys
-from daemon.io.messages import API_OPS, client_attachment
+from daemon.io.messages import API_OPS, refusal
 
 OPS = API_OPS  # every op a client may ask (daemon.io.messages)
 
@@ -50,16 +51,11 @@ class DaemonClient:
             raise NanoalignError(f"unknown op {op!r}: expected one of {', '.join(OPS)}")
         payload = json.dumps(body).encode() if body else None
         key = self.keys.api(op)
-        replies = self.session.get(key, payload=payload, timeout=timeout_s, attachment=client_attachment())
+        replies = self.session.get(key, payload=payload, timeout=timeout_s, **querier_identity(self.session))
         for reply in replies:
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
-            text = reply.err.payload.to_string()
-            try:
-                text = json.loads(text).get("error", text)
-            except (ValueError, AttributeError):
-                pass
-            raise NanoalignError(f"{op} refused: {text}")
+            raise refusal(op, reply.err.payload.to_string())
         raise NanoalignError(f"no daemon answered on {key} (not running, or access denied)")
 
     def wait_status(self, predicate, timeout_s: float, what: str) -> dict[str, Any]:
@@ -89,6 +85,33 @@ class DaemonClient:
                                 f"mode {modes}")
 
 
+class SilenceWatch:
+    """When a daemon falls silent and when it is heard again, for ``nanoalign watch``: ``check()``
+    is true once per silence (nothing heard for ``timeout_s`` since the last status), ``heard()``
+    after such a silence gives how long it lasted (s). Thread-safe; the clock is injected."""
+
+    def __init__(self, timeout_s: float, clock=time.monotonic):
+        self.timeout_s, self._clock = timeout_s, clock
+        self._last: float | None = None  # when the daemon was last heard (None: never)
+        self.silent = False  # a silence was said and has not ended
+        self._lock = threading.Lock()
+
+    def heard(self) -> float | None:
+        """The daemon was heard now: how long the silence lasted if one was said, else None."""
+        with self._lock:
+            now, was, last = self._clock(), self.silent, self._last
+            self._last, self.silent = now, False
+            return now - last if was and last is not None else None
+
+    def check(self) -> bool:
+        """True once when the daemon, heard before, has been silent for ``timeout_s``."""
+        with self._lock:
+            if self.silent or self._last is None or self._clock() - self._last < self.timeout_s:
+                return False
+            self.silent = True
+            return True
+
+
 # ---------------------------------------------------------------------- text for people
 # What `nanoalign ctl` and `nanoalign watch` print: units on every number (nm for errors, µm
 # for moves, V for voltages, px for image points), short lines, --json for scripts.
@@ -110,7 +133,12 @@ def format_matrix(m) -> list[str]:
 
 def format_result(r) -> list[str]:
     """A typed procedure result (daemon.client.Result) as lines of text."""
-    from daemon.client import AlignResult, CharacterizeResult, HomeResult, IdentifyResult
+    from daemon.client import (
+        AlignResult,
+        CharacterizeResult,
+        HomeResult,
+        IdentifyResult,
+    )
 
     head = f"{r.op} (request {r.request}): {'done' if r.success else 'FAILED'}"
     if r.reason and not (r.success and r.reason == "within tolerance" and isinstance(r, AlignResult)):

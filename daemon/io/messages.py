@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from daemon.errors import ProtocolError
+from daemon.errors import ProtocolError, RequestRefused
 from daemon.io.keys import PROTOCOL_VERSION
 
 COMMAND_OPS = ("pulse", "jog", "stop", "home")
@@ -401,25 +401,34 @@ START_OPS = ("home", "characterize", "identify", "align")  # the requests that s
 _MAX_BODY_BYTES = 4096
 
 
-def client_attachment(user: str | None = None) -> bytes:
-    """What a console says of itself with each request (the audit log's "who"): ``{"user": ...}``,
-    by default the login name. A claim, not a credential: Zenoh's access control decides."""
+def client_attachment(user: str | None = None, zid: str = "") -> bytes:
+    """What a console says of itself with each request (the audit log's "who"):
+    ``{"user": ..., "host": ..., "pid": ..., "zid": ...}``, by default the login name, this
+    machine, this process and ``zid``, the id of the Zenoh session that sends. A claim, not a
+    credential: Zenoh's access control decides."""
     import getpass
+    import os
+    import socket
 
     if user is None:
         try:
             user = getpass.getuser()
         except (KeyError, OSError):
             user = ""
-    return json.dumps({"user": user[:64]}).encode()
+    return json.dumps({"user": user[:64], "host": socket.gethostname()[:64], "pid": os.getpid(),
+                       "zid": zid[:64]}).encode()
 
 
 def short(value: Any, limit: int = 40) -> str:
-    """``repr(value)`` cut to ``limit`` characters: error replies never echo a huge input."""
+    """``value`` as JSON text (``true``, ``null``, ``NaN``, ``"text"``), cut to ``limit``
+    characters: error replies quote what the client sent in its own language, never at length."""
     try:
-        text = repr(value)
-    except ValueError:  # an int too long to print
-        text = f"<{type(value).__name__}>"
+        text = json.dumps(value, allow_nan=True, ensure_ascii=False)
+    except (TypeError, ValueError):  # not JSON, or an int too long to print
+        try:
+            text = repr(value)
+        except ValueError:
+            text = f"<{type(value).__name__}>"
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
@@ -442,6 +451,8 @@ class Request:
     target_px: tuple[float, float] | None = None
     repetitions: int | None = None  # characterize: recorded pulses per voltage and axis
     who: str = ""  # the sender as Zenoh knows it (session id), for the record
+    reason: str = ""  # stop: why, in the operator's words (the result, the event, the audit log)
+    ignored: str = ""  # stop: what of its body was ignored (a stop acts whatever its body)
 
 
 def parse_request(op: str, payload: bytes, request_id: int, who: str = "") -> Request:
@@ -449,6 +460,8 @@ def parse_request(op: str, payload: bytes, request_id: int, who: str = "") -> Re
     of a bad value) and nothing changes."""
     if op not in REQUEST_OPS:
         raise ProtocolError(f"unknown request {short(op)}: expected one of {', '.join(REQUEST_OPS)}")
+    if op == "stop":
+        return parse_stop(payload, request_id, who)
     body: dict[str, Any] = {}
     if payload:
         if len(payload) > _MAX_BODY_BYTES:
@@ -463,7 +476,7 @@ def parse_request(op: str, payload: bytes, request_id: int, who: str = "") -> Re
     allowed = {"target_px"} if op in ("align", "target") else {"repetitions"} if op == "characterize" else set()
     extra = sorted(set(body) - allowed)
     if extra:
-        raise ProtocolError(f"unknown field {short(extra[0])} for {op!r}")
+        raise ProtocolError(f"unknown field {short(extra[0])} for {short(op)}")
     target = None
     if "target_px" in body:
         t = body["target_px"]
@@ -479,6 +492,34 @@ def parse_request(op: str, payload: bytes, request_id: int, who: str = "") -> Re
         if isinstance(reps, bool) or not isinstance(reps, int) or not 2 <= reps <= 10000:
             raise ProtocolError(f"repetitions = {short(reps)}: expected an integer in [2, 10000]")
     return Request(op=op, id=request_id, target_px=target, repetitions=reps, who=who)  # type: ignore[arg-type]
+
+
+def parse_stop(payload: bytes, request_id: int, who: str = "") -> Request:
+    """A stop, whatever its body: it is safety, so it is never refused. An optional
+    ``{"reason": "..."}`` (at most 200 characters) says why; anything else is ignored, and
+    ``ignored`` says what."""
+    reason, ignored = "", ""
+    body: Any = None
+    if payload.strip():
+        try:
+            body = json.loads(payload) if len(payload) <= _MAX_BODY_BYTES else ...
+        except (UnicodeDecodeError, ValueError, RecursionError):
+            body = ...
+    if body is ...:
+        ignored = f"a body of {len(payload)} bytes that is not a JSON object of at most {_MAX_BODY_BYTES} bytes"
+    elif isinstance(body, dict):
+        r = body.get("reason")
+        if isinstance(r, str):
+            reason = " ".join(r.split())[:200]
+        elif "reason" in body:
+            ignored = f"reason = {short(r)} (expected a string)"
+        extra = sorted(set(body) - {"reason"})
+        if extra:
+            ignored = "; ".join(filter(None, (ignored, "unknown field" + "s" * (len(extra) > 1) + " "
+                                               + ", ".join(short(k) for k in extra[:3]))))
+    elif body is not None:
+        ignored = f"a body {short(body)} (expected a JSON object)"
+    return Request(op="stop", id=request_id, who=who, reason=reason, ignored=ignored)
 
 
 def jsonable(value: Any) -> Any:
@@ -498,9 +539,44 @@ def jsonable(value: Any) -> Any:
     raise TypeError(f"not JSON-encodable: {type(value).__name__}")
 
 
+def refusal(op: str, text: str) -> RequestRefused:
+    """The error for a refusal that arrived on Zenoh's error-reply channel (``reply.err``):
+    ``"<op> refused: <error>"``, with the daemon's JSON reply kept as ``reply``."""
+    try:
+        reply = json.loads(text)
+    except (ValueError, RecursionError):
+        reply = None
+    if not isinstance(reply, dict) or not isinstance(reply.get("error"), str):
+        reply = {"ok": False, "error": text[:300]}
+    return RequestRefused(f"{op} refused: {reply['error']}", reply)
+
+
 def encode_reply(ok: bool, **fields: Any) -> bytes:
     """An API reply: ``{"ok": true, "request": N, "op": ...}`` or ``{"ok": false, "error": ...}``."""
     return _dump(jsonable({"ok": ok, **fields}))
+
+
+#: what every procedure's result holds, whether it succeeded or not (null where unknown): the
+#: common keys, then the op's own; a result may add ``file``/``save_error`` (identify,
+#: characterize) and, once the stage has moved without the daemon, ``valid``/``invalidated``
+RESULT_KEYS = ("op", "request", "success", "reason", "pulses")
+RESULT_OP_KEYS = {"home": ("counts",), "characterize": ("table",),
+                  "identify": ("matrix", "residual_rms_px", "condition_number"),
+                  "align": ("iterations", "residual_nm", "residual_px")}
+
+
+def shape_result(result: dict[str, Any]) -> dict[str, Any]:
+    """``result`` with every key of its op's shape (``RESULT_KEYS``, ``RESULT_OP_KEYS``):
+    null where unknown, ``reason`` "" when there is none."""
+    op = result.get("op")
+    shaped: dict[str, Any] = {k: None for k in (*RESULT_KEYS, *RESULT_OP_KEYS.get(op, ()))}  # type: ignore[arg-type]
+    shaped["reason"] = ""
+    shaped.update(result)
+    return shaped
+
+
+#: every counter of the status, present (0) from the first status on
+STATUS_COUNTERS = ("vision_errors", "decide_errors", "record_errors", "requests_refused")
 
 
 @dataclass(frozen=True)

@@ -122,7 +122,8 @@ def test_stop_wins_over_a_storm_of_requests_in_the_same_tick(tmp_path) -> None:
     run_lockstep(d, link, 1)
     assert d.mode == "idle"
     assert d.last_result == {"op": "align", "success": False, "reason": "stopped by the operator",
-                             "request": align.id}
+                             "request": align.id, "pulses": d.last_result["pulses"], "iterations": None,
+                             "residual_nm": None, "residual_px": None}
 
 
 def test_a_second_start_in_the_same_tick_is_refused_at_once(tmp_path) -> None:

@@ -128,14 +128,87 @@ def test_each_procedure_reports_its_end_tagged_with_its_request(session, tmp_pat
     run_lockstep(d, link, 3)
     req = d.submit("home")
     run_lockstep(d, link, 50, until=lambda d: d.last_result.get("request") == req.id)
-    assert d.last_result == {"op": "home", "success": True, "counts": [0, 0], "request": req.id}
+    assert d.last_result == {"op": "home", "success": True, "reason": "", "pulses": 0, "counts": [0, 0],
+                             "request": req.id}
     req = d.submit("identify")
     run_lockstep(d, link, 20)
     d.submit("stop")
     run_lockstep(d, link, 2)
     assert d.mode == "idle"
     assert d.last_result == {"op": "identify", "success": False, "reason": "stopped by the operator",
-                             "request": req.id}
+                             "request": req.id, "pulses": d.last_result["pulses"], "matrix": None,
+                             "residual_rms_px": None, "condition_number": None}
+    assert d.last_result["pulses"] > 0  # what it had sent when it was stopped
+
+
+def test_a_result_has_the_same_keys_whether_it_succeeded_or_not(session, tmp_path) -> None:
+    from daemon.control import identify_characteristic_matrix
+    from daemon.io.calibration import save_characteristic_matrix
+
+    moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0]])
+    tmp_path.mkdir(exist_ok=True)
+    save_characteristic_matrix(tmp_path / "m.json", identify_characteristic_matrix(moves, moves @ A.T))
+    d, link, _ = _daemon(session, tmp_path, 5)
+    run_lockstep(d, link, 5)
+    assert d.status().counters == {"vision_errors": 0, "decide_errors": 0, "record_errors": 0,
+                                   "requests_refused": 0}  # every counter there from the start
+    results = []
+    for body, then in ((b'{"target_px": [401.25, 238.5]}', None), (b'{"target_px": [600.0, 300.0]}', "stop"),
+                       (b'{"target_px": [600.0, 300.0]}', "frames")):
+        req = d.submit("align", body)
+        if then is not None:
+            run_lockstep(d, link, 10)
+            if then == "stop":
+                d.submit("stop", b'{"reason": "E-stop"}')
+            else:
+                link.frames_enabled = False
+        run_lockstep(d, link, 1000, until=lambda d, rid=req.id: d.last_result.get("request") == rid)
+        results.append(dict(d.last_result))
+        link.frames_enabled = True
+        d.submit("reset")
+        run_lockstep(d, link, 5)
+    done, stopped, failed = results
+    assert done["success"] and not stopped["success"] and not failed["success"]
+    assert set(done) == set(stopped) == set(failed) >= {"op", "request", "success", "reason", "pulses",
+                                                         "iterations", "residual_nm", "residual_px"}
+    assert stopped["reason"] == "stopped by the operator: E-stop" and stopped["pulses"] > 0
+    assert "camera frames lost" in failed["reason"] and failed["pulses"] > 0
+
+
+def test_every_accepted_request_is_said_in_an_event_even_with_nothing_to_do(session, tmp_path) -> None:
+    d, link, rec = _daemon(session, tmp_path, 6)
+    run_lockstep(d, link, 3)
+    assert d.mode == "idle"
+    d.submit("reset")
+    run_lockstep(d, link, 1)
+    d.submit("stop", b'{"x": 1}')  # a stop with an odd body is still a stop
+    run_lockstep(d, link, 1)
+    d.submit("stop", b'{"reason": "end of shift"}')
+    run_lockstep(d, link, 1)
+    events = [e for r in rec.ticks[-3:] for e in r.events]
+    assert events == ["info: reset: nothing to clear", "info: stop: 0 V, nothing was running",
+                      "info: stop: 0 V, nothing was running (end of shift)"]
+
+
+def test_a_stop_with_any_body_stops_an_alignment_at_once(session, tmp_path) -> None:
+    from daemon.control import identify_characteristic_matrix
+    from daemon.io.calibration import save_characteristic_matrix
+
+    moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0]])
+    tmp_path.mkdir(exist_ok=True)
+    save_characteristic_matrix(tmp_path / "m.json", identify_characteristic_matrix(moves, moves @ A.T))
+    d, link, _ = _daemon(session, tmp_path, 7)
+    run_lockstep(d, link, 5)
+    for body in (b'{"x": 1}', b"null", b" ", b"\xff\xfe", b"x" * 5000):
+        req = d.submit("align", b'{"target_px": [600.0, 300.0]}')
+        run_lockstep(d, link, 8)
+        assert d.mode == "aligning"
+        stop = d.submit("stop", body)
+        assert link.events[-1].kind == "stopped"  # 0 V before the reply
+        run_lockstep(d, link, 1)
+        assert d.mode == "idle" and d.last_result["request"] == req.id, body
+        assert d.last_result["reason"] == "stopped by the operator"
+        assert stop.ignored or body.strip() in (b"", b"null")
 
 
 def test_stage_coming_and_going_is_said_once_each_time(session, tmp_path) -> None:

@@ -37,7 +37,6 @@ def test_valid_requests(op: str, body: bytes, expect) -> None:
         ("align", b'{"target_px": [true, 2]}', "target_px"),
         ("align", b'{"target_px": [Infinity, 2]}', "target_px"),
         ("align", b'{"repetitions": 3}', "unknown field"),
-        ("stop", b'{"now": true}', "unknown field"),
         ("target", b"", "expected a body"),
         ("characterize", b'{"repetitions": 1}', "repetitions"),
         ("characterize", b'{"repetitions": 2.5}', "repetitions"),
@@ -46,6 +45,54 @@ def test_valid_requests(op: str, body: bytes, expect) -> None:
 def test_invalid_requests_name_the_problem(op: str, body: bytes, message: str) -> None:
     with pytest.raises(ProtocolError, match=message):
         parse_request(op, body, 1)
+
+
+@pytest.mark.parametrize(
+    ("body", "reason", "ignored"),
+    [
+        (b"", "", ""),
+        (b"{}", "", ""),
+        (b"null", "", ""),
+        (b" \n", "", ""),
+        (b'{"reason": "E-stop"}', "E-stop", ""),
+        (b'{"reason": "  hand   in the\\nmachine "}', "hand in the machine", ""),
+        (b'{"x": 1}', "", 'unknown field "x"'),
+        (b'{"reason": "E-stop", "target_px": [1, 2]}', "E-stop", 'unknown field "target_px"'),
+        (b'{"reason": 5}', "", "reason = 5 (expected a string)"),
+        (b'"stop!"', "", 'a body "stop!" (expected a JSON object)'),
+        (b"[1, 2]", "", "a body [1, 2] (expected a JSON object)"),
+        (b"not json", "", "not a JSON object"),
+        (b"\xff" * 10, "", "not a JSON object"),
+        (b"[" * 5000 + b"]" * 5000, "", "not a JSON object"),
+        (b'{"reason": "' + b"x" * 5000 + b'"}', "", "not a JSON object"),
+    ],
+)
+def test_a_stop_is_never_refused_whatever_its_body(body: bytes, reason: str, ignored: str) -> None:
+    r = parse_request("stop", body, 9)
+    assert (r.op, r.id, r.reason) == ("stop", 9, reason)
+    assert (ignored in r.ignored) if ignored else r.ignored == ""
+    assert len(r.ignored) < 200
+
+
+@pytest.mark.parametrize(
+    ("op", "body", "quoted"),
+    [
+        ("align", b'{"target_px": [true, false]}', "[true, false]"),
+        ("align", b'{"target_px": [NaN, 200]}', "[NaN, 200]"),
+        ("align", b'{"target_px": [null, 200]}', "[null, 200]"),
+        ("align", b'{"target_px": "abc"}', '"abc"'),
+        ("align", b'{"extra": 1}', 'unknown field "extra" for "align"'),
+        ("characterize", b'{"repetitions": true}', "repetitions = true"),
+        ("characterize", b'{"repetitions": null}', "repetitions = null"),
+        ("fly", b"", 'unknown request "fly"'),
+    ],
+)
+def test_errors_quote_what_was_sent_as_json_not_python(op: str, body: bytes, quoted: str) -> None:
+    with pytest.raises(ProtocolError) as exc:
+        parse_request(op, body, 1)
+    assert quoted in str(exc.value)
+    for python in ("True", "False", "None", "nan", "'"):
+        assert python not in str(exc.value).split(":")[0], str(exc.value)
 
 
 def test_vision_record_carries_edges_and_the_thresholded_image() -> None:
