@@ -312,7 +312,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
                   file=sys.stderr)
             return 2
         end = time.monotonic() + args.seconds if args.seconds > 0 else float("inf")
-        while not done.wait(min(0.5, args.timeout / 4, max(0.0, end - time.monotonic()))):
+        while not done.wait(min(max(0.05, min(0.5, args.timeout / 4)), max(0.0, end - time.monotonic()))):
             if time.monotonic() >= end:
                 break
             if silence.check() and not answers():

@@ -470,7 +470,7 @@ def parse_request(op: str, payload: bytes, request_id: int, who: str = "") -> Re
             body = json.loads(payload)
         except (UnicodeDecodeError, ValueError, RecursionError) as exc:
             # ValueError: not JSON, or an integer of more digits than Python converts
-            raise ProtocolError(f"request body is not JSON: {short(str(exc), 80)}") from exc
+            raise ProtocolError(f"request body is not JSON: {str(exc)[:80]}") from exc
         if not isinstance(body, dict):
             raise ProtocolError("request body: expected a JSON object")
     allowed = {"target_px"} if op in ("align", "target") else {"repetitions"} if op == "characterize" else set()

@@ -90,7 +90,7 @@ def _raw(session, op: str, payload: bytes | None) -> tuple[str, dict]:
 
 def nanoalign(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "daemon.cli", *args], capture_output=True, text=True,
-                          timeout=timeout_s)
+                          timeout=timeout_s, check=False)
 
 
 def test_a_stop_stops_an_alignment_whatever_its_body(op: Op) -> None:
@@ -99,8 +99,8 @@ def test_a_stop_stops_an_alignment_whatever_its_body(op: Op) -> None:
     for k, (body, reason, ignored) in enumerate(bodies):
         st = op.ctl.request("status")
         rid = op.ctl.request("align", {"target_px": FAR[k % 2]})["request"]
-        op.ctl.wait_status(lambda s: s["mode"] == "aligning" and (s["progress"] or {}).get("pulses", 0) >= 1
-                           and s["tick"] > st["tick"], 20.0, "an alignment under way")
+        op.ctl.wait_status(lambda s, t0=st["tick"]: s["mode"] == "aligning" and s["tick"] > t0
+                           and (s["progress"] or {}).get("pulses", 0) >= 1, 20.0, "an alignment under way")
         channel, reply = _raw(op.session, "stop", body)
         assert channel == "ok" and reply["ok"] is True and reply["op"] == "stop", (body, reply)
         assert reply.get("reason", "") == reason and ignored in reply.get("ignored", ""), (body, reply)
@@ -147,12 +147,12 @@ def test_ctl_json_prints_a_refusal_on_stdout(op: Op) -> None:
 
 def test_the_documented_two_channel_client_runs(op: Op, tmp_path: Path) -> None:
     text = (DOCS / "api.md").read_text()
-    m = re.search(r"<!-- example: replies -->\s*```python\n(.*?)```", text, re.S)
+    m = re.search(r"<!-- example: replies -->\s*```python\n(.*?)```", text, re.DOTALL)
     assert m, "docs/api.md has no example reading both reply channels"
     code = m.group(1).replace("tcp/127.0.0.1:7448", op.endpoint).replace('"sim1"', f'"{STATION}"')
     script = tmp_path / "replies.py"
     script.write_text(code)
-    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "mode: idle" in out.stdout and "refused: target_px = [5000.0, 10.0]: outside" in out.stdout
 
