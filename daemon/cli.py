@@ -218,6 +218,8 @@ def cmd_ctl(args: argparse.Namespace) -> int:
             body = {"target_px": list(args.target)}
         if args.repetitions is not None:
             body = {"repetitions": args.repetitions}
+        if args.reason is not None:
+            body = {"reason": args.reason}
         try:
             reply = station.request(args.op, body, timeout_s=args.timeout)
         except RequestRefused as exc:
@@ -229,7 +231,9 @@ def cmd_ctl(args: argparse.Namespace) -> int:
             if args.json:
                 print(json.dumps(reply, indent=2))
             else:
-                what = {"stop": "stopped: 0 V", "reset": "fault cleared", "target": f"target set to {body and body.get('target_px')} px"}
+                what = {"stop": "stopped: 0 V" + (f" ({reply['reason']})" if reply.get("reason") else "")
+                        + (f"; ignored: {reply['ignored']}" if reply.get("ignored") else ""),
+                        "reset": "fault cleared", "target": f"target set to {body and body.get('target_px')} px"}
                 print(f"{args.op}: accepted (request {reply.get('request')})"
                       + (f"; {what[args.op]}" if args.op in what else
                          f"; follow it with `nanoalign watch --station {args.station}` or add --wait SECONDS"))
@@ -583,6 +587,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("op", choices=API_OPS)
     p.add_argument("--repetitions", type=int, help="characterize: recorded pulses per voltage and axis")
     p.add_argument("--target", type=float, nargs=2, metavar=("X_PX", "Y_PX"), help="target point in image px")
+    p.add_argument("--reason", help="stop: why (kept in the result, the event and the audit log)")
     p.add_argument("--station", default="sim1")
     p.add_argument("--connect", action="append", help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7448)")
     p.add_argument("--client", action="store_true", help="connect as a Zenoh client (through a router)")

@@ -143,7 +143,7 @@ def format_result(r) -> list[str]:
     head = f"{r.op} (request {r.request}): {'done' if r.success else 'FAILED'}"
     if r.reason and not (r.success and r.reason == "within tolerance" and isinstance(r, AlignResult)):
         head += f", {r.reason}"
-    if r.pulses is not None:
+    if r.pulses is not None and not (isinstance(r, HomeResult) and r.pulses == 0):  # homing sends no pulse
         head += f", {r.pulses} pulses"
     lines = [head]
     if isinstance(r, AlignResult):

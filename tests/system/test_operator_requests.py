@@ -137,6 +137,14 @@ def test_the_audit_log_names_the_querier_session_console_and_process(op: Op) -> 
     assert ctl["who"]["user"] and ctl["outcome"] == "accepted"
 
 
+def test_ctl_stop_gives_its_reason(op: Op) -> None:
+    out = nanoalign("ctl", "stop", "--reason", "end of shift", "--station", STATION, "--connect", op.endpoint)
+    assert out.returncode == 0, out.stderr
+    assert "stopped: 0 V (end of shift)" in out.stdout
+    line = [a for a in op.audit() if a["op"] == "stop"][-1]
+    assert (line["outcome"], line["reason"], line["body"]) == ("accepted", "end of shift", '{"reason": "end of shift"}')
+
+
 def test_ctl_json_prints_a_refusal_on_stdout(op: Op) -> None:
     out = nanoalign("ctl", "align", "--json", "--target", "5000", "10", "--station", STATION, "--connect", op.endpoint)
     assert out.returncode == 2
