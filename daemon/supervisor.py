@@ -15,6 +15,7 @@ supervisor reads no clock and holds no socket: times and states are handed in.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -106,7 +107,7 @@ class Supervisor:
             c = state.counts[axis]
             deeper = least is None or (c < least - tol if side == "min" else c > least + tol)
             if deeper:
-                return Fault(f"travel limit reached (at_min={tuple(state.at_min)}, at_max={tuple(state.at_max)}; "
+                return Fault(f"travel limit reached (at_min={_json(state.at_min)}, at_max={_json(state.at_max)}; "
                              f"send reset, then home or align away from it)")
             self.start_limits[(side, axis)] = max(least, c) if side == "min" else min(least, c)
         return None
@@ -120,7 +121,7 @@ class Supervisor:
         if t_s is not None:
             if t_s < self.stage_t_s:  # the stage's own clock went back: a new stage process
                 self.restarted = (f"the stage restarted (its clock went back {self.stage_t_s - t_s:.1f} s): its "
-                                  f"counts start again at {tuple(state.counts)} and it is "
+                                  f"counts start again at {_json(state.counts)} and it is "
                                   f"{'homed' if getattr(state, 'homed', False) else 'not homed'}")
                 self.rest_counts = None
             self.stage_t_s = t_s
@@ -208,7 +209,7 @@ class Supervisor:
                 self.warnings.append(f"pulse {p.seq} not executed by the stage ({drop.kind}: {drop.message})")
             elif now_s - p.sent_at_s > self.faults.command_timeout_s:
                 return Fault(f"stage did not confirm command {p.seq} within {self.faults.command_timeout_s} s "
-                             f"(its state says cmd_seq {state.cmd_seq}, output {list(state.output_v)} V)")
+                             f"(its state says cmd_seq {state.cmd_seq}, output {_json(state.output_v)} V)")
             else:
                 return Pending()
         else:
@@ -229,7 +230,7 @@ class Supervisor:
         if counts == tuple(sent.counts):
             self.stalled_pulses += 1
             if self.stalled_pulses >= self.faults.stall_pulses:
-                return Fault(f"stall: {self.stalled_pulses} pulses without motion at counts {counts}")
+                return Fault(f"stall: {self.stalled_pulses} pulses without motion at counts {_json(counts)}")
         else:
             self.stalled_pulses = 0
         return None
@@ -242,3 +243,8 @@ def _limits(state: Any) -> set[tuple[str, int]]:
     """The limit switches a state reports set: (side, axis)."""
     return ({("min", a) for a, f in enumerate(state.at_min) if f}
             | {("max", a) for a, f in enumerate(state.at_max) if f})
+
+
+def _json(values: Any) -> str:
+    """A state's tuple as an operator reads it everywhere else: JSON (``[true, false]``)."""
+    return json.dumps(list(values))

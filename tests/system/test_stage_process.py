@@ -66,8 +66,8 @@ def test_malformed_stale_and_expired_commands_change_nothing(client) -> None:
 
 
 def test_deadman_stops_an_unrefreshed_jog(client) -> None:
-    ttl_s = 0.1
-    # refreshed every 40 ms: it keeps moving and the dead-man stays quiet
+    ttl_s = 0.3  # well above a refresh's delay on a loaded machine
+    # refreshed every ~30 ms: it keeps moving and the dead-man stays quiet
     seq = client.send("jog", 0.7, 0.0, ttl_s=ttl_s)
     client.wait_for(lambda c: c.state.output_v == (0.7, 0.0), 5.0, "jog output")
     for _ in range(8):

@@ -131,7 +131,7 @@ def test_a_run_of_pulses_without_motion_is_a_stall() -> None:
         sup.sent(seq, 10.0, (5, 5), moves=True)
         assert _check(sup, State(cmd_seq=seq, counts=(5, 5))) == Ready(confirmed=True)
     sup.sent(3, 10.0, (5, 5), moves=True)
-    assert _check(sup, State(cmd_seq=3, counts=(5, 5))) == Fault("stall: 3 pulses without motion at counts (5, 5)")
+    assert _check(sup, State(cmd_seq=3, counts=(5, 5))) == Fault("stall: 3 pulses without motion at counts [5, 5]")
     sup.clear()
     sup.sent(4, 10.0, (5, 5), moves=False)  # a hold cannot stall
     assert _check(sup, State(cmd_seq=4, counts=(5, 5))) == Ready(confirmed=True) and sup.stalled_pulses == 0
