@@ -148,10 +148,8 @@ def test_four_stations_through_a_router(fleet_net) -> None:
     t0 = time.monotonic()
     kill(daemon)
     kill(stage)
-    fleet.wait(lambda vs: "p2" not in [v.name for v in vs], 5.0, "p2 gone")
-    gone_s = time.monotonic() - t0
-    print(f"p2 gone from the list {gone_s * 1e3:.0f} ms after SIGKILL")
-    assert gone_s < 1.0, gone_s
+    fleet.wait(lambda vs: "p2" not in [v.name for v in vs], 5.0, "p2 gone")  # the deadline; bench/fleet.py times it
+    print(f"p2 gone from the list {(time.monotonic() - t0) * 1e3:.0f} ms after SIGKILL")
 
     # the router restarts: stations and console reconnect; alignments resume on request
     kill(fleet_net["router"])
