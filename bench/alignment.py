@@ -10,7 +10,13 @@ on both axes. Compared in one run, for tolerances 20 nm and 10 nm and starts uni
 - ``paper/encoder``  Table 2 + compensating voltage, stopping on the encoder (as published);
 - ``paper/fused``    the same rule table, stopping on the Kalman estimate (encoder + camera);
 - ``greedy/fused``   max P(land in the band) per pulse, stopping on the estimate;
-- ``dp/fused``       min expected pulses (value iteration), stopping on the estimate.
+- ``dp/fused``       min expected pulses (value iteration), stopping on the estimate;
+- ``belief/fused``   (on request, for the fine tolerances) pulse or hold, chosen by value
+  iteration over the estimate and its SD (frames since the last pulse).
+
+``--bound`` adds, per tolerance, the best any policy can do on the same step model, camera and
+stop rule (``deadline_probability``: the chance of an accepted stop within N ticks, maximised
+for each N, both axes from ±0.5 µm starts): the p50/p90/p99 of ticks no controller can beat.
 
 The camera-derived stage position is SIMULATED here as truth + Gaussian noise of
 ``--vision-sd-um`` per axis and frame (default 2 nm); the real vision pipeline replaces it in the
@@ -34,7 +40,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from daemon import paper
-from daemon.control.factory import build_controllers
+from daemon.control.factory import belief_sd_levels, build_controllers, solve_belief
 from daemon.control.factory import posterior_sd_um as fused_sd_um
 from daemon.control import (
     Compensator,
@@ -45,6 +51,7 @@ from daemon.control import (
     StepModel,
     StopRule,
     VisionMeasurement,
+    deadline_probability,
     make_controller,
     run_positioning,
 )
@@ -89,6 +96,11 @@ def controllers(kind: str, models, tol_um: float, settings: Settings, um_per_cou
     stop_on = "encoder" if source == "encoder" else "estimate"
     conf = settings.confidence[tol_um]
     policies = None
+    if name == "belief":
+        key = ("belief", tol_um, conf, settings.vision_sd_um, tuple(m.rows() for m in models))
+        if key not in _CACHE:
+            _CACHE[key] = solve_belief(models, tol_um, conf, um_per_count, settings.vision_sd_um)
+        policies = _CACHE[key]
     if name == "dp" and stop_on == "estimate":
         sd = posterior_sd_um(settings, um_per_count)
         key = ("dp", tol_um, conf, sd, tuple(m.rows() for m in models))
@@ -122,6 +134,7 @@ def run_arm(kind: str, tol_um: float, start_um: float, trials: int, seed: int, s
     ctrls, stop_on, comps = controllers(kind, models, tol_um, settings, q)
     vision = vision_for(stage, rng, settings.vision_sd_um) if stop_on == "estimate" else None
     pulses = np.empty(trials, dtype=int)
+    driven = np.zeros(trials, dtype=int)
     final = np.empty((trials, 2))
     believed = np.empty(trials, dtype=bool)
     reasons: dict[str, int] = {}
@@ -129,7 +142,10 @@ def run_arm(kind: str, tol_um: float, start_um: float, trials: int, seed: int, s
         target = np.array(BASE_TARGET_UM) + rng.uniform(0.0, q, 2)
         stage.set_true_position(*(target + rng.uniform(-start_um, start_um, 2)))
         pos = Positioner(tuple(target), ctrls, models, stop_on=stop_on, compensators=comps, max_pulses=settings.max_pulses, um_per_count=q)
-        r = run_positioning(stage, pos, vision)
+        def count(cmd, _reading, k=k) -> None:
+            driven[k] += cmd.voltages_v != (0.0, 0.0)
+
+        r = run_positioning(stage, pos, vision, on_pulse=count)
         pulses[k] = r.pulses
         believed[k] = r.success
         reasons[r.reason] = reasons.get(r.reason, 0) + 1
@@ -143,10 +159,25 @@ def run_arm(kind: str, tol_um: float, start_um: float, trials: int, seed: int, s
         "true_success": float(ok.mean()),
         "believed_success": float(believed.mean()),
         "pulses": pulses,
+        "driven": driven,
         "final_abs_um": np.abs(final).ravel(),
         "reasons": reasons,
         "seconds": time.perf_counter() - t0,
     }
+
+
+def run_bound(tol_um: float, start_um: float, horizon: int, settings: Settings) -> dict:
+    """The best chance any policy has of both axes accepted within N ticks (N = 0 … horizon),
+    from starts uniform within ±start_um, and the tick percentiles that implies."""
+    stage = SimulatedStage.from_config(settings.sim_config, seed=0)
+    stop = StopRule(tol_um, settings.confidence[tol_um])
+    levels = belief_sd_levels(stage.um_per_count, settings.vision_sd_um)
+    joint = np.ones(horizon + 1)
+    for model in step_models(stage):
+        grid, w = deadline_probability(model, stop, levels, horizon, range_um=start_um + 0.2)
+        joint *= w[:, np.abs(grid) <= start_um].mean(axis=1)  # the axes are independent
+    pct = {q: int(np.argmax(joint >= q / 100)) if joint[-1] >= q / 100 else None for q in (50, 90, 99)}
+    return {"tol_um": tol_um, "start_um": start_um, "joint": joint, "percentiles": pct}
 
 
 def run_table5(kind: str, repeats: int, seed: int, settings: Settings) -> dict:
@@ -259,7 +290,8 @@ def _fmt_arm(a: dict) -> str:
         f"| {a['kind']:<14} | {a['tol_um'] * 1000:>3.0f} nm | ±{a['start_um']:<3} µm | {a['trials']:>5} | "
         f"{100 * a['true_success']:7.2f} % | {100 * a['believed_success']:6.2f} % | "
         f"{np.median(p):4.0f} | {np.percentile(p, 90):4.0f} | {np.percentile(p, 99):4.0f} | "
-        f"{np.median(f):5.1f} | {np.percentile(f, 95):5.1f} | {np.percentile(f, 99.9):5.1f} | {f.max():6.1f} |"
+        f"{np.median(f):5.1f} | {np.percentile(f, 95):5.1f} | {np.percentile(f, 99.9):5.1f} | {f.max():6.1f} | "
+        f"{np.median(a['driven']):3.0f} / {np.percentile(a['driven'], 99):3.0f} |"
     )
 
 
@@ -277,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tolerances-nm", default="20,10", help="e.g. 5,2 for the fine tolerances")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="arms, e.g. greedy/fused")
     ap.add_argument("--no-table5", action="store_true")
+    ap.add_argument("--bound", action="store_true", help="also the best any policy can do (±0.5 µm starts)")
     ap.add_argument("--max-pulses", type=int, default=150)
     ap.add_argument("--timing-repeats", type=int, default=5)
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
@@ -301,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
                 i += 1
                 if n > 0:
                     jobs.append(("arm", (kind, tol, start, n, args.seed + 100 * i, settings)))
+    for tol in tolerances if args.bound else ():
+        jobs.append(("bound", (tol, 0.5, args.max_pulses, settings)))
     for j, kind in enumerate(kinds if not args.no_table5 else ()):
         jobs.append(("table5", (kind, args.table5_repeats, args.seed + 10_000 + j, settings)))
     if args.drift_trials > 0:
@@ -309,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
             drift_rate = math.log(args.drift_final_gain) / (5 * args.drift_trials)
             jobs.append(("drift", (adapt, args.drift_trials, args.seed + 20_000, settings, drift_rate)))
 
-    funcs = {"arm": run_arm, "table5": run_table5, "drift": run_drift}
+    funcs = {"arm": run_arm, "table5": run_table5, "drift": run_drift, "bound": run_bound}
     if args.workers > 1:
         with ProcessPoolExecutor(max_workers=args.workers, mp_context=get_context("spawn")) as ex:
             futures = [ex.submit(funcs[k], *a) for k, a in jobs]
@@ -323,12 +358,13 @@ def main(argv: list[str] | None = None) -> int:
     arms = [r for (k, _), r in zip(jobs, results) if k == "arm"]
     t5 = [r for (k, _), r in zip(jobs, results) if k == "table5"]
     drift = [r for (k, _), r in zip(jobs, results) if k == "drift"]
+    bounds = [r for (k, _), r in zip(jobs, results) if k == "bound"]
 
     print(f"# Positioning benchmark (seed {args.seed}; vision simulated as truth + N(0, {args.vision_sd_um * 1000:g} nm); "
           f"stop confidence {args.confidence_20} @20 nm, {args.confidence_10} @10 nm, {args.confidence_fine} below; "
           f"max {args.max_pulses} pulses)\n")
-    print("| controller     | tol   | start    | n     | truly in  | believed | p50  | p90  | p99  | |e| p50 nm | p95 | p99.9 | max |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| controller     | tol   | start    | n     | truly in  | believed | p50  | p90  | p99  | |e| p50 nm | p95 | p99.9 | max | driven p50 / p99 |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for a in arms:
         print(_fmt_arm(a))
     print("\nEnds other than 'within tolerance':")
@@ -336,6 +372,15 @@ def main(argv: list[str] | None = None) -> int:
         other = {k: v for k, v in a["reasons"].items() if k != "within tolerance"}
         if other:
             print(f"  {a['kind']} {a['tol_um'] * 1000:.0f} nm ±{a['start_um']} µm: {other}")
+
+    if bounds:
+        print("\n## The best any policy can do (same step model, camera and stop rule; both axes from ±0.5 µm)\n")
+        print("| tol | ticks p50 | p90 | p99 | P(within 60 ticks) |")
+        print("| --- | --- | --- | --- | --- |")
+        for bd in bounds:
+            pc, j = bd["percentiles"], bd["joint"]
+            p60 = f"{100 * j[60]:.2f} %" if j.size > 60 else "n/a"
+            print(f"| {bd['tol_um'] * 1000:.0f} nm | {pc[50]} | {pc[90]} | {pc[99]} | {p60} |")
 
     print(f"\n## Table 5, worked cases ({args.table5_repeats} repeats each, 20 nm; medians of the true |final error|)\n")
     print("| case | start offset X, Y (µm) | paper's final X, Y (µm) | controller | final X, Y median (µm) | p95 (µm) | truly in ±20 nm | pulses p50 |")

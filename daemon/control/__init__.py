@@ -8,12 +8,15 @@ from daemon.control.rules import Compensator, RuleTable
 from daemon.control.policy import (
     CONTROLLERS,
     AxisController,
+    BeliefController,
+    BeliefPolicy,
     DPController,
     DPPolicy,
     GreedyController,
     PaperController,
     StopRule,
     candidate_voltages,
+    deadline_probability,
     make_controller,
 )
 from daemon.control.kalman import AxisKalman, StageKalman, quantisation_variance_um2

@@ -12,7 +12,15 @@ from collections.abc import Sequence
 
 from daemon import paper
 from daemon.control.alignment import PositionerFactory
-from daemon.control.policy import CONTROLLERS, AxisController, DPPolicy, StopRule, make_controller
+from daemon.control.policy import (
+    CONTROLLERS,
+    AxisController,
+    BeliefController,
+    BeliefPolicy,
+    DPPolicy,
+    StopRule,
+    make_controller,
+)
 from daemon.control.positioning import Positioner
 from daemon.control.rules import Compensator
 from daemon.control.steps import StepModel
@@ -27,6 +35,23 @@ def posterior_sd_um(um_per_count: float, vision_sd_um: float, frames: int = 1) -
 
 #: most frames a standstill may average to certify a landing (each is a 0 V hold, one tick)
 MAX_CERTIFY_FRAMES = 8
+
+
+#: frame levels the belief controller plans over (SD after 1 .. BELIEF_LEVELS frames at a standstill)
+BELIEF_LEVELS = 16
+
+
+def belief_sd_levels(um_per_count: float, vision_sd_um: float, levels: int = BELIEF_LEVELS) -> list[float]:
+    """SD of the fused estimate after 1 .. ``levels`` frames at one standstill (µm)."""
+    return [posterior_sd_um(um_per_count, vision_sd_um, k) for k in range(1, levels + 1)]
+
+
+def solve_belief(models: Sequence[StepModel], tolerance_um: float, confidence: float, um_per_count: float,
+                 vision_sd_um: float) -> list[BeliefPolicy]:
+    """The belief controller's policies, one per axis (seconds each: solve off the loop's thread)."""
+    stop = StopRule(tolerance_um, confidence)
+    levels = belief_sd_levels(um_per_count, vision_sd_um)
+    return [BeliefPolicy.solve(m, stop, levels) for m in models]
 
 
 def certify_frames(tolerance_um: float, confidence: float, um_per_count: float, vision_sd_um: float,
@@ -53,7 +78,7 @@ def build_controllers(
     confidence: float = 0.995,
     vision_sd_um: float = 0.002,
     um_per_count: float = paper.ENCODER_UM_PER_COUNT,
-    dp_policies: Sequence[DPPolicy] | None = None,
+    dp_policies: Sequence[DPPolicy] | Sequence[BeliefPolicy] | None = None,
 ) -> tuple[list[AxisController], tuple[Compensator, Compensator]]:
     """Per-axis controllers and compensators for ``controller`` ("paper", "greedy", "dp").
 
@@ -61,7 +86,7 @@ def build_controllers(
     with the paper's rule table); ``"estimate"`` stops when P(|true error| <= tolerance) >=
     ``confidence`` on the Kalman estimate fused with the camera, whose typical SD after a pulse
     (from ``vision_sd_um`` and the encoder cell) sets the band the better controllers aim at.
-    ``dp_policies``: policies solved before (dp); solved here (1-3 s per axis) when None.
+    ``dp_policies``: policies solved before (dp, belief); solved here (seconds per axis) when None.
     """
     if controller not in CONTROLLERS:
         raise ConfigError(f"controller = {controller!r}: expected one of {', '.join(CONTROLLERS)}")
@@ -78,6 +103,14 @@ def build_controllers(
     if controller == "paper":
         return ([make_controller("paper", m, tolerance_um, confidence=confidence) for m in models],
                 (Compensator(), Compensator()))
+    if controller == "belief":
+        policies = dp_policies or solve_belief(models, tolerance_um, confidence, um_per_count, vision_sd_um)
+        stop = StopRule(tolerance_um, confidence)
+        ctrls = [BeliefController(p, stop) for p in policies]  # type: ignore[arg-type]
+        # The policy plans for stalls at their characterised chance; the compensating voltage
+        # (a step twice as long at +0.05 V) only for runs of stalls that chance cannot explain
+        # (four in a row: 0.2⁴ = 0.16 % on the simulated stage), as a real sticking point makes.
+        return ctrls, (Compensator(after_stalls=4), Compensator(after_stalls=4))
     k = certify_frames(tolerance_um, confidence, um_per_count, vision_sd_um)
     sd = posterior_sd_um(um_per_count, vision_sd_um, k)
     hold_sd = sd if k > 1 else 0.0
@@ -110,8 +143,8 @@ def make_positioner_factory(
     ``adapt_gain``: re-estimate the step gain online from the pulses seen (drift), rebuilding
     the controllers for the new gain.
     """
-    if adapt_gain and controller == "dp":
-        raise ConfigError("adapt_gain with controller 'dp' would re-solve the policy (seconds) inside a control "
+    if adapt_gain and controller in ("dp", "belief"):
+        raise ConfigError(f"adapt_gain with controller {controller!r} would re-solve the policy (seconds) inside a control "
                           "tick at every gain change: use controller 'greedy', or adapt_gain = false")
     models = tuple(models)
     ctrls, comps = build_controllers(controller, models, tolerance_um, stop_on=stop_on, confidence=confidence,
