@@ -40,7 +40,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from daemon import paper
-from daemon.control.factory import belief_sd_levels, build_controllers, solve_belief
+from daemon.control.factory import belief_levels, build_controllers, solve_belief
 from daemon.control.factory import posterior_sd_um as fused_sd_um
 from daemon.control import (
     Compensator,
@@ -171,7 +171,7 @@ def run_bound(tol_um: float, start_um: float, horizon: int, settings: Settings) 
     from starts uniform within ±start_um, and the tick percentiles that implies."""
     stage = SimulatedStage.from_config(settings.sim_config, seed=0)
     stop = StopRule(tol_um, settings.confidence[tol_um])
-    levels = belief_sd_levels(stage.um_per_count, settings.vision_sd_um)
+    levels = belief_levels(tol_um, stop.confidence, stage.um_per_count, settings.vision_sd_um)
     joint = np.ones(horizon + 1)
     for model in step_models(stage):
         grid, w = deadline_probability(model, stop, levels, horizon, range_um=start_um + 0.2)
@@ -310,6 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="arms, e.g. greedy/fused")
     ap.add_argument("--no-table5", action="store_true")
     ap.add_argument("--bound", action="store_true", help="also the best any policy can do (±0.5 µm starts)")
+    ap.add_argument("--bound-horizon", type=int, default=300, help="ticks the bound looks ahead")
     ap.add_argument("--max-pulses", type=int, default=150)
     ap.add_argument("--timing-repeats", type=int, default=5)
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
@@ -335,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
                 if n > 0:
                     jobs.append(("arm", (kind, tol, start, n, args.seed + 100 * i, settings)))
     for tol in tolerances if args.bound else ():
-        jobs.append(("bound", (tol, 0.5, args.max_pulses, settings)))
+        jobs.append(("bound", (tol, 0.5, args.bound_horizon, settings)))
     for j, kind in enumerate(kinds if not args.no_table5 else ()):
         jobs.append(("table5", (kind, args.table5_repeats, args.seed + 10_000 + j, settings)))
     if args.drift_trials > 0:

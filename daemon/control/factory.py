@@ -37,20 +37,32 @@ def posterior_sd_um(um_per_count: float, vision_sd_um: float, frames: int = 1) -
 MAX_CERTIFY_FRAMES = 8
 
 
-#: frame levels the belief controller plans over (SD after 1 .. BELIEF_LEVELS frames at a standstill)
-BELIEF_LEVELS = 16
+#: frame levels the belief controller plans over (SD after 1 .. n frames at a standstill)
+BELIEF_LEVELS = (16, 32)
 
 
-def belief_sd_levels(um_per_count: float, vision_sd_um: float, levels: int = BELIEF_LEVELS) -> list[float]:
+def belief_sd_levels(um_per_count: float, vision_sd_um: float, levels: int) -> list[float]:
     """SD of the fused estimate after 1 .. ``levels`` frames at one standstill (µm)."""
     return [posterior_sd_um(um_per_count, vision_sd_um, k) for k in range(1, levels + 1)]
 
 
+def belief_levels(tolerance_um: float, confidence: float, um_per_count: float, vision_sd_um: float) -> list[float]:
+    """The frame levels to plan over: 16 where that many frames let the stop rule accept 80 % of
+    the tolerance (±5 nm with a 1.4 nm camera), else 32 (±2 nm: holding longer pays there)."""
+    stop = StopRule(tolerance_um, confidence)
+    for n in BELIEF_LEVELS:
+        sds = belief_sd_levels(um_per_count, vision_sd_um, n)
+        if stop.band_um(sds[-1]) >= 0.8 * tolerance_um:
+            break
+    return sds
+
+
 def solve_belief(models: Sequence[StepModel], tolerance_um: float, confidence: float, um_per_count: float,
                  vision_sd_um: float) -> list[BeliefPolicy]:
-    """The belief controller's policies, one per axis (seconds each: solve off the loop's thread)."""
+    """The belief controller's policies, one per axis (seconds each, minutes at ±2 nm: solve off
+    the loop's thread)."""
     stop = StopRule(tolerance_um, confidence)
-    levels = belief_sd_levels(um_per_count, vision_sd_um)
+    levels = belief_levels(tolerance_um, confidence, um_per_count, vision_sd_um)
     return [BeliefPolicy.solve(m, stop, levels) for m in models]
 
 

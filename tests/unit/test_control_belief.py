@@ -18,7 +18,7 @@ from daemon.control import (
     make_controller,
     run_positioning,
 )
-from daemon.control.factory import belief_sd_levels, build_controllers
+from daemon.control.factory import belief_levels, belief_sd_levels, build_controllers
 from daemon.errors import ConfigError
 from daemon.sim import SimulatedStage
 
@@ -103,7 +103,7 @@ def test_positions_within_5_nm_on_the_simulated_stage():
     cfg = stage.config.stage
     models = tuple(StepModel.from_table([(v, m, s, stage.step_stats(i, v)[2]) for v, m, s in ax.profile], axis=n)
                    for i, (n, ax) in enumerate((("x", cfg.x), ("y", cfg.y))))
-    policies = [BeliefPolicy.solve(m, STOP, belief_sd_levels(0.02, 0.0014), range_um=0.2, grid_step_um=0.0005,
+    policies = [BeliefPolicy.solve(m, STOP, belief_sd_levels(0.02, 0.0014, 16), range_um=0.2, grid_step_um=0.0005,
                                    voltage_step_v=0.02) for m in models]
     ctrls, comps = build_controllers("belief", models, 0.005, confidence=0.99, vision_sd_um=0.0014,
                                      dp_policies=policies)
@@ -121,3 +121,8 @@ def test_positions_within_5_nm_on_the_simulated_stage():
         r = run_positioning(stage, Positioner(tuple(target), ctrls, models, compensators=comps, max_pulses=300), vision)
         assert r.success, r
         assert np.all(np.abs(target - np.array(stage.truth().position_um)) <= 0.005)
+
+
+def test_belief_levels_hold_longer_at_finer_tolerances():
+    assert len(belief_levels(0.005, 0.99, 0.02, 0.0014)) == 16
+    assert len(belief_levels(0.002, 0.99, 0.02, 0.0014)) == 32
