@@ -57,8 +57,10 @@ ARMS = (
     ("paper/fused", "paper", "estimate"),
     ("greedy/fused", "greedy", "estimate"),
     ("dp/fused", "dp", "estimate"),
+    ("belief/fused", "belief", "estimate"),  # for the fine tolerances: on request
 )
-TOLERANCES_UM = (0.020, 0.010)
+DEFAULT_ARMS = ("paper/encoder", "paper/fused", "greedy/fused", "dp/fused")
+TOLERANCES_UM = (0.020, 0.010, 0.005)
 CONDITIONS = {
     "default": {},  # read noise 2 + shot noise, blur 1 px
     "noise5-blur2": {"camera": {"read_noise": 5.0, "blur_sigma_px": 2.0}},
@@ -305,11 +307,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--table5-repeats", type=int, default=20, help="repeats of each worked case per arm and condition")
     ap.add_argument("--blocks", type=int, default=5, help="seeds (identifications) per condition; trials are split over them")
     ap.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated, from: " + ", ".join(CONDITIONS))
-    ap.add_argument("--arms", default=",".join(a[0] for a in ARMS), help="comma-separated subset of the arms")
-    ap.add_argument("--tolerances-nm", default="20,10", help="comma-separated subset of 20,10")
+    ap.add_argument("--arms", default=",".join(DEFAULT_ARMS), help="comma-separated, from: " + ", ".join(a[0] for a in ARMS))
+    ap.add_argument("--tolerances-nm", default="20,10", help="comma-separated subset of 20,10,5")
     ap.add_argument("--margin-um", type=float, default=0.002, help="stop inside ±(tolerance − margin) (daemon default)")
     ap.add_argument("--confidence-20", type=float, default=0.995)
     ap.add_argument("--confidence-10", type=float, default=0.99)
+    ap.add_argument("--confidence-5", type=float, default=0.99)
     ap.add_argument("--vision-sd-um", type=float, default=0.002, help="the factory's expected camera SD (daemon default)")
     ap.add_argument("--adapt-gain", action=argparse.BooleanOptionalAction, default=False,
                     help="online step-gain re-estimation (the daemon's default is on; off here, the stage does not drift)")
@@ -335,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     tolerances = tuple(t for t in TOLERANCES_UM if f"{t * 1000:.0f}" in args.tolerances_nm.split(","))
     settings = Settings(
         margin_um=args.margin_um,
-        confidence={0.020: args.confidence_20, 0.010: args.confidence_10},
+        confidence={0.020: args.confidence_20, 0.010: args.confidence_10, 0.005: args.confidence_5},
         vision_sd_um=args.vision_sd_um,
         adapt_gain=args.adapt_gain,
         frames_per_measurement=args.frames_per_measurement,
