@@ -92,7 +92,7 @@ def build_controllers(
     um_per_count: float = paper.ENCODER_UM_PER_COUNT,
     dp_policies: Sequence[DPPolicy] | Sequence[BeliefPolicy] | None = None,
 ) -> tuple[list[AxisController], tuple[Compensator, Compensator]]:
-    """Per-axis controllers and compensators for ``controller`` ("paper", "greedy", "dp").
+    """Per-axis controllers and compensators for ``controller`` ("paper", "greedy", "dp", "belief").
 
     ``stop_on="encoder"`` is the paper's published stop (|E| <= tolerance on the raw scale, only
     with the paper's rule table); ``"estimate"`` stops when P(|true error| <= tolerance) >=
@@ -120,8 +120,8 @@ def build_controllers(
         stop = StopRule(tolerance_um, confidence)
         ctrls = [BeliefController(p, stop) for p in policies]  # type: ignore[arg-type]
         # The policy plans for stalls at their characterised chance; the compensating voltage
-        # (a step twice as long at +0.05 V) only for runs of stalls that chance cannot explain
-        # (four in a row: 0.2⁴ = 0.16 % on the simulated stage), as a real sticking point makes.
+        # (+0.05 V: about twice the mean step at 0.3 V) only for runs of stalls that chance does
+        # not explain (four in a row: 0.2⁴ = 0.16 % on the simulated stage), as a sticking point makes.
         return ctrls, (Compensator(after_stalls=4), Compensator(after_stalls=4))
     k = certify_frames(tolerance_um, confidence, um_per_count, vision_sd_um)
     sd = posterior_sd_um(um_per_count, vision_sd_um, k)

@@ -23,8 +23,9 @@ Controllers (``make_controller(name, ...)``):
   each (error, SD) the choice between a pulse (which voltage) and a hold (one more frame, a
   tighter SD, a wider band the stop rule accepts), minimising the expected number of ticks until
   the stop rule accepts. For tolerances near the motors' smallest step (±5 nm against a
-  41 ± 20 nm step), where both where to aim and when to stop looking decide the tail
-  (:meth:`BeliefPolicy.solve`, a few seconds; each decision a table look-up).
+  41 ± 20 nm step), where when to stop looking matters as much as where to aim
+  (:meth:`BeliefPolicy.solve`, seconds; each decision a table look-up).
+  :func:`deadline_probability` bounds what any controller can do on the same model.
 
 The compensating voltage for repeated stalls (:class:`~daemon.control.rules.Compensator`) is
 applied by the positioning loop around any of them.
