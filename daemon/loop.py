@@ -519,9 +519,9 @@ class Saving:
 
 
 class AlignFactory:
-    """The alignment positioners, (re)built from the step models. The dp controller solves its
-    policy (seconds): that is done off the loop's thread and swapped in when ready; until then
-    the previous factory stays in use."""
+    """The alignment positioners, (re)built from the step models. The dp and belief controllers
+    solve their policies (seconds): a rebuild does that off the loop's thread and swaps it in when
+    ready; until then the previous factory stays in use (at start the solve is part of start-up)."""
 
     def __init__(self, config: DaemonConfig, characterization: CharacterizationResult | None = None,
                  source: str = ""):
@@ -543,8 +543,8 @@ class AlignFactory:
         def build() -> None:
             self._factory = self._build(step_models(characterization))
 
-        if self._align.controller == "dp":
-            threading.Thread(target=build, name="dp-solve", daemon=True).start()
+        if self._align.controller in ("dp", "belief"):
+            threading.Thread(target=build, name=f"{self._align.controller}-solve", daemon=True).start()
         else:
             build()
 

@@ -24,7 +24,7 @@ from daemon.vision.config import VisionConfig
 class AlignConfig:
     """How the daemon aligns (see daemon.control.alignment.AlignmentConfig)."""
 
-    controller: str = rule("greedy", choices=("paper", "greedy", "dp"))
+    controller: str = rule("greedy", choices=("paper", "greedy", "dp", "belief"))
     #: "estimate": stop on the Kalman fusion of encoder and camera; "encoder": as published
     stop_on: str = rule("estimate", choices=("estimate", "encoder"))
     tolerance_um: float = rule(paper.TOLERANCE_UM, gt=0.0, max=10.0)
@@ -48,9 +48,9 @@ class AlignConfig:
         check_rules(self, "align")
         if len(self.target_px) not in (0, 2):
             raise ConfigError(f"align.target_px = {list(self.target_px)!r}: expected [] or [x, y] (px)")
-        if self.adapt_gain and self.controller == "dp":
-            raise ConfigError("align.adapt_gain = true with align.controller = 'dp': the policy would be re-solved "
-                              "(seconds) inside a control tick; use 'greedy' or adapt_gain = false")
+        if self.adapt_gain and self.controller in ("dp", "belief"):
+            raise ConfigError(f"align.adapt_gain = true with align.controller = {self.controller!r}: the policy would "
+                              "be re-solved (seconds) inside a control tick; use 'greedy' or adapt_gain = false")
         if self.stop_on == "encoder" and self.tolerance_um - self.margin_um < paper.ENCODER_UM_PER_COUNT / 2:
             raise ConfigError(f"align.stop_on = 'encoder' with tolerance - margin = "
                               f"{(self.tolerance_um - self.margin_um) * 1e3:.1f} nm: a 20 nm scale cannot read errors "

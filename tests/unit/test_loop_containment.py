@@ -10,7 +10,7 @@ import pytest
 
 from daemon import paper
 from daemon.control import identify_characteristic_matrix
-from daemon.errors import NanoalignError
+from daemon.errors import ConfigError, NanoalignError
 from daemon.io import messages as msg
 from daemon.io.calibration import save_characteristic_matrix
 from daemon.io.daemon_config import load_daemon_config
@@ -212,3 +212,13 @@ def test_a_travel_limit_faults_and_an_alignment_away_from_it_recovers(tmp_path) 
     run_lockstep(d, link, 600, until=lambda d: d.mode != "aligning" and d.last_result.get("op") == "align")
     assert d.mode == "idle" and d.last_result["success"], (d.fault_reason, d.last_result)
     assert not link.state.at_min[0]
+
+
+
+def test_the_belief_controller_is_a_daemon_setting_and_refuses_online_gain_adaptation() -> None:
+    """``align.controller = "belief"`` (the ±5 nm setting of docs/benchmarks.md; its policy takes
+    seconds to solve, so the daemon run itself is bench/daemon_5nm.py)."""
+    cfg, _ = load_daemon_config(None, {"align": {"controller": "belief", "adapt_gain": False}})
+    assert cfg.align.controller == "belief"
+    with pytest.raises(ConfigError, match="adapt_gain = true with align.controller = 'belief'"):
+        load_daemon_config(None, {"align": {"controller": "belief", "adapt_gain": True}})
