@@ -35,8 +35,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
 
 from daemon.vision import find_fiducial
+from daemon.vision._linalg import inv_spd, solve_spd
 from daemon.vision.config import VisionConfig
 from daemon.vision.result import FiducialResult
 
@@ -45,81 +47,124 @@ __all__ = ["Tracker", "track_circle"]
 
 @dataclass(frozen=True)
 class _Spokes:
+    """The tracking spokes for one count and window (cached: only the radius and the centre
+    change between frames). Read-only arrays."""
+
     cos: np.ndarray  # (n,)
     sin: np.ndarray
-    radii: np.ndarray  # (k,) sample radii, px
+    offsets: np.ndarray  # (k,) sample offsets from the radius, px
     basis: np.ndarray  # (n, 5): 1, cos, sin, cos 2θ, sin 2θ
+    dx: np.ndarray  # (n, k) float32: cos θ times the offsets (the samples' x about the edge)
+    dy: np.ndarray  # (n, k) float32: sin θ times the offsets
+    smoother: np.ndarray  # (5, n): the least-squares solve for ``basis`` with every spoke used
+    design: np.ndarray  # (n, 3): 1, cos, sin (the circle fit's)
 
 
 @functools.lru_cache(maxsize=16)
-def _angles(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _geometry(n: int, k: int, step_px: float) -> _Spokes:
     th = (np.arange(n) + 0.5) * (2 * math.pi / n)
     c, s = np.cos(th), np.sin(th)
-    return c, s, np.stack([np.ones(n), c, s, c * c - s * s, 2 * s * c], axis=1)
+    basis = np.stack([np.ones(n), c, s, c * c - s * s, 2 * s * c], axis=1)
+    offsets = np.arange(-k, k + 1) * step_px
+    dx = np.multiply.outer(c, offsets).astype(np.float32)
+    dy = np.multiply.outer(s, offsets).astype(np.float32)
+    smoother = np.linalg.solve(basis.T @ basis, basis.T)
+    out = _Spokes(c, s, offsets, basis, dx, dy, smoother, np.ascontiguousarray(basis[:, :3]))
+    for a in (c, s, offsets, basis, dx, dy, smoother, out.design):
+        a.setflags(write=False)
+    return out
 
 
 def _spokes(radius_px: float, cfg: VisionConfig, half_window_px: float) -> _Spokes:
     n = int(np.clip(round(2 * math.pi * radius_px / cfg.spoke_spacing_px), cfg.min_spokes, cfg.max_spokes))
-    k = int(math.ceil(half_window_px / cfg.spoke_step_px))
-    c, s, basis = _angles(n)
-    return _Spokes(c, s, radius_px + np.arange(-k, k + 1) * cfg.spoke_step_px, basis)
+    return _geometry(n, math.ceil(half_window_px / cfg.spoke_step_px), float(cfg.spoke_step_px))
 
 
-def _sample(img: np.ndarray, c: tuple[float, float], sp: _Spokes) -> tuple[np.ndarray, np.ndarray]:
-    """Profiles (n, k) along the spokes (bilinear), and which spokes lie wholly inside the image."""
-    radii = sp.radii.astype(np.float32)
-    cos, sin = sp.cos.astype(np.float32)[:, None], sp.sin.astype(np.float32)[:, None]
-    xs = np.float32(c[0]) + cos * radii
-    ys = np.float32(c[1]) + sin * radii
+def _sample(img: np.ndarray, c: tuple[float, float], radius_px: float, sp: _Spokes) -> tuple[np.ndarray, np.ndarray]:
+    """Profiles (n, k) along the spokes (bilinear, in the image's dtype), and which spokes lie
+    wholly inside the image."""
+    x0 = (c[0] + radius_px * sp.cos).astype(np.float32)[:, None]  # each spoke's point at the radius
+    y0 = (c[1] + radius_px * sp.sin).astype(np.float32)[:, None]
+    xs, ys = sp.dx + x0, sp.dy + y0
     h, w = img.shape
-    # a spoke is straight: it is inside when both its ends are
-    ends_x, ends_y = xs[:, (0, -1)], ys[:, (0, -1)]
-    inside = ((ends_x >= 0) & (ends_x <= w - 1) & (ends_y >= 0) & (ends_y <= h - 1)).all(axis=1)
-    prof = cv2.remap(img, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return prof.astype(np.float64), inside
+    r_out = radius_px + float(sp.offsets[-1])
+    if min(c[0] - r_out, c[1] - r_out, w - 1 - c[0] - r_out, h - 1 - c[1] - r_out) >= 0.0:
+        inside = np.ones(len(sp.cos), bool)  # the window's outer circle is in the frame
+    else:
+        # a spoke is straight: it is inside when both its ends are
+        ends_x, ends_y = xs[:, (0, -1)], ys[:, (0, -1)]
+        inside = ((ends_x >= 0) & (ends_x <= w - 1) & (ends_y >= 0) & (ends_y <= h - 1)).all(axis=1)
+    return cv2.remap(img, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), inside
 
 
-def _smooth_over_angle(values: np.ndarray, basis: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Weighted least-squares fit of ``basis`` (n, m) (a constant and two harmonics in angle) to
-    each column of ``values`` (n, c) with weights ``w`` (0 or 1), evaluated at every spoke."""
-    bw = (basis * w[:, None]).T
-    coef = np.linalg.solve(bw @ basis, bw @ np.where(w[:, None] > 0, values, 0.0))
-    return basis @ coef
+def _smooth_over_angle(values: np.ndarray, sp: _Spokes, w: np.ndarray, all_used: bool) -> np.ndarray:
+    """Least-squares fit of ``sp.basis`` (a constant and two harmonics in angle) to each column
+    of ``values`` (n, c) over the spokes where ``w``, evaluated at every spoke."""
+    if all_used:
+        return sp.basis @ (sp.smoother @ values)
+    bw = sp.basis.T * w
+    coef = np.linalg.solve(bw @ sp.basis, bw @ values)
+    return sp.basis @ coef
 
 
-def _edges(prof: np.ndarray, sp: _Spokes, sign: float, blur_px: float, step: float
+@functools.lru_cache(maxsize=16)
+def _rows(n: int) -> np.ndarray:
+    out = np.arange(n)
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _window_sums(h: int, g: int) -> np.ndarray:
+    """(2h + 2g, 3) weights: the mean of the first ``g`` samples, of the last ``g``, and the sum
+    of the ``2h`` between them. Read-only."""
+    wts = np.zeros((2 * h + 2 * g, 3))
+    wts[:g, 0] = wts[-g:, 1] = 1.0 / g
+    wts[g:-g, 2] = 1.0
+    wts.setflags(write=False)
+    return wts
+
+
+def _edges(prof: np.ndarray, sp: _Spokes, radius_px: float, sign: float, blur_px: float, step: float
            ) -> tuple[np.ndarray, np.ndarray, float]:
     """Edge radius per spoke (n,), which spokes gave one (n,), and the contrast |mask - mark|."""
     n, k = prof.shape
-    d = np.diff(prof, axis=1) * sign  # > 0 going from the mark into the mask
-    j = np.argmax(d, axis=1)  # steepest step: between samples j and j + 1
-    h = int(math.ceil((2.0 + 3.0 * blur_px) / step))
+    prof = prof.astype(np.float64)
+    d = prof[:, 1:] - prof[:, :-1]  # > 0 going from a dark mark into the mask
+    j = np.argmax(d, axis=1) if sign > 0 else np.argmin(d, axis=1)  # steepest step: between j, j + 1
+    h = math.ceil((2.0 + 3.0 * blur_px) / step)
     g = 3  # level samples beyond the window
     lo = j - h + 1  # window [lo, j + h]; levels from [lo - g, lo) and (j + h, j + h + g]
-    ok = (lo - g >= 0) & (j + h + g < k)
-    if ok.sum() < 8:
+    ok = (lo >= g) & (j + h + g < k)
+    n_ok = int(np.count_nonzero(ok))
+    if n_ok < 8:
         return np.full(n, np.nan), np.zeros(n, bool), 0.0
-    lo = np.where(ok, lo, g)
+    if n_ok < n:
+        lo = np.where(ok, lo, g)
     # one gather: each spoke's window with its level samples on both sides, (n, 2h + 2g)
-    win = np.take_along_axis(prof, (lo - g)[:, None] + np.arange(2 * h + 2 * g), axis=1)
-    levels = np.stack([win[:, :g].sum(axis=1), win[:, -g:].sum(axis=1)], axis=1) / g
-    a, b = _smooth_over_angle(levels, sp.basis, ok.astype(float)).T  # the mark's level, the mask's
-    pw = win[:, g:g + 2 * h]
+    size = 2 * h + 2 * g
+    step_b = prof.strides[1]
+    windows = as_strided(prof, shape=(n, k - size + 1, size), strides=(prof.strides[0], step_b, step_b), writeable=False)
+    win = windows[_rows(n), lo - g]
+    sums = win @ _window_sums(h, g)  # inner level, outer level, the window's sum
+    # the mark's level and the mask's, smoothed over angle
+    a, b = _smooth_over_angle(sums[:, :2], sp, ok, n_ok == n).T
     ab = b - a
-    ab = np.where(np.abs(ab) > 1e-6, ab, 1e-6)
+    ab[np.abs(ab) <= 1e-6] = 1e-6
     # the area between the levels: exact for any symmetric edge profile
-    r_lo = sp.radii[lo]
-    r = r_lo - step / 2 + step * (b[:, None] - pw).sum(axis=1) / ab
+    r_lo = radius_px + sp.offsets[lo]
+    r = r_lo + step * ((2 * h) * b - sums[:, 2]) / ab - 0.5 * step
     # then a Gauss-Newton step of a blurred step edge, samples weighted by the edge's slope. The
-    # edge is the logistic approximation of the Gaussian-blurred step (1 / (1 + exp(-1.702 u)),
-    # within 0.01 of it): symmetric like the true edge, so the step stays unbiased
+    # edge is the logistic approximation of the Gaussian-blurred step, (1 + tanh(0.851 u)) / 2
+    # (within 0.01 of it): symmetric like the true edge, so the step stays unbiased
     s = max(blur_px, 0.3)
-    u = (r_lo - r)[:, None] / s + np.arange(2 * h) * (step / s)
-    e = np.exp(-1.702 * np.clip(u, -30.0, 30.0))
-    q = 1.0 / (1.0 + e)
-    resid = pw - a[:, None] - ab[:, None] * q
-    slope = e * q * q  # d q / d u / 1.702: the edge's slope, up to the factor -1.702 ab / s
-    r = r - (slope * resid).sum(axis=1) / ((slope * slope).sum(axis=1) * ab * (1.702 / s))
+    u = np.add.outer((r_lo - r) * (0.851 / s), np.arange(2 * h) * (0.851 * step / s))
+    th = np.tanh(u)
+    pw = win[:, g:g + 2 * h]
+    # residual of the model a + ab (1 + tanh) / 2; the slope (1 - tanh^2), up to 0.851 ab / 2s
+    resid = pw - (a + 0.5 * ab)[:, None] - (0.5 * ab)[:, None] * th
+    slope = 1.0 - th * th
+    r = r - np.einsum("ij,ij->i", slope, resid) / (np.einsum("ij,ij->i", slope, slope) * ab * (0.5 * 0.851 / s))
     contrast = float(np.mean(np.abs(ab[ok])))
     return r, ok & np.isfinite(r), contrast
 
@@ -128,12 +173,13 @@ def _fit(r: np.ndarray, sp: _Spokes, use: np.ndarray, outlier_sd: float
          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """r ≈ R + dx·cos + dy·sin by least squares with outliers left out: ((R, dx, dy), 3x3
     covariance, inlier mask, RMS residual of the inliers)."""
-    J = sp.basis[:, :3]
+    J = sp.design
     keep = use
+    rz = np.where(use, r, 0.0)  # NaN where not used: never multiplied in
     for _ in range(2):
-        Jk = J * keep[:, None]
-        A = Jk.T @ J
-        p = np.linalg.solve(A, Jk.T @ np.where(keep, r, 0.0))
+        Jk = J.T * keep
+        A = Jk @ J
+        p = solve_spd(A, Jk @ rz)
         res = r - J @ p
         rk = np.abs(res[keep])  # the least-squares residuals have mean 0: their median |r| is the MAD
         mad = 1.4826 * float(np.partition(rk, rk.size // 2)[rk.size // 2])
@@ -141,10 +187,11 @@ def _fit(r: np.ndarray, sp: _Spokes, use: np.ndarray, outlier_sd: float
         if np.array_equal(new, keep):
             break
         keep = new
+        rz = np.where(keep, r, 0.0)
     rk = res[keep]
-    dof = max(int(keep.sum()) - 3, 1)
-    cov = float(rk @ rk) / dof * np.linalg.inv(A)
-    return p, cov, keep, math.sqrt(float(np.mean(rk**2)))
+    dof = max(int(np.count_nonzero(keep)) - 3, 1)
+    cov = float(rk @ rk) / dof * inv_spd(A)
+    return p, cov, keep, math.sqrt(float(rk @ rk) / max(rk.size, 1))
 
 
 def track_circle(image: np.ndarray, last: FiducialResult, config: VisionConfig | None = None
@@ -162,27 +209,30 @@ def track_circle(image: np.ndarray, last: FiducialResult, config: VisionConfig |
     c = (float(last.center_px[0]), float(last.center_px[1]))
     radius = float(last.radius_px)
     half = cfg.edge_window_px + cfg.edge_window_sigmas * blur
-    for _ in range(2):  # a second pass, re-centred, only after a move of more than 3.5 px
-        sp = _spokes(radius, cfg, half)
-        prof, inside = _sample(image, c, sp)
-        with np.errstate(divide="ignore", invalid="ignore"):  # a flat spoke gives NaN: left out
-            r, ok, contrast = _edges(prof, sp, sign, blur, cfg.spoke_step_px)
-        use = ok & inside
-        n = len(sp.cos)
-        if use.sum() < max(cfg.min_edge_points, 8):
-            return FiducialResult(False, f"tracking: {int(use.sum())} edge points")
-        p, cov, keep, rms = _fit(r, sp, use, cfg.outlier_sd)
-        moved = math.hypot(p[1], p[2])
-        if not (math.isfinite(moved) and moved < half and abs(p[0] - last.radius_px) <= 2.0):
-            return FiducialResult(False, "tracking refused: the mark left the tracking window")
-        c, radius = (c[0] + float(p[1]), c[1] + float(p[2])), float(p[0])
-        if moved <= 3.5:
-            break
-    coverage = float(inside.sum()) / n
-    outliers = 1.0 - keep.sum() / max(use.sum(), 1)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a flat spoke gives NaN: left out
+        for _ in range(2):  # a second pass, re-centred, only after a move of more than 3.5 px
+            sp = _spokes(radius, cfg, half)
+            prof, inside = _sample(image, c, radius, sp)
+            r, ok, contrast = _edges(prof, sp, radius, sign, blur, cfg.spoke_step_px)
+            use = ok & inside
+            n_use = int(np.count_nonzero(use))
+            if n_use < max(cfg.min_edge_points, 8):
+                return FiducialResult(False, f"tracking: {n_use} edge points")
+            p, cov, keep, rms = _fit(r, sp, use, cfg.outlier_sd)
+            r_fit, dx, dy = (float(v) for v in p)
+            moved = math.hypot(dx, dy)
+            if not (math.isfinite(moved) and moved < half and abs(r_fit - last.radius_px) <= 2.0):
+                return FiducialResult(False, "tracking refused: the mark left the tracking window")
+            c, radius = (c[0] + dx, c[1] + dy), r_fit
+            if moved <= 3.5:
+                break
+    n = len(sp.cos)
+    n_keep = int(np.count_nonzero(keep))
+    coverage = float(np.count_nonzero(inside)) / n
+    outliers = 1.0 - n_keep / max(n_use, 1)
     why = ("coverage" if coverage < cfg.min_coverage else
            "contrast" if contrast < cfg.min_contrast else
-           "edge points" if keep.sum() < cfg.min_edge_points else
+           "edge points" if n_keep < cfg.min_edge_points else
            "outliers" if outliers > cfg.max_outlier_fraction else
            "residual" if rms > cfg.max_rms_residual_px else
            "radius" if not (cfg.min_radius_px <= radius <= cfg.max_radius_px) or abs(radius - last.radius_px) > 2.0
@@ -193,7 +243,7 @@ def track_circle(image: np.ndarray, last: FiducialResult, config: VisionConfig |
     return FiducialResult(
         found=True, reason="", center_px=c, radius_px=radius,
         covariance_px2=((float(cc[0, 0]), float(cc[0, 1])), (float(cc[1, 0]), float(cc[1, 1]))),
-        n_edge_points=int(keep.sum()), rms_residual_px=rms, coverage=coverage, mark="circle",
+        n_edge_points=n_keep, rms_residual_px=rms, coverage=coverage, mark="circle",
         polarity=last.polarity, contrast=contrast, blur_sigma_px=last.blur_sigma_px)
 
 
