@@ -49,7 +49,12 @@ from daemon.vision.edges import (
 from daemon.vision.fit import Circle, GeometricFit, fit_circle_kasa, fit_circle_ransac
 from daemon.vision.frame import as_grey
 from daemon.vision.noise import SAMPLE_VARIANCE, spoke_window_kernels
-from daemon.vision.pipeline import CoarseSearch, region_outline, relative_step, run_coarse_search
+from daemon.vision.pipeline import (
+    CoarseSearch,
+    region_outline,
+    relative_step,
+    run_coarse_search,
+)
 from daemon.vision.result import FiducialResult, Intermediates, SpokePass
 from daemon.vision.robust import MAD_TO_SD, median
 
@@ -143,7 +148,7 @@ def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialR
         last = k >= cfg.refinements - 1
         n = n_final if last else n_early
         half = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, _WINDOW_RADIUS_FRACTION * circle.radius_px)
-        out = _model_pass(img, circle, n, half, sigma, rel_step, coarse, cfg, 2 if k == 0 else 1)
+        out = _model_pass(img, circle, n, half, sigma, rel_step, coarse, cfg, 1)
         passes.append(out.record)
         if out.frame_coverage < cfg.min_coverage:
             return miss(
@@ -277,7 +282,7 @@ def _first_pass(img: np.ndarray, c0: Circle, n: int, coarse: CoarseSearch, cfg: 
     circle fit started by least median of squares."""
     d = coarse.factor
     half1 = min(max(_PASS1_HALF_WINDOW_PX, 1.5 * d), 0.8 * c0.radius_px)
-    m1 = int(math.ceil(2.0 * half1 + 0.5))  # the length of arange(-half1, half1 + 0.5, 1)
+    m1 = math.ceil(2.0 * half1 + 0.5)  # the length of arange(-half1, half1 + 0.5, 1)
     s1 = sample_spoke_window(img, (c0.x_px, c0.y_px), n, c0.radius_px, -half1, 1.0, m1)
     e1 = edges_by_area(s1)
     ok1 = e1.ok & (e1.contrast * coarse.contrast < 0)  # outer minus inner = -(mark - background)
@@ -306,7 +311,7 @@ def _search_pass(img: np.ndarray, c0: Circle, n: int, coarse: CoarseSearch, cfg:
     region got wrong (a mark larger than its region, a region merged with a neighbour)."""
     r_lo = max(2.0, 0.5 * min(c0.radius_px, cfg.max_radius_px))
     r_hi = max(min(1.6 * c0.radius_px, 1.2 * cfg.max_radius_px), r_lo + 8.0)
-    m = int(math.ceil(r_hi - r_lo)) + 1
+    m = math.ceil(r_hi - r_lo) + 1
     sp = sample_spoke_window(img, (c0.x_px, c0.y_px), n, r_lo, 0.0, 1.0, m)
     sign = -1.0 if coarse.contrast < 0 else 1.0  # outward, a dark mark's edge rises
     p = sp.profiles
@@ -475,7 +480,7 @@ def _centre_covariance(spokes: Spokes, model: EdgeModel, inliers: np.ndarray, re
     k = int(np.count_nonzero(inliers))
     radii = spokes.radii_px
     m = len(radii)
-    mats = spoke_window_kernels(n, m, round(float(radii[1] - radii[0]), 6), round(float(radii[0]) * 4.0) / 4.0)
+    mats = spoke_window_kernels(n, m, round(float(radii[1] - radii[0]), 6), float(round(float(radii[0]))))
     # g' M_L g = c' (D M_L D') c, c the solve's column for eps (g = D' c), D the design's rows
     w = rows @ mats @ rows.T  # (L + 1, 5, 5)
     c = inv[:, 3]
@@ -572,7 +577,7 @@ def _model_pass(
     per spoke, rejection of spokes whose profile is not a clean edge (outside the frame, no
     step of the mark's polarity, a step of another height, a bent profile, an edge far from
     the others'), robust geometric fit of the rest."""
-    m_half = max(3, int(math.ceil(half_window_px / cfg.spoke_step_px)))
+    m_half = max(3, math.ceil(half_window_px / cfg.spoke_step_px))
     step = cfg.spoke_step_px
     spokes = sample_spoke_window(
         img, (circle.x_px, circle.y_px), n_spokes, circle.radius_px, -m_half * step, step, 2 * m_half + 1
@@ -622,7 +627,7 @@ def _guard_band(ok: np.ndarray, inside: np.ndarray, radius_px: float, arc_px: fl
     spoke)."""
     n = len(ok)
     spacing = max(2.0 * math.pi * radius_px / n, 1e-9)
-    length = max(int(math.ceil(min_run_px / spacing)), 3)
+    length = max(math.ceil(min_run_px / spacing), 3)
     if length >= n:
         return ok
     bad = (inside & ~ok).astype(np.int32)
@@ -632,7 +637,7 @@ def _guard_band(ok: np.ndarray, inside: np.ndarray, radius_px: float, arc_px: fl
     starts = (csum[length : length + n] - csum[:n]) == length
     if not starts.any():
         return ok
-    k = int(math.ceil(arc_px / spacing))
+    k = math.ceil(arc_px / spacing)
     near = np.zeros(n, bool)
     for lag in range(-k, length + k):
         near |= np.roll(starts, lag)

@@ -37,12 +37,12 @@ def sample_noise_kernel() -> tuple[np.ndarray, np.ndarray]:
     return d, k
 
 
-@lru_cache(maxsize=64)
+@lru_cache(maxsize=128)
 def spoke_window_kernels(n: int, m: int, step_px: float, first_radius_px: float) -> np.ndarray:
     """(L + 1, m, m) covariances, per unit pixel variance, of the samples of one spoke (L = 0)
     and of spokes L = 1.. apart (while they can share pixels), for ``n`` spokes with ``m``
     samples ``step_px`` apart from ``first_radius_px`` (which callers round: the neighbours'
-    terms change slowly with it). Read-only."""
+    terms change slowly with it: to a whole pixel). Read-only."""
     dk, kk = sample_noise_kernel()
     radii = first_radius_px + step_px * np.arange(m)
     dth = 2.0 * math.pi / n

@@ -177,11 +177,13 @@ def estimate_background(
     basis_values = np.empty((values.size, 7))
     basis_values[:, :6] = basis
     basis_values[:, 6] = values
-    for _ in range(iterations):
+    for it in range(iterations):
         normal = (basis_t * keep) @ basis_values  # the kept blocks only: (6, 7)
         normal.reshape(-1)[0:42:8] += 1e-9  # a tiny ridge on the diagonal
         ok, sol = cv2.solve(normal[:, :6], normal[:, 6:], flags=cv2.DECOMP_CHOLESKY)
         coef = sol[:, 0] if ok else solve_spd(normal[:, :6].copy(), normal[:, 6].copy())
+        if it == iterations - 1:
+            break  # the last fit's own outliers would only feed a next one
         res = values - basis @ coef
         dev = np.abs(res - median(res[keep]))
         sd = MAD_TO_SD * median(dev[keep])
@@ -228,7 +230,7 @@ def _first_object_code(low: float, high: float) -> int:
     127 (so ``threshold`` makes it object), 256 if none: codes from it up are object. Found
     with the table's own arithmetic, so it agrees with the table exactly."""
     scale = 255.0 / (high - low)
-    v = min(max(int(math.floor(low + 0.5 * (high - low))) - 2, 0), 256)
+    v = min(max(math.floor(low + 0.5 * (high - low)) - 2, 0), 256)
     while v < 256 and round((v - low) * scale) < 128:  # round: half to even, as np.rint
         v += 1
     return v
@@ -386,7 +388,7 @@ def coarse_search(
     flat = flatten(small, bg)
 
     def miss(reason: str, contrast: float = 0.0, **kw: object) -> CoarseSearch:
-        base = dict(stretched=None, binary=None, cleaned=None, regions=(), region=None)
+        base = {"stretched": None, "binary": None, "cleaned": None, "regions": (), "region": None}
         base.update(kw)
         return CoarseSearch(factor, small, bg, flat, polarity=polarity, contrast=contrast,
                             noise_sd=bg.noise_sd, reason=reason, **base)  # type: ignore[arg-type]
@@ -418,7 +420,7 @@ def coarse_search(
             objects = np.full_like(flat, 0 if polarity == "dark" else 1)
         cleaned = morphology(objects, morphology_radius_px)
     regions = find_regions(cleaned, min_area_px)
-    kw = dict(stretched=stretched, binary=binary, cleaned=cleaned, regions=tuple(regions))
+    kw = {"stretched": stretched, "binary": binary, "cleaned": cleaned, "regions": tuple(regions)}
     if not regions:
         return miss(f"no mark: no region of at least {min_area_px} px after morphology", **kw)
     big = [r for r in regions if r.area_px >= second_area_fraction * regions[0].area_px]
@@ -455,7 +457,7 @@ def relative_step(coarse: CoarseSearch) -> float:
     surface = coarse.background.surface
     h, w = surface.shape
     cx, cy = coarse.region.centroid_px
-    background = float(surface[min(max(int(round(cy)), 0), h - 1), min(max(int(round(cx)), 0), w - 1)])
+    background = float(surface[min(max(round(cy), 0), h - 1), min(max(round(cx), 0), w - 1)])
     mark = background + coarse.contrast
     if mark <= 1.0:
         return 0.0
