@@ -23,7 +23,13 @@ from scipy.special import ndtr
 
 from daemon.vision.config import VisionConfig
 from daemon.vision.noise import profile_kernels
-from daemon.vision.pipeline import CoarseSearch, Region, region_outline, relative_step, run_coarse_search, small_to_full_px
+from daemon.vision.pipeline import (
+    CoarseSearch,
+    Region,
+    relative_step,
+    run_coarse_search,
+    small_to_full_px,
+)
 from daemon.vision.result import FiducialResult, Intermediates
 from daemon.vision.robust import MAD_TO_SD, median
 
@@ -50,6 +56,17 @@ _MISFIT_RATIO = 1.5
 _NARROW_WINDOW_PX = 3.0
 # A bar needs at least this many profiles across it.
 _MIN_PROFILES = 8
+# A foreign edge in the bars' windows: a step between neighbouring samples of a bar's median
+# profile, beyond the bar's blurred edges, above this fraction of the bar's contrast (and well
+# above the median's noise). The windows then stop this far (px, plus 2 edge widths) short of
+# it, but reach at least _MIN_WINDOW_PX (plus 2 edge widths) beyond the bars' edges.
+_FOREIGN_STEP = 0.08
+_FOREIGN_CLEARANCE_PX = 1.5
+_MIN_WINDOW_PX = 1.0
+# Profiles within this far (px, plus 2 edge widths and the profiles' tilt across the window)
+# along a bar of a covered stretch (at least 3 profiles without the bar) are left out: beside
+# a cover its blurred edge, slightly oblique to the profiles, leans into them.
+_GUARD_PX = 1.0
 # A profile whose misfit exceeds this multiple of the median misfit is not a clean bar.
 _MISFIT_FACTOR = 3.0
 
@@ -292,6 +309,27 @@ class _BarFit:
     sigma_px: np.ndarray
 
 
+def _robust_line(x: np.ndarray, y: np.ndarray, use: np.ndarray) -> np.ndarray:
+    """y = a + b x through the points where ``use``, with those beyond 3 robust SDs of a first
+    least-squares line left out, evaluated at every x; the median of y when the points are
+    too few or too close together for a slope."""
+    xs, ys = x[use], y[use]
+    x0 = float(np.mean(xs))
+    if len(xs) < 6 or float(np.ptp(xs)) < 4.0:
+        return np.full(len(x), median(ys))
+    keep = np.ones(len(xs), bool)
+    for _ in range(2):
+        dx = xs[keep] - x0
+        b = float(dx @ (ys[keep] - ys[keep].mean())) / max(float(dx @ dx), 1e-12)
+        a = float(ys[keep].mean())
+        res = ys - a - b * (xs - x0)
+        scale = max(MAD_TO_SD * median(np.abs(res - median(res))), 1e-3)
+        keep = np.abs(res - median(res)) <= 3.0 * scale
+        if np.count_nonzero(keep) < 6:
+            return np.full(len(x), median(ys))
+    return a + b * (x - x0)
+
+
 def _fit_bars(
     profs: list[_PixelProfiles], h0: list[float], s0: float, k: float, kernels: np.ndarray | None = None,
     iterations: int = 2,
@@ -318,6 +356,8 @@ def _fit_bars(
     m = p.shape[1]
     c = np.zeros(len(p))
     rows = np.arange(len(p))
+    # each profile's position along its bar (px): the guess line's point along the line
+    along = np.concatenate([pr.line_px @ np.array([pr.normal[1], -pr.normal[0]]) for pr in profs])
     n_bins = 4 * _SHIFT_BINS  # shifts stay within +-2 px
     with np.errstate(divide="ignore", invalid="ignore"):
         for it in range(iterations + 1):
@@ -351,8 +391,11 @@ def _fit_bars(
                 if np.count_nonzero(g_i) < 3:
                     continue
                 # linearise about the bar's centre line, not each profile's noisy offset (the
-                # noise is far below the edge width): fewer distinct shifts, the same answer
-                c[sl] = median(c_new[sl][g_i])
+                # noise is far below the edge width): fewer distinct shifts, the same answer.
+                # A line, not a constant: the guess line's slope may be off (the first pass
+                # pulled by a covered arm), and a profile linearised a pixel from its bar is
+                # biased
+                c[sl] = _robust_line(along[sl], c_new[sl], g_i)
                 dh = median(coef[sl, 4][g_i] / gam[sl][g_i])
                 ds = median(coef[sl, 5][g_i] / gam[sl][g_i])
                 h[i] += min(max(dh, -0.5 * s[i]), 0.5 * s[i])
@@ -496,10 +539,10 @@ def _model_profiles(
     tan_theta = max(abs(math.tan(geo.psi + math.atan(f[1]))) for f in first)
     use_pixels = tan_theta <= _PIXEL_TAN_MAX
     if use_pixels:
-        m_half = int(math.ceil(half_t * math.sqrt(1.0 + tan_theta * tan_theta)))
+        m_half = math.ceil(half_t * math.sqrt(1.0 + tan_theta * tan_theta))
         kernels = None
     else:
-        m_half = int(math.ceil(half_t / step))
+        m_half = math.ceil(half_t / step)
         kernels = profile_kernels(m_half, step)
     profs = []
     for bar in (0, 1):
@@ -520,6 +563,66 @@ def _model_profiles(
     return profs, hws, kernels
 
 
+def _foreign_reach(profs: list[_PixelProfiles], fit: _BarFit, contrast: float) -> float | None:
+    """How far beyond the bars' edges (px) the profiles may reach and stop short of the nearest
+    foreign straight edge parallel to a bar (a cover's), or None when the windows see none. The edge shows in a bar's median profile (its profiles' pixels by sample,
+    all at nearly the same distance from the bar) as a step beyond the bar's blurred edges;
+    it runs through every profile of that bar alike, so no test of single profiles sees it."""
+    n0 = len(profs[0].pixels)
+    nearest = math.inf
+    for bar in (0, 1):
+        prof = profs[bar]
+        sl = slice(0, n0) if bar == 0 else slice(n0, None)
+        ok = np.isfinite(fit.offset_px[sl]) & (fit.gamma[sl] * contrast > 0)
+        if np.count_nonzero(ok) < _MIN_PROFILES:
+            continue
+        pix = prof.pixels[ok]
+        med = np.median(pix, axis=0)
+        step = np.abs(np.diff(med))
+        # the samples' distance from the bar's centre (the profiles' phases differ by < 1 px)
+        t = prof.grid_px + float(np.median(prof.phase_px[ok] - fit.offset_px[sl][ok]))
+        t_mid = 0.5 * (t[1:] + t[:-1])
+        hw, s_bar = float(fit.half_width_px[bar]), float(fit.sigma_px[bar])
+        beyond = np.abs(t_mid) > hw + 3.0 * s_bar + 1.0
+        noise = MAD_TO_SD * float(np.median(np.abs(np.diff(pix, axis=1) - np.diff(med)[None, :])))
+        level = max(_FOREIGN_STEP * abs(float(np.median(fit.gamma[sl][ok]))), 6.0 * noise / math.sqrt(len(pix)))
+        foreign = beyond & (step > level)
+        if foreign.any():
+            nearest = min(nearest, float(np.min(np.abs(t_mid[foreign]))) - hw)
+    if not math.isfinite(nearest):
+        return None
+    s_fit = float(np.mean(fit.sigma_px))
+    # at least a pixel of background beyond the blurred edges, even when the cover is closer
+    return max(nearest - _FOREIGN_CLEARANCE_PX - 2.0 * s_fit, _MIN_WINDOW_PX + 2.0 * s_fit)
+
+
+def _guard_covered(ok: np.ndarray, s_px: np.ndarray, arc_px: float, min_run: int = 3) -> np.ndarray:
+    """``ok`` without the profiles within ``arc_px`` (along the bar) of a run of at least
+    ``min_run`` neighbouring profiles that failed (a covered stretch, not a speck)."""
+    order = np.argsort(s_px)
+    bad = ~ok[order]
+    if np.count_nonzero(bad) < min_run:
+        return ok
+    s_sorted = s_px[order]
+    # runs of failed neighbours (a gap of more than 1.5 spacings breaks a run: the other arm)
+    gaps = np.diff(s_sorted)
+    spacing = float(np.median(gaps)) if len(gaps) else 1.0
+    out = ok.copy()
+    i, n = 0, len(bad)
+    while i < n:
+        if not bad[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and bad[j + 1] and gaps[j] <= 1.5 * spacing:
+            j += 1
+        if j - i + 1 >= min_run:
+            near = (s_px >= s_sorted[i] - arc_px) & (s_px <= s_sorted[j] + arc_px)
+            out &= ~near
+        i = j + 1
+    return out
+
+
 def _bar_lines(
     geo: _CrossGeometry, profs: list[_PixelProfiles], fit: _BarFit, contrast: float, cfg: VisionConfig
 ) -> list[_BarLine] | str:
@@ -537,6 +640,15 @@ def _bar_lines(
         height = np.abs(gam)
         typical = median(height[ok])
         ok &= (height >= _CONTRAST_RANGE[0] * typical) & (height <= _CONTRAST_RANGE[1] * typical)
+        # beside a covered stretch the cover's blurred, slightly oblique edge leans into the
+        # profiles before their contrast shows it
+        s_all = (prof.line_px - geo.cr) @ geo.axes[bar]
+        # (the profiles' tilt from the bar's normal: a pixel column's; conservative for profiles
+        # interpolated along the normal)
+        nx, ny = abs(float(prof.normal[0])), abs(float(prof.normal[1]))
+        tilt = min(nx, ny) / max(nx, ny, 1e-9)
+        half_t = float(np.max(np.abs(prof.grid_px)))
+        ok = _guard_covered(ok, s_all, _GUARD_PX + 2.0 * float(fit.sigma_px[bar]) + half_t * tilt)
         # dust and scratches bend the profile even where they barely move the centre
         ok &= misfit <= _MISFIT_FACTOR * max(median(misfit[ok]), 1e-3)
         if ok.sum() < 8:
@@ -659,11 +771,22 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
     # and shifts them all alike; measure again with narrow windows
     n0 = len(profs[0].pixels)
     m0, m1 = median(fit.misfit[:n0]), median(fit.misfit[n0:])
-    if max(m0, m1) > _MISFIT_RATIO * max(min(m0, m1), 1e-6):
-        narrow = _model_profiles(geo, first, sigma, cfg, _NARROW_WINDOW_PX)
+    # a cover's edge parallel to a bar in the windows: stop the windows short of it, placed
+    # with the bars' fitted edge width (the first pass's is widened by the cover's edge)
+    reach = _foreign_reach(profs, fit, coarse.contrast)
+    sigma_w = sigma
+    if reach is not None:
+        sigma_w = min(max(float(np.mean(fit.sigma_px)), 0.15), _MAX_SIGMA_PX)
+        window = reach - cfg.edge_window_sigmas * sigma_w
+    elif max(m0, m1) > _MISFIT_RATIO * max(min(m0, m1), 1e-6):
+        window = _NARROW_WINDOW_PX
+    else:
+        window = None
+    if window is not None and window < cfg.edge_window_px:
+        narrow = _model_profiles(geo, first, sigma_w, cfg, window)
         if not isinstance(narrow, str):
             profs, hws, kernels = narrow
-            fit = _fit_bars(profs, hws, sigma, k_rel, kernels)
+            fit = _fit_bars(profs, hws, sigma_w, k_rel, kernels)
     lines = _bar_lines(geo, profs, fit, coarse.contrast, cfg)
     if isinstance(lines, str):
         return miss(lines)
