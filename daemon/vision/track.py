@@ -81,20 +81,27 @@ def _spokes(radius_px: float, cfg: VisionConfig, half_window_px: float) -> _Spok
 
 
 def _sample(img: np.ndarray, c: tuple[float, float], radius_px: float, sp: _Spokes) -> tuple[np.ndarray, np.ndarray]:
-    """Profiles (n, k) along the spokes (bilinear, in the image's dtype), and which spokes lie
+    """Profiles (n, k) float32 along the spokes (bilinear, exact on the float32 neighbourhood of
+    the spokes: no fixed-point weights, no rounding of the samples), and which spokes lie
     wholly inside the image."""
-    x0 = (c[0] + radius_px * sp.cos).astype(np.float32)[:, None]  # each spoke's point at the radius
-    y0 = (c[1] + radius_px * sp.sin).astype(np.float32)[:, None]
-    xs, ys = sp.dx + x0, sp.dy + y0
     h, w = img.shape
     r_out = radius_px + float(sp.offsets[-1])
+    # the spokes' bounding box, a pixel of margin for the interpolation
+    bx0, by0 = max(int(c[0] - r_out) - 1, 0), max(int(c[1] - r_out) - 1, 0)
+    bx1, by1 = min(int(c[0] + r_out) + 3, w), min(int(c[1] + r_out) + 3, h)
+    x0 = (c[0] - bx0 + radius_px * sp.cos).astype(np.float32)[:, None]  # each spoke's point at the radius
+    y0 = (c[1] - by0 + radius_px * sp.sin).astype(np.float32)[:, None]
+    xs, ys = sp.dx + x0, sp.dy + y0
     if min(c[0] - r_out, c[1] - r_out, w - 1 - c[0] - r_out, h - 1 - c[1] - r_out) >= 0.0:
         inside = np.ones(len(sp.cos), bool)  # the window's outer circle is in the frame
     else:
         # a spoke is straight: it is inside when both its ends are
-        ends_x, ends_y = xs[:, (0, -1)], ys[:, (0, -1)]
+        ends_x, ends_y = xs[:, (0, -1)] + bx0, ys[:, (0, -1)] + by0
         inside = ((ends_x >= 0) & (ends_x <= w - 1) & (ends_y >= 0) & (ends_y <= h - 1)).all(axis=1)
-    return cv2.remap(img, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), inside
+    if bx1 <= bx0 or by1 <= by0:
+        return np.zeros(xs.shape, np.float32), np.zeros(len(sp.cos), bool)
+    roi = img[by0:by1, bx0:bx1].astype(np.float32)
+    return cv2.remap(roi, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), inside
 
 
 def _smooth_over_angle(values: np.ndarray, sp: _Spokes, w: np.ndarray, all_used: bool) -> np.ndarray:
