@@ -214,6 +214,20 @@ def test_cross_cut_by_the_frame(side: str) -> None:
     assert r.coverage < 0.95  # the cut arm's missing profiles
 
 
+def test_cross_with_a_cover_near_the_crossing() -> None:
+    # the cover's edge runs 9.8 px beyond the other bar's edge, through that bar's windows and
+    # parallel to it: the windows stop short of it, and the covered bar's profiles are
+    # linearised about their own line (0.13-0.15 px off before, on two of these four)
+    rng = np.random.default_rng(31)
+    for k in range(4):
+        s = _cross(rng, (rng.uniform(150, 600), rng.uniform(120, 370)))
+        arm = float(k) * 0.5 * math.pi + s.cross_angle_rad
+        s = dataclasses.replace(s, occluder=(arm, 0.36 * 51.7, 230.0, 13.0))
+        r = find_fiducial(shot(s, 40 + k), VisionConfig(mark="cross"))
+        assert r.found, r.reason
+        assert err(r, s) < 0.02
+
+
 def test_cross_with_an_arm_covered() -> None:
     rng = np.random.default_rng(23)
     for k in range(3):
