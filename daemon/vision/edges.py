@@ -15,7 +15,6 @@ predicted edge, one design for all spokes). docs/vision.md derives both.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -192,9 +191,10 @@ def edges_by_area(spokes: Spokes, end_samples: int = 3) -> EdgeEstimates:
 
     With q(t) the profile scaled so the inner end is 0 and the outer end 1, an ideal step at t0
     has sum(q) dt = t_end - t0 (+ dt / 2); any blur symmetric about t0 leaves this unchanged.
-    The edge width ``sigma_px`` is sqrt(pi) sum(q (1 - q)) dt, the Gaussian's sigma for a
-    Gaussian-blurred step (a continuous estimate, close enough for the model pass's width
-    iteration to start from).
+    The edge width ``sigma_px`` is half the length of the profile between q = 0.16 and 0.84
+    (the Gaussian's +-1 sigma): coarse, but enough to size the next pass's windows. (A
+    continuous sqrt(pi) sum q (1 - q) dt is biased low by the noise at low contrast, -var(q)
+    per sample: 0.4 px at contrast 20, which the model pass's width correction did not undo.)
     Samples must be equally spaced.
     """
     p = spokes.profiles
@@ -209,10 +209,11 @@ def edges_by_area(spokes: Spokes, end_samples: int = 3) -> EdgeEstimates:
         # a flat profile (outside the frame: replicated border) has no contrast and no edge;
         # its radius is NaN or infinite, and no sample counts for its width
         radius = (float(r[-1]) + 0.5 * dt) - (total - m * inner) * dt / contrast
-        # q the profile scaled from 0 (inner) to 1 (outer): for a Gaussian-blurred step
-        # sum q (1 - q) dt = sigma / sqrt(pi), whatever the edge's position in the window
-        q = (p - inner[:, None].astype(np.float32)) * (1.0 / contrast).astype(np.float32)[:, None]
-        sigma = (math.sqrt(math.pi) * dt) * np.einsum("ij,ij->i", q, 1.0 - q, dtype=np.float64)
+    mid = (inner + 0.5 * contrast).astype(np.float32)
+    half = (0.34 * np.abs(contrast)).astype(np.float32)
+    # samples with |q - 0.5| < 0.34, q the profile scaled from 0 (inner) to 1 (outer)
+    near = np.abs(p - mid[:, None]) < half[:, None]
+    sigma = (0.5 * dt) * np.count_nonzero(near, axis=1)
     ok = spokes.inside & (radius > r[0]) & (radius < r[-1])  # NaN compares False
     return EdgeEstimates(radius, contrast, sigma, np.zeros(len(p)), ok, inner)
 

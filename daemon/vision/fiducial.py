@@ -148,7 +148,7 @@ def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialR
         last = k >= cfg.refinements - 1
         n = n_final if last else n_early
         half = min(cfg.edge_window_px + cfg.edge_window_sigmas * sigma, _WINDOW_RADIUS_FRACTION * circle.radius_px)
-        out = _model_pass(img, circle, n, half, sigma, rel_step, coarse, cfg, 1)
+        out = _model_pass(img, circle, n, half, sigma, rel_step, coarse, cfg, 2 if k == 0 else 1)
         passes.append(out.record)
         if out.frame_coverage < cfg.min_coverage:
             return miss(
