@@ -505,7 +505,9 @@ per repetition, then the median (range in brackets).
 SECTION_TAIL = """
 What the figures say (100 frames per condition, the run above; the accuracy figures are
 deterministic for the seed, the times are not: the 2-core machine ran at a load average of
-7–12 during this run, so the ms figures are inflated and only the same-run ratios mean much):
+9–17 during this run (other engineers' benchmarks and daemons), so the ms figures are inflated
+several times over and even the same-run ratios to Hough scatter from 0.3 to 2 between
+neighbouring conditions; the speed figures below come from a separate interleaved run):
 - **Failures: none** on any circle condition of either model where at least 55 % of the
   circumference is visible: radius 8–250 px (the coarse region only seeds the fit; the radius
   limits apply to the fitted circle), 20–45 % of the circumference outside the frame, 10–25 %
@@ -514,44 +516,63 @@ deterministic for the seed, the times are not: the 2-core machine ran at a load 
   outside (55–70 % out): refused on every frame, "the mark is mostly outside the frame (30–45 %
   of its edge inside; min_coverage 0.5)". Before this work the independent set's failures were
   13 %, and partial/covered marks were 0.06–0.1 px RMS.
-- **Against each model's own Cramér–Rao bound**: simulated camera 1.02–1.35× on every circle
+- **Against each model's own Cramér–Rao bound**: simulated camera 1.01–1.35× on every circle
   condition ("clean" 1.88× is the 8-bit rounding alone, 0.0008 px); independent model
   1.15–1.45× on every circle condition (target ≤ 1.5×: met); partial 20–40 % 1.18× and
   40–45 % 1.40×, occluded 10–25 % 1.44× (target ≤ 2×: met). The two models agree within
   ~0.2 in the ratio on the conditions they share (noise, blur/defocus, contrast 20, bright,
   uneven light, dust, partial), so nothing here is tuned to one camera.
-- **Overall RMS**: independent model, circles: **0.0059 px** (target ≤ 0.007: met). Simulated
-  camera, circles: 0.0106 px — not met, and no estimator could: "contrast 20" (0.0274 px) and
-  "read noise 10" (0.0161 px) sit at 1.01× and 1.09× of their own bounds (0.027 and 0.015 px);
-  the other ten circle conditions together are 0.0058 px.
-- **Covariance**: e·Σ⁻¹·e 1.54–2.29 on the simulated camera's circles, 1.76–2.55 on the
-  independent model's (bright 2.55 and 12-bit 2.51 just above 2.5; the mean of 100 χ²(2) draws
-  scatters by ±0.2 by itself). A shorter arc gets a larger covariance, and an honest one: the
-  sandwich runs over the used spokes only (partial 40–45 %: 2.24; the unit test
+- **Overall RMS**: independent model: **0.0057 px** over all conditions, 0.0059 px over the
+  circles (target ≤ 0.007: met). Simulated camera, circles: 0.0106 px — not met, and no
+  unbiased estimator could meet it: the twelve circle conditions' own bounds have an RMS of
+  **0.0099 px** (contrast 20: 0.027, read noise 10: 0.015), and those two conditions sit at
+  1.01× and 1.09× of them; the other ten circle conditions together are 0.0058 px.
+- **Covariance**: e·Σ⁻¹·e 1.54–2.28 on the simulated camera's circles, 1.76–2.55 on the
+  independent model's: back-lit 2.55 and 12-bit 2.51 above the target's 2.5 (**not met**;
+  radius 60–200 2.38, radius 200 2.34). The noise part of the covariance is not what is low:
+  40 noisy frames of each of 3 radius-200 scenes scatter by 0.82–0.89 of the reported variance,
+  30 of each of 6 back-lit scenes by 0.73–1.28 (mean 0.91). The excess is a bias that differs
+  from scene to scene, 0.0003–0.0009 px (0.3–0.6 of the centre's SD, which is only 0.0013 px
+  on these large marks): 0.0001–0.0004 px of it on noise-free frames, and part of it the edge
+  estimator's response to a defocus disk's edge, 0.96–0.98 of a shift (docs/vision.md), which
+  leaves 2–4 % of the first pass's 0.01–0.03 px error in the centre. A further model pass when
+  the centre moved by more than 8 of its SDs brought back-lit to 2.24 and 12-bit to 2.42 but
+  ran on 35–90 % of the frames; not kept. A shorter arc gets a larger covariance, and an honest
+  one: the sandwich runs over the used spokes only (partial 40–45 %: 2.24; the unit test
   `test_coverage_and_covariance_grow_with_a_shorter_arc` checks the growth and the scatter).
-- **Crosses**: 1.16–1.19× their bound on the simulated camera, 1.33× on the independent model,
-  a cross with 20–50 % of an arm outside the frame 1.43× (0 failures; profiles leaving the
-  frame are left out, the profiles placed again from the first lines' crossing). A cross with
-  an arm covered by a bright strip (†): 0 failures now (the strip, brighter than the mask and
-  across the whole frame, could outweigh the cross in the automatic polarity and be taken as a
-  bright mark: 12 % were refused; the other polarity is now tried when the first gives no
-  cross), but **not within its target**: 0.0208 px RMS, 7.2× its bound, e·Σ⁻¹·e 5.0. Where
-  the strip's edge passes within ~0.4 arm lengths of the crossing it runs through the other
-  bar's profiles, parallel to that bar, and shifts them all alike; when that bar's profiles
-  misfit 1.5× more than the other's both are measured again with narrow windows (0.071 →
-  0.021 px), which leaves a bias of up to 0.14 px on the worst frames. A bar model that stops
-  at a second edge is what is missing.
-- **Speed — not reached.** Paper-size hole (radius 53 px): 1.24 ms (simulated camera, read
-  noise 2) and 1.30 ms (independent model), about 1.0× HOUGH_GRADIENT's time in the same run
-  (0.86–1.29× over the circle conditions; target ≤ 1.0 ms and ≤ 0.5× Hough). Radius 200 px:
-  1.93 ms, 0.50× Hough (target ≤ 2 ms: met in this run; ≤ 0.5× Hough: at the limit);
-  radius 230–250: 1.96 ms, 0.36×. Crosses 2.1–2.3 ms on the simulated camera, 4–8 ms on the
-  independent model's slightly rotated crosses (Hough finds no circle there and returns early,
-  so its ratio means nothing). The robustness costs about 20 %: on 100 simulated-camera
-  frames (radius 53 px), the fastest of 6 alternating runs of the code before this work and of
-  this code took 1.23 and 1.47 ms under the same load (0.90–0.97 ms before on the idle machine;
-  mostly the wider windows: 39 samples per spoke instead of 27). HoughCircles is ~100× less
-  accurate on every condition and fails on low contrast, heavy noise and large radii.
+- **Crosses**: 1.15–1.19× their bound on the simulated camera, 1.33× on the independent model,
+  a cross with 20–50 % of an arm outside the frame 1.43× (0 failures). A cross with an arm
+  covered by a bright strip: **0.0051 px RMS, 1.78× its bound, e·Σ⁻¹·e 1.90** (was 0.0208 px,
+  7.2×, 5.0; target ≤ 2× for a covered mark: met, ≤ 1.5×: not). What fixed it: each bar's
+  profiles are linearised about a robust line through their centres instead of one median
+  offset (a first pass pulled by the covered arm gave a guess line with the wrong slope, and
+  the profiles far along the bar, linearised a pixel from it, bowed by up to 0.24 px); the
+  windows stop short of a cover's edge found in a bar's median profile (where it runs parallel
+  to the other bar, 9–20 px beyond its edge, through all its profiles); and profiles beside a
+  covered stretch are left out. The worst frame is now 0.017 px off (was 0.144).
+- **Speed — not reached, and not changed by this work.** Interleaved in one process
+  (`bench/vision_speed.py --before 160c0b9 "sim:read noise 2" "model:R 53 (paper's hole)"
+  "model:R 200"`: 40 frames × 5 repetitions; the vision code before this work, this code and
+  HOUGH_GRADIENT on the same frames, the order of the first two alternated; load average
+  9–10): this code / the code before, per frame, median: 0.91 (simulated camera, read noise 2),
+  1.01 (independent model, radius 53), 1.04 (radius 200) — no gain beyond the noise; this code /
+  Hough: 0.91, 0.88, 0.47. Fastest of the 200 calls (the closest to an idle machine): 1.13 and
+  1.09 ms at radius 53 (Hough 1.16 and 1.22 ms), 1.80 ms at radius 200 (Hough 4.11 ms).
+  Targets ≤ 1.0 ms at radius 53: **not met**; ≤ 2 ms at radius 200: met on the fastest calls;
+  ≥ 2× faster than Hough: **not met** at radius 53 (about 1.1×), met at radius 200 and above.
+  Where the time goes (each stage's function timed alone with `timeit` on one simulated-camera
+  frame, fastest of 1500 calls): coarse search 0.22 ms, seed 0.02, first pass 0.09, model pass
+  0.26–0.30, covariance 0.04 ms; each stage is a few dozen
+  numpy calls of 1–5 µs on arrays of a few thousand values — the calls, not the arithmetic, so
+  halving the time means halving the calls (a compiled kernel for the edge passes, or fewer,
+  fused stages), not trimming work. Tried and dropped because the centre got less precise: a
+  continuous first-pass edge width with one width correction (contrast 20: 0.0274 → 0.0353 px),
+  one width correction with the counted width (contrast 20: 1.01 → 1.04× the bound, defocus 4:
+  1.34 → 1.35×). Kept, without a measurable effect here: the background fit skips its last,
+  unused outlier pass; the noise kernels are cached per whole pixel of radius (128 entries; a
+  miss costs 36–78 µs, on every frame of a varying radius before). Crosses 7–14 ms in this run
+  (Hough finds no circle there and returns early, so its ratio means nothing). HoughCircles is
+  ~100× less accurate on every condition and fails on low contrast, heavy noise and large radii.
 - What the independent model found, and what fixed it: the illumination surface was fitted to
   all blocks but the extreme tenth, so a mark covering a third of the frame pulled it into a
   bowl and flipped the polarity (radius ≥ 180 px: refused); it now starts on the frame's outer
