@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/track.py                   # 300 frames, 5 repetitions
     .venv/bin/python bench/track.py --frames 1000 --move-um 1.4
+    .venv/bin/python bench/track.py --move-um 0.5 --before 160c0b9   # and an earlier tracker
 
 Frames from the simulated camera (default: the paper's mark, read noise 2, blur 1) with the
 stage moved between frames by up to ``--move-um`` per axis (1.4 µm: the largest pulse of
@@ -15,6 +16,7 @@ truth) per axis over all frames, for both.
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import statistics
 import sys
@@ -24,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from daemon.sim import SimulatedStage  # noqa: E402
 from daemon.vision import find_fiducial  # noqa: E402
@@ -37,7 +40,16 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--move-um", type=float, default=1.4)
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--before", help="also time the tracker of this git revision (interleaved, same frames)")
     args = ap.parse_args()
+    before = None
+    if args.before:
+        import tempfile
+
+        from vision_speed import _earlier  # bench/vision_speed.py
+
+        tmp = tempfile.TemporaryDirectory()
+        before = importlib.import_module(_earlier(args.before, Path(tmp.name)).__name__ + ".track")
     cfg = VisionConfig()
     stage = SimulatedStage.from_config(None, seed=args.seed)
     rng = np.random.default_rng(args.seed)
@@ -50,9 +62,11 @@ def main() -> int:
     last0 = find_fiducial(frames[0][0], cfg)
     runs = []
     err_full, err_track, lost = [], [], 0
+    t_before, r_before = [], []
     for rep in range(args.repeats):
         t_full, t_track = [], []
         last = last0
+        last_b = last0
         for img, truth in frames:
             a = time.perf_counter()
             full = find_fiducial(img, cfg)
@@ -61,6 +75,12 @@ def main() -> int:
             c = time.perf_counter()
             t_full.append(b - a)
             t_track.append(c - b)
+            if before is not None:
+                d = time.perf_counter()
+                tb = before.track_circle(img, last_b, before.VisionConfig())
+                t_before.append(time.perf_counter() - d)
+                r_before.append((c - b) / t_before[-1])
+                last_b = tb if tb.found else full
             if rep == 0:
                 err_full.append(np.subtract(full.center_px, truth.center_px))
                 if tr.found:
@@ -84,6 +104,9 @@ def main() -> int:
     print(f"precision, RMS of centre - truth (x, y) px: full {np.sqrt((ef**2).mean(0)).round(4).tolist()}, "
           f"tracked {np.sqrt((et**2).mean(0)).round(4).tolist()}; tracking refused on {lost} of {args.frames} frames "
           f"(then the full search)")
+    if before is not None:
+        print(f"tracker of {args.before}:    median {statistics.median(t_before) * 1e3:.3f} ms per frame; this / that, "
+              f"per frame: median {statistics.median(r_before):.3f}")
     return 0
 
 
