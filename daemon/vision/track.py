@@ -45,6 +45,12 @@ from daemon.vision.result import FiducialResult
 __all__ = ["Tracker", "track_circle"]
 
 
+# The largest move between frames the spokes are sampled for (px, about 2.3 um): a pulse of
+# Table 1 moves the mark up to 1.4 um per axis; a larger move leaves the window and the
+# frame is searched whole.
+_MAX_MOVE_PX = 8.0
+
+
 @dataclass(frozen=True)
 class _Spokes:
     """The tracking spokes for one count and window (cached: only the radius and the centre
@@ -76,7 +82,7 @@ def _geometry(n: int, k: int, step_px: float) -> _Spokes:
 
 
 def _spokes(radius_px: float, cfg: VisionConfig, half_window_px: float) -> _Spokes:
-    n = int(np.clip(round(2 * math.pi * radius_px / cfg.spoke_spacing_px), cfg.min_spokes, cfg.max_spokes))
+    n = min(max(round(2 * math.pi * radius_px / cfg.spoke_spacing_px), cfg.min_spokes), cfg.max_spokes)
     return _geometry(n, math.ceil(half_window_px / cfg.spoke_step_px), float(cfg.spoke_step_px))
 
 
@@ -172,7 +178,7 @@ def _edges(prof: np.ndarray, sp: _Spokes, radius_px: float, sign: float, blur_px
     resid = pw - (a + 0.5 * ab)[:, None] - (0.5 * ab)[:, None] * th
     slope = 1.0 - th * th
     r = r - np.einsum("ij,ij->i", slope, resid) / (np.einsum("ij,ij->i", slope, slope) * ab * (0.5 * 0.851 / s))
-    contrast = float(np.mean(np.abs(ab[ok])))
+    contrast = float(np.abs(ab[ok]).sum()) / n_ok
     return r, ok & np.isfinite(r), contrast
 
 
@@ -191,7 +197,7 @@ def _fit(r: np.ndarray, sp: _Spokes, use: np.ndarray, outlier_sd: float
         rk = np.abs(res[keep])  # the least-squares residuals have mean 0: their median |r| is the MAD
         mad = 1.4826 * float(np.partition(rk, rk.size // 2)[rk.size // 2])
         new = use & (np.abs(res) <= outlier_sd * max(mad, 1e-3))
-        if np.array_equal(new, keep):
+        if not (new ^ keep).any():
             break
         keep = new
         rz = np.where(keep, r, 0.0)
@@ -215,7 +221,9 @@ def track_circle(image: np.ndarray, last: FiducialResult, config: VisionConfig |
     sign = 1.0 if last.polarity != "bright" else -1.0  # dark mark: the profile rises outward
     c = (float(last.center_px[0]), float(last.center_px[1]))
     radius = float(last.radius_px)
-    half = cfg.edge_window_px + cfg.edge_window_sigmas * blur
+    # the samples reach the edge's own window (2 + 3 blur px, plus 3 level samples) beyond a
+    # move of up to _MAX_MOVE_PX, and no further than the full search's window
+    half = min(cfg.edge_window_px + cfg.edge_window_sigmas * blur, 2.0 + 3.0 * blur + 3.0 * cfg.spoke_step_px + _MAX_MOVE_PX)
     with np.errstate(divide="ignore", invalid="ignore"):  # a flat spoke gives NaN: left out
         for _ in range(2):  # a second pass, re-centred, only after a move of more than 3.5 px
             sp = _spokes(radius, cfg, half)
