@@ -192,7 +192,9 @@ def edges_by_area(spokes: Spokes, end_samples: int = 3) -> EdgeEstimates:
     With q(t) the profile scaled so the inner end is 0 and the outer end 1, an ideal step at t0
     has sum(q) dt = t_end - t0 (+ dt / 2); any blur symmetric about t0 leaves this unchanged.
     The edge width ``sigma_px`` is half the length of the profile between q = 0.16 and 0.84
-    (the Gaussian's +-1 sigma): coarse, but enough to size the next pass's windows.
+    (the Gaussian's +-1 sigma): coarse, but enough to size the next pass's windows. (A
+    continuous sqrt(pi) sum q (1 - q) dt is biased low by the noise at low contrast, -var(q)
+    per sample: 0.4 px at contrast 20, which the model pass's width correction did not undo.)
     Samples must be equally spaced.
     """
     p = spokes.profiles
