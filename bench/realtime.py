@@ -75,15 +75,16 @@ def lockstep(targets, config) -> dict[str, list[float]]:
     return out
 
 
-def realtime(targets, record: bool, daemon_config: Path | None = None) -> dict[str, list[float]]:
+def realtime(targets, record: bool, daemon_config: Path | None = None, station: str = "sim1") -> dict[str, list[float]]:
     work = Path(tempfile.mkdtemp(prefix="nanoalign-bench-"))
     save_characteristic_matrix(work / "nanoalign-matrix.json", _matrix())
     sp, dp = free_port(), free_port()
-    stage = spawn_stage(None, sp, seed=1)
-    daemon = spawn_daemon(daemon_config, sp, dp, cwd=work, record=work / "bench.rrd" if record else None)
+    stage = spawn_stage(None, sp, station=station, seed=1)
+    daemon = spawn_daemon(daemon_config, sp, dp, station=station, cwd=work,
+                          record=work / "bench.rrd" if record else None)
     session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}", f"tcp/127.0.0.1:{sp}")))
-    ctl = DaemonClient(session, "sim1")
-    obs = StageClient(session, "sim1", src="bench-observer", subscribe_frames=False, subscribe_truth=True)
+    ctl = DaemonClient(session, station)
+    obs = StageClient(session, station, src="bench-observer", subscribe_frames=False, subscribe_truth=True)
     out: dict[str, list[float]] = {"pulses": [], "ok": [], "err_nm": [], "s": [], "ticks": []}
     try:
         st = ctl.wait_mode(("idle",), 60.0)
@@ -134,12 +135,13 @@ def main() -> None:
     ap.add_argument("--record", action="store_true", help="the daemon records to Rerun meanwhile")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--daemon-config", type=Path, help="daemon TOML for the real-time run (default: defaults)")
+    ap.add_argument("--station", default="sim1", help="station name (unique when others run benchmarks too)")
     args = ap.parse_args()
     config, _ = load_daemon_config(None)
     targets = _targets(args.alignments, args.range_um, args.seed)
     t0 = time.perf_counter()
     base = lockstep(targets, config)
-    rt = realtime(targets, args.record, args.daemon_config.resolve() if args.daemon_config else None)
+    rt = realtime(targets, args.record, args.daemon_config.resolve() if args.daemon_config else None, args.station)
     print(f"{args.alignments} alignments, starts within ±{args.range_um} µm, controller {config.align.controller}, "
           f"tolerance {config.align.tolerance_um * 1e3:.0f} nm, recording {'on' if args.record else 'off'}")
     _summary("lock-step", base)

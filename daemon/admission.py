@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import math
 import threading
+from collections.abc import Callable
 from typing import Any, Protocol
 
 from daemon import paper
@@ -46,6 +47,7 @@ class Admission:
         self._last_id = 0
         self.stopping = False  # a stop arrived: no pulse may leave until the tick has taken it
         self.taken: list[Request] = []  # what the last tick took (the recording keeps it for replay)
+        self.on_queued: Callable[[], None] | None = None  # told of each queued request (the loop's early wake)
 
     def submit(self, op: str, payload: bytes = b"", who: str = "") -> Request:
         """Validate and queue a request, or raise NanoalignError saying why not."""
@@ -58,7 +60,13 @@ class Admission:
                 self._check(req)
             self._last_id = req.id
             self._queue.append(req)
-            return req
+        if self.on_queued is not None:
+            self.on_queued()
+        return req
+
+    def waiting(self) -> bool:
+        """Whether requests wait for the next tick."""
+        return bool(self._queue)
 
     def take(self) -> list[Request]:
         """Every request queued since the last call, in order (the loop's tick)."""

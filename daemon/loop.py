@@ -147,6 +147,7 @@ class Daemon:
         self._timer = Deadlines(config.period_s, clock=ports.clock)
         self.phase_clock = PhaseClock(ports.clock, PhaseBudget(config.realtime.budgets_ms()))
         self.sensing, self.slack = Sensing(config, ports), Slack(config.realtime, None, ports.clock)
+        self.status_pacer, self.wake = StatusPacer(config), Wake(False, config.period_s)
         self.matrix: CharacteristicMatrix | None = ports.calibration.load_matrix()
         self.align_factory = AlignFactory(config, ports.calibration.load_characterization(),
                                           str(ports.calibration.characterization_file))
@@ -390,16 +391,74 @@ def run_loop(d: Daemon, max_ticks: int | None = None) -> None:
     for level, line in zip(applied.levels, applied.lines):
         d._event(level, line)
     d.slack = Slack(d.config.realtime, applied.tid if applied.realtime else None, d.ports.clock)
+    if d.config.realtime.wake_on_arrival and hasattr(d.stage, "on_frame"):
+        d.wake = Wake(True, d.config.period_s, d.ports.clock)
+        d.stage.on_frame, d.admission.on_queued = d.wake.frame, d.wake.request
     d._timer.start()
     d.ports.notifier.ready(f"station {d.config.station}: idle")
     try:
         while not d._stop.is_set() and (max_ticks is None or d._tick < max_ticks):
-            d.tick(d._timer.wait())
+            d.wake.arm(d, d.tick(d.wake.wait(d._timer)))
             d.ports.notifier.watchdog()
             d.slack.run(d._timer.next_s)
     finally:
         if d.config.realtime.gc_in_slack:
             restore_gc()
+
+
+class Wake:
+    """The loop's early wake-up. After a tick of a running procedure that wants the camera and
+    sent no command (it waits for a frame of a pulse's result, or a standstill frame), the next
+    frame's arrival wakes the loop at once instead of at the next deadline; idle, a request does.
+    That tick runs early and the schedule restarts from it (``Deadlines.woken``): a tick that sent
+    a command is always followed by a full period, so commands still leave at most once per
+    period. Its lateness is the time from the arrival to the tick."""
+
+    def __init__(self, enabled: bool, period_s: float, clock: Callable[[], float] = time.monotonic):
+        self.enabled, self.period_s, self._clock = enabled, period_s, clock
+        self._event = threading.Event()
+        self._frames = self._requests = False
+        self._seen_seq = -1
+        self._at_s = 0.0  # when the event was set
+        self.early = 0  # ticks run early
+
+    def frame(self, fr) -> None:
+        """A frame arrived (the stage link's thread)."""
+        if self._frames and fr.seq > self._seen_seq and not self._event.is_set():
+            self._at_s = self._clock()
+            self._event.set()
+
+    def request(self) -> None:
+        """A request was queued (the endpoint's thread)."""
+        if self._requests and not self._event.is_set():
+            self._at_s = self._clock()
+            self._event.set()
+
+    def arm(self, d: Daemon, rec: TickRecord) -> None:
+        """After a tick (the loop's thread): what may wake the next one early."""
+        self._event.clear()
+        if not self.enabled:
+            return
+        proc = d._procedure
+        self._seen_seq = rec.frame_seq if rec.frame_seq is not None else -1
+        self._frames = proc is not None and proc.wants_frame and rec.command is None and d._saving is None
+        self._requests = proc is None
+        fr = d.stage.frame
+        if self._frames and fr is not None and fr.seq > self._seen_seq:
+            self.frame(fr)  # it arrived during the tick
+        elif self._requests and d.admission.waiting():
+            self.request()
+
+    def wait(self, timer: Deadlines) -> float:
+        """Until the next deadline or an early wake-up, whichever first; the tick's lateness (s)."""
+        if self._frames or self._requests:
+            left = timer.next_s - self._clock()
+            if left > 0 and self._event.wait(left):
+                now = self._clock()
+                if now < timer.next_s:
+                    self.early += 1
+                    return timer.woken(now, max(0.0, now - self._at_s))
+        return timer.wait()
 
 
 def sense(d: Daemon, frame, t0: float) -> tuple[FiducialResult | None, VisionRecord | None]:
@@ -428,6 +487,7 @@ class Sensing:
         # the search looked up at each call: a test may replace find_fiducial
         self.tracker = Tracker(config.vision, lambda img, cfg: find_fiducial(img, cfg)) if rt.roi_tracking else None
         self._last_s = -float("inf")
+        self.tracked = False  # the last result came from the tracker (a replay re-runs it the same way)
 
     def due(self, now_s: float, busy: bool) -> bool:
         """Whether a new frame at ``now_s`` gets vision (``busy``: a procedure runs)."""
@@ -440,16 +500,18 @@ class Sensing:
         """Vision on one frame, contained (``locate``); a frame kept for display gets the full
         search, its intermediates in the frame's coordinates."""
         full = self._ports.vision if self._ports is not None else locate
+        self.tracked = False
         if self.tracker is None or keep_intermediates or full is not locate:
             vision, vrec = full(frame, self.vision_config, keep_intermediates)
             if self.tracker is not None:
                 self.tracker.seen(vision)
             return vision, vrec
-        a = time.perf_counter()
+        a, tracked = time.perf_counter(), self.tracker.tracked
         try:
             vision = self.tracker.find(frame.image)
         except Exception as exc:  # an odd frame must not end the process
             vision = FiducialResult(found=False, reason=f"vision error: {type(exc).__name__}: {exc}")
+        self.tracked = self.tracker.tracked > tracked
         return vision, vision_record(frame.seq, vision, (time.perf_counter() - a) * 1e3)
 
 
@@ -459,11 +521,35 @@ def publish(d: Daemon, rec: TickRecord) -> bool:
     try:
         if d.ports.recorder is not None:
             d.ports.recorder.log_tick(rec)
-        if rec.tick % d.config.status_every == 0:
+        if d.status_pacer.due(d, rec.tick):
             d.ports.endpoint.publish_status(encode_status(d.status()))
         return True
     except Exception:
         return False
+
+
+class StatusPacer:
+    """When the status is published: every ``status_every`` ticks while a procedure runs; idle
+    (or in fault) at ``realtime.idle_status_hz``, and at once when something a client waits on
+    changes (mode, fault, result, target, stage liveliness or position, calibration, an event)."""
+
+    def __init__(self, config: DaemonConfig):
+        hz = config.realtime.idle_status_hz
+        self.every = config.status_every
+        self.idle_every = max(self.every, round(1.0 / (hz * config.period_s))) if hz > 0 else self.every
+        self._key: tuple = ()
+        self._last_tick = -(10**9)
+
+    def due(self, d: Daemon, tick: int) -> bool:
+        if tick % self.every:
+            return False
+        st = d.stage.state
+        key = (d.mode, d.fault_reason, d.last_result, d.target_px, bool(d.stage.alive), st.counts if st else None,
+               st.homed if st else None, id(d.matrix), d.align_factory.source)
+        if d._procedure is None and not d._events and key == self._key and tick - self._last_tick < self.idle_every:
+            return False
+        self._key, self._last_tick = key, tick
+        return True
 
 
 def _quietly(fn: Callable[[], Any] | None) -> None:
@@ -540,7 +626,8 @@ def daemon_status(d: Daemon) -> Status:
               "radius_px": v.radius_px if v.found else None} if v else None,
         last_result=d.last_result,
         lateness_ms={"p50": lat["p50"], "p99": lat["p99"], "max": lat["max"]} if lat else None,
-        overruns=d._timer.overruns, counters=dict(d.counters), phases_ms={**phases, "gc": d.slack.summary()},
+        overruns=d._timer.overruns, phases_ms={**phases, "gc": d.slack.summary()},
+        counters={**d.counters, **({"early_ticks": d.wake.early} if d.wake.enabled else {})},
         progress={"pulses": d.progress.pulses, "phase": d.progress.phase,
                   "error_nm": [v * 1e3 for v in e] if (e := mark_error_um(d)) else None}
         if d._procedure is not None else None)
@@ -648,7 +735,8 @@ def replay_inputs(d: Daemon, state, frame, vision) -> dict[str, Any]:
         if state is not None else None,
         stage_alive=bool(d.stage.alive), frame_stamp_ns=frame.stamp_ns if frame is not None else None,
         frame_size_px=(frame.image.shape[1], frame.image.shape[0]) if frame is not None else None,
-        vision_result=vision, decision_image=frame.image if used else None,
+        vision_result=vision, vision_tracked=vision is not None and d.sensing.tracked,
+        decision_image=frame.image if used else None,
         requests=tuple(RequestRecord(r.op, r.id, r.target_px, r.repetitions, r.who) for r in d.admission.taken),
         stage_events=tuple(StageEventRecord(e.seq, e.stamp_ns, e.kind, e.message, e.cmd_seq, getattr(e, "src", ""),
                                             getattr(e, "reason", "")) for e in new),

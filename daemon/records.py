@@ -64,6 +64,7 @@ class StateRecord:
     pulses: int
     fault: str = ""
     owner: str = ""
+    settled_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -135,6 +136,7 @@ class TickRecord:
     frame_stamp_ns: int | None = None  # the newest frame's exposure stamp
     frame_size_px: tuple[int, int] | None = None  # its (width, height)
     vision_result: Any = None  # the daemon.vision.FiducialResult sensed this tick (no intermediates)
+    vision_tracked: bool = False  # that result came from the ROI tracker (around the previous result)
     decision_image: np.ndarray | None = field(default=None, repr=False)  # the frame a decision used
     requests: tuple[RequestRecord, ...] = ()  # taken from the queue this tick
     stage_events: tuple[StageEventRecord, ...] = ()  # arrived since the previous tick

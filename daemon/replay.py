@@ -24,6 +24,7 @@ import contextlib
 import io
 import json
 import tempfile
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -230,10 +231,15 @@ def replay_recording(path: str | Path | Recording, overrides: Mapping[str, Any] 
         link = ReplayLink(static.get("stage_src", ""))
         vdiff: list[tuple[float, bool]] = []
 
+        prev: list[Any] = [None]  # the vision result before this tick's: what the ROI tracker started from
+
         def replay_vision(frame, vcfg, keep):
             result = vision_result(cur.get("vision"))
+            before, prev[0] = prev[0], result
             if vision and cur["tick"] in rec.frames and frame.seq == cur["frame"]["seq"]:
-                rerun, vrec = locate(frame, vcfg, keep)
+                # the same method as when recorded: tracked around the previous result, or the full search
+                rerun, vrec = (track(frame, before, vcfg) if cur.get("tracked") and before is not None
+                               else locate(frame, vcfg, keep))
                 if result is not None:
                     d_px = float(np.hypot(*(np.asarray(rerun.center_px) - np.asarray(result.center_px)))) \
                         if rerun.found and result.found else 0.0
@@ -285,6 +291,17 @@ def replay_recording(path: str | Path | Recording, overrides: Mapping[str, Any] 
         return report
     finally:
         work.close()
+
+
+def track(frame, last, config):
+    """The ROI tracker's measurement of ``frame`` around ``last`` (``daemon.vision.track``), as the
+    daemon's ``Sensing`` makes it: (result, vision record)."""
+    from daemon.loop import vision_record
+    from daemon.vision.track import track_circle
+
+    a = time.perf_counter()
+    out = track_circle(frame.image, last, config)
+    return out, vision_record(frame.seq, out, (time.perf_counter() - a) * 1e3)
 
 
 def _asdict(config: DaemonConfig) -> dict[str, Any]:

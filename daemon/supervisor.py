@@ -63,7 +63,7 @@ class _Sent:
 class Supervisor:
     faults: Faults
     pending: _Sent | None = None
-    confirmed_stamp_ns: int = 0  # the stage state that confirmed the last command
+    confirmed_stamp_ns: int = 0  # since when the state that confirmed the last command shows the stage at rest
     confirmed_at_s: float = float("-inf")  # when the loop saw that confirmation (its clock)
     stalled_pulses: int = 0
     used_frame_seq: int = -1  # the newest frame a decision was taken on
@@ -154,7 +154,7 @@ class Supervisor:
             drop = dropped(p.seq)
             if state.cmd_seq >= p.seq and tuple(state.output_v) == (0.0, 0.0):
                 self.pending = None
-                self.confirmed_stamp_ns, self.confirmed_at_s = state.stamp_ns, now_s
+                self.confirmed_stamp_ns, self.confirmed_at_s = rest_stamp_ns(state), now_s
                 self.rest_counts = tuple(state.counts)  # type: ignore[assignment]
                 confirmed = True
                 stall = self._account_motion(p, tuple(state.counts))
@@ -167,7 +167,7 @@ class Supervisor:
                     why = getattr(drop, "reason", "") or drop.kind
                     return Fault(f"stage refused command {p.seq} ({why}: {drop.message})")
                 self.pending = None
-                self.confirmed_stamp_ns, self.confirmed_at_s = state.stamp_ns, now_s
+                self.confirmed_stamp_ns, self.confirmed_at_s = rest_stamp_ns(state), now_s
                 self.rest_counts = tuple(state.counts)  # type: ignore[assignment]
                 confirmed = True
                 self.warnings.append(f"pulse {p.seq} not executed by the stage ({drop.kind}: {drop.message})")
@@ -197,6 +197,13 @@ class Supervisor:
         else:
             self.stalled_pulses = 0
         return None
+
+
+def rest_stamp_ns(state: Any) -> int:
+    """Since when a confirming ``state`` shows the stage at rest: the moment its output came back
+    to 0 V (``settled_ns``) when the stage says so, else the state's own stamp (later: stricter)."""
+    settled = getattr(state, "settled_ns", 0)
+    return settled if 0 < settled <= state.stamp_ns else state.stamp_ns
 
 
 __all__ = ["Fault", "Faults", "Pending", "Ready", "Supervisor", "Verdict"]

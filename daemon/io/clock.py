@@ -42,3 +42,12 @@ class Deadlines:
             self.overruns += missed
             self.next_s += missed * self.period_s
         return lateness
+
+    def woken(self, now: float, lateness_s: float = 0.0) -> float:
+        """A tick run before its deadline, at ``now``, because what it waits for arrived: the
+        schedule restarts from it (the next deadline one period later); returns ``lateness_s``
+        (how long the wake-up took after the arrival)."""
+        self.last_lateness_s = lateness_s
+        self.ticks += 1
+        self.next_s = now + self.period_s
+        return lateness_s

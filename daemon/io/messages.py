@@ -13,7 +13,7 @@ import json
 import math
 import struct
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
 import numpy as np
@@ -161,6 +161,9 @@ class StageState:
     pulses: int  # pulses (on-time quanta) executed since start
     fault: str = ""  # non-empty: the stage is in a fault state and holds 0 V
     owner: str = ""  # src of the sender holding the stage's lease ("" = none)
+    #: when the output last came back to 0 V (ns, the first such state's stamp; 0 = never driven, or
+    #: a stage that does not say): a frame exposed after it shows the stage at rest
+    settled_ns: int = 0
 
     @property
     def position_um(self) -> tuple[float, float]:
@@ -202,6 +205,7 @@ def decode_state(payload: bytes | str) -> StageState:
         pulses=_int(o, "pulses"),
         fault=fault,
         owner=owner,
+        settled_ns=_int(o, "settled_ns") if "settled_ns" in o else 0,  # optional: older stages do not say
     )
 
 
@@ -495,6 +499,8 @@ def jsonable(value: Any) -> Any:
         return jsonable(value.tolist())
     if isinstance(value, np.generic):
         return jsonable(value.item())
+    if is_dataclass(value) and not isinstance(value, type):
+        return jsonable({f.name: getattr(value, f.name) for f in fields(value)})
     raise TypeError(f"not JSON-encodable: {type(value).__name__}")
 
 
@@ -530,8 +536,13 @@ class Status:
     progress: dict[str, Any] | None = None
 
 
+_STATUS_FIELDS = tuple(Status.__dataclass_fields__)
+
+
 def encode_status(s: Status) -> bytes:
-    return _dump({"v": PROTOCOL_VERSION, "type": "status", **jsonable(asdict(s))})
+    # its fields are plain values and containers: jsonable copies them (asdict's deep copy
+    # cost ~5x the encoding itself, at every tick)
+    return _dump({"v": PROTOCOL_VERSION, "type": "status", **jsonable({k: getattr(s, k) for k in _STATUS_FIELDS})})
 
 
 def decode_status(payload: bytes | str) -> Status:

@@ -75,12 +75,19 @@ class RealtimeConfig:
     gc_min_slack_ms: float = rule(5.0, min=0.0, max=1000.0)
     #: put threads that inherited the loop's real-time policy back to normal every n ticks (0: never)
     demote_every: int = rule(100, min=0, max=1_000_000)
-    #: vision rate when no procedure runs (Hz; 0 = every frame, the default): the status and
-    #: the live view need a few frames a second, not 30 (configs/daemon.toml sets 5)
-    idle_vision_hz: float = rule(0.0, min=0.0, max=1000.0)
+    #: vision rate when no procedure runs (Hz; 0 = every frame): the status and the live view
+    #: need a few frames a second, not 30
+    idle_vision_hz: float = rule(5.0, min=0.0, max=1000.0)
+    #: status publications when no procedure runs (Hz; 0 = every ``status_every`` ticks), and
+    #: at once whenever the mode, the result, the target, the stage or an event changes
+    idle_status_hz: float = rule(5.0, min=0.0, max=1000.0)
+    #: a running procedure that waits for a frame (of a pulse's result) is woken by its arrival, and
+    #: an idle loop by a request, instead of waiting for the next deadline; the schedule restarts
+    #: from that tick (a command still leaves at most once per period)
+    wake_on_arrival: bool = True
     #: once found, measure the mark around the last fit (``daemon.vision.track``; the full-frame
-    #: search only when that loses it); off by default, on in configs/daemon.toml
-    roi_tracking: bool = False
+    #: search only when that loses it)
+    roi_tracking: bool = True
     #: per-phase budgets (ms): a phase over its budget is counted (``phases_ms`` in the status)
     read_budget_ms: float = rule(1.0, gt=0.0, max=1000.0)
     sense_budget_ms: float = rule(5.0, gt=0.0, max=1000.0)

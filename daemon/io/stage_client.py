@@ -105,6 +105,7 @@ class StageClient(StageCommands):
         self.frames_received = 0
         self.frame_latency_s: collections.deque[float] = collections.deque(maxlen=10_000)
         self.alive = False
+        self.on_frame: Callable[[msg.Frame], None] | None = None  # told of each new frame (its thread)
         k = self.keys
         self._pub = session.declare_publisher(k.stage_cmd)
         self._subs = [
@@ -221,6 +222,8 @@ class StageClient(StageCommands):
             self.frames_received += 1
 
         self._store(put)
+        if self.on_frame is not None:
+            self.on_frame(fr)
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         try:

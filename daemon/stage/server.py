@@ -52,6 +52,7 @@ class StageServer:
         self._threads: list[threading.Thread] = []
         self._t0 = time.monotonic()
         self._state_seq = 0
+        self._settled_ns, self._driven_out = 0, False  # when the output last came back to 0 V
         self._frame_seq = 0
         self._reading: MotionReading | None = None
         self._driver_fault = ""
@@ -218,11 +219,16 @@ class StageServer:
         r = self._reading
         rules = self.rules
         self._state_seq += 1
+        stamp_ns = time.time_ns()
+        at_rest = tuple(rules.output_v) == (0.0, 0.0)
+        if at_rest and self._driven_out:
+            self._settled_ns = stamp_ns
+        self._driven_out = not at_rest
         st = msg.StageState(
-            seq=self._state_seq, stamp_ns=time.time_ns(), t_s=time.monotonic() - self._t0, counts=r.counts,
+            seq=self._state_seq, stamp_ns=stamp_ns, t_s=time.monotonic() - self._t0, counts=r.counts,
             um_per_count=self.motion_info.um_per_count, at_min=r.at_min, at_max=r.at_max, homed=r.homed,
             output_v=rules.output_v, cmd_seq=rules.cmd_seq, pulses=rules.pulses, fault=rules.fault,
-            owner=rules.lease.owner,
+            owner=rules.lease.owner, settled_ns=self._settled_ns,
         )
         self._pub_state.put(msg.encode_state(st))
         if self._pub_truth is not None:

@@ -82,7 +82,8 @@ def test_a_vision_exception_is_a_frame_without_a_mark(tmp_path, monkeypatch) -> 
 
     d, link, rec = _daemon(tmp_path)
     monkeypatch.setattr(daemon.loop, "find_fiducial", explode)  # fault injection
-    run_lockstep(d, link, 3)
+    monkeypatch.setattr(d.sensing.tracker, "find", explode)  # the ROI tracker too (on by default)
+    run_lockstep(d, link, 10)  # idle vision runs at 5 Hz: one vision frame in 7 ticks
     st = d.status()
     assert st.mode == "idle" and st.counters["vision_errors"] >= 1
     assert st.mark == {"found": False, "reason": "vision error: FloatingPointError: a bug in vision",
