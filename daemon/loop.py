@@ -521,7 +521,7 @@ def publish(d: Daemon, rec: TickRecord) -> bool:
     try:
         if d.ports.recorder is not None:
             d.ports.recorder.log_tick(rec)
-        if d.status_pacer.due(d, rec.tick):
+        if d.status_pacer.due(d, rec.tick, rec.t_s):
             d.ports.endpoint.publish_status(encode_status(d.status()))
         return True
     except Exception:
@@ -529,26 +529,27 @@ def publish(d: Daemon, rec: TickRecord) -> bool:
 
 
 class StatusPacer:
-    """When the status is published: every ``status_every`` ticks while a procedure runs; idle
-    (or in fault) at ``realtime.idle_status_hz``, and at once when something a client waits on
-    changes (mode, fault, result, target, stage liveliness or position, calibration, an event)."""
+    """When the status is published: at ``realtime.busy_status_hz`` while a procedure runs, at
+    ``realtime.idle_status_hz`` otherwise (0: every ``status_every`` ticks), and at once when
+    something a client waits on changes (mode, fault, result, target, stage liveliness, homing,
+    calibration, an event; idle also the encoder counts: someone moving the stage)."""
 
     def __init__(self, config: DaemonConfig):
-        hz = config.realtime.idle_status_hz
+        rt = config.realtime
         self.every = config.status_every
-        self.idle_every = max(self.every, round(1.0 / (hz * config.period_s))) if hz > 0 else self.every
+        self.idle_s, self.busy_s = (1.0 / hz - 1e-4 if hz > 0 else 0.0 for hz in (rt.idle_status_hz, rt.busy_status_hz))
         self._key: tuple = ()
-        self._last_tick = -(10**9)
+        self._last_s = -float("inf")
 
-    def due(self, d: Daemon, tick: int) -> bool:
+    def due(self, d: Daemon, tick: int, now_s: float) -> bool:
         if tick % self.every:
             return False
-        st = d.stage.state
-        key = (d.mode, d.fault_reason, d.last_result, d.target_px, bool(d.stage.alive), st.counts if st else None,
-               st.homed if st else None, id(d.matrix), d.align_factory.source)
-        if d._procedure is None and not d._events and key == self._key and tick - self._last_tick < self.idle_every:
+        st, busy = d.stage.state, d._procedure is not None
+        key = (d.mode, d.fault_reason, d.last_result, d.target_px, bool(d.stage.alive),
+               st.counts if st and not busy else None, st.homed if st else None, id(d.matrix), d.align_factory.source)
+        if not d._events and key == self._key and now_s - self._last_s < (self.busy_s if busy else self.idle_s):
             return False
-        self._key, self._last_tick = key, tick
+        self._key, self._last_s = key, now_s
         return True
 
 
@@ -694,8 +695,15 @@ def mark_error_um(d: Daemon) -> tuple[float, float] | None:
     v = d.mark
     if v is None or not v.found or d.matrix is None or d.target_px is None:
         return None
+    key = (v, d.target_px, d.matrix)  # asked twice a tick (record, status), changes with a new mark
+    if _ERROR_CACHE[0] is not None and all(a is b for a, b in zip(_ERROR_CACHE[0], key)):
+        return _ERROR_CACHE[1]
     e = d.matrix.stage_from_image(np.asarray(d.target_px) - np.asarray(v.center_px))
-    return (float(e[0]), float(e[1]))
+    _ERROR_CACHE[:] = [key, (float(e[0]), float(e[1]))]
+    return _ERROR_CACHE[1]
+
+
+_ERROR_CACHE: list[Any] = [None, None]  # (mark, target, matrix) -> mark_error_um
 
 
 def tick_record(d: Daemon, t0, lateness_s, state, frame, vision, vrec, crec) -> TickRecord:

@@ -539,10 +539,25 @@ class Status:
 _STATUS_FIELDS = tuple(Status.__dataclass_fields__)
 
 
+def _plain_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if is_dataclass(value) and not isinstance(value, type):
+        return {f.name: getattr(value, f.name) for f in fields(value)}
+    raise TypeError(f"not JSON-encodable: {type(value).__name__}")
+
+
 def encode_status(s: Status) -> bytes:
-    # its fields are plain values and containers: jsonable copies them (asdict's deep copy
-    # cost ~5x the encoding itself, at every tick)
-    return _dump({"v": PROTOCOL_VERSION, "type": "status", **jsonable({k: getattr(s, k) for k in _STATUS_FIELDS})})
+    """The status as JSON, at every tick: its fields straight to the C encoder (asdict's deep
+    copy and a Python walk cost ~5x the encoding itself); only a status holding a non-finite
+    number (which becomes null) takes the walk through ``jsonable``."""
+    doc = {"v": PROTOCOL_VERSION, "type": "status", **{k: getattr(s, k) for k in _STATUS_FIELDS}}
+    try:
+        return json.dumps(doc, separators=(",", ":"), allow_nan=False, default=_plain_default).encode()
+    except ValueError:  # NaN or infinity somewhere: null, as in every message
+        return _dump(jsonable(doc))
 
 
 def decode_status(payload: bytes | str) -> Status:

@@ -81,6 +81,8 @@ class RealtimeConfig:
     #: status publications when no procedure runs (Hz; 0 = every ``status_every`` ticks), and
     #: at once whenever the mode, the result, the target, the stage or an event changes
     idle_status_hz: float = rule(5.0, min=0.0, max=1000.0)
+    #: the same while a procedure runs (its progress)
+    busy_status_hz: float = rule(10.0, min=0.0, max=1000.0)
     #: a running procedure that waits for a frame (of a pulse's result) is woken by its arrival, and
     #: an idle loop by a request, instead of waiting for the next deadline; the schedule restarts
     #: from that tick (a command still leaves at most once per period)
