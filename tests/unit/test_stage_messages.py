@@ -35,3 +35,13 @@ def test_fresh_src_is_unique_per_client_and_a_valid_key_chunk() -> None:
     assert m.valid_owner(long) and len(long) <= 64
     assert StationKeys("sim1").stage_owner(a) == f"nanoalign/sim1/stage/owner/{a}"
     assert m.owner_text("d-1", 1_765_000_000_123_000_000) == "d-1 since 2025-12-06T05:46:40.123Z"
+
+
+def test_the_state_says_when_the_output_came_back_to_0_v_and_older_stages_need_not() -> None:
+    s = m.StageState(seq=1, stamp_ns=20, t_s=0.1, counts=(1, 2), um_per_count=0.02, at_min=(False, False),
+                     at_max=(False, False), homed=False, output_v=(0.0, 0.0), cmd_seq=3, pulses=1, settled_ns=15)
+    assert m.decode_state(m.encode_state(s)) == s
+    old = m.encode_state(s).replace(b',"settled_ns":15', b"")
+    assert b"settled_ns" not in old and m.decode_state(old).settled_ns == 0
+    with pytest.raises(ProtocolError, match="settled_ns"):
+        m.decode_state(m.encode_state(s).replace(b'"settled_ns":15', b'"settled_ns":-1'))

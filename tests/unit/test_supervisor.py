@@ -122,3 +122,28 @@ def test_a_frame_is_evidence_once_and_only_after_the_confirming_state() -> None:
     assert sup.evidence(F(2, 110), "v") == "v"
     assert sup.evidence(F(2, 110), "v") is None  # used once
     assert sup.evidence(F(3, 120), None) is None
+
+
+def test_evidence_counts_from_when_the_stage_came_to_rest_when_it_says_so() -> None:
+    """A state's ``settled_ns`` (its output back at 0 V) is the pulse's end: a frame exposed after
+    it and before the confirming state (read a tick later) is evidence; without it, the
+    confirming state's own stamp is (stricter)."""
+    @dataclass(frozen=True)
+    class Settled(State):
+        settled_ns: int = 0
+
+    @dataclass
+    class F:
+        seq: int
+        stamp_ns: int
+
+    for settled, first_ok in ((10 * NS - 20_000_000, True), (0, False)):
+        sup = Supervisor(FaultConfig())
+        sup.sent(5, 9.9, (0, 0), moves=True)
+        assert _check(sup, Settled(cmd_seq=5, counts=(3, 0), settled_ns=settled)) == Ready(confirmed=True)
+        assert (sup.evidence(F(1, 10 * NS - 10_000_000), "v") == "v") is first_ok
+        assert sup.evidence(F(2, 10 * NS + 1), "v") == "v"  # after the confirming state: always
+    sup = Supervisor(FaultConfig())
+    sup.sent(6, 9.9, (0, 0), moves=True)
+    _check(sup, Settled(cmd_seq=6, settled_ns=11 * NS))  # a settled stamp after the state's own: not believed
+    assert sup.confirmed_stamp_ns == 10 * NS
