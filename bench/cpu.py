@@ -11,10 +11,10 @@ their names. CPU per alignment = CPU over the aligning interval / alignments in 
 Arms (``--arms``), in alternation, ``--runs`` times each; medians reported, load average beside:
 
 - ``defaults``: the code's defaults (= configs/daemon.toml);
-- ``plain``: vision on every frame with the full search, the status at every tick, no early
-  wake-up (``[realtime] idle_vision_hz = 0, roi_tracking = false, idle_status_hz = 0,
-  busy_status_hz = 0, wake_on_arrival = false``): the baseline of the same run;
-- ``nowake``: the defaults without the early wake-up on a frame's arrival.
+- ``plain`` (``bench/daemon-plain.toml``): vision on every frame with the full search, the status
+  at every tick, no early wake-up: the work the daemon did before, the baseline of the same run;
+- ``nowake`` (``bench/daemon-nowake.toml``): the defaults without the early wake-up on a frame's
+  arrival.
 
     python bench/cpu.py --runs 3 --idle-seconds 30 --align-seconds 30 [--record]
 """
@@ -45,12 +45,8 @@ from daemon.io.zenoh_session import free_port, open_session  # noqa: E402
 A = np.asarray(paper.TABLE4_CASE_I)
 CENTRE = np.array([383.5, 246.5])
 TCK = os.sysconf("SC_CLK_TCK")
-ARMS = {
-    "defaults": "",
-    "plain": "[realtime]\nidle_vision_hz = 0.0\nroi_tracking = false\nidle_status_hz = 0.0\nbusy_status_hz = 0.0\n"
-             "wake_on_arrival = false\n",
-    "nowake": "[realtime]\nwake_on_arrival = false\n",
-}
+BENCH = Path(__file__).resolve().parent
+ARMS = {"defaults": None, "plain": BENCH / "daemon-plain.toml", "nowake": BENCH / "daemon-nowake.toml"}
 
 
 def threads(pid: int) -> dict[tuple[str, int], float]:
@@ -82,7 +78,7 @@ def run(arm: str, idle_s: float, align_s: float, record: bool, seed: int, statio
     work = Path(tempfile.mkdtemp(prefix=f"nanoalign-cpu-{arm}-"))
     moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0], [5.0, 5.0], [-5.0, 5.0]])
     save_characteristic_matrix(work / "nanoalign-matrix.json", identify_characteristic_matrix(moves, moves @ A.T))
-    (work / "daemon.toml").write_text(ARMS[arm])
+    (work / "daemon.toml").write_text(ARMS[arm].read_text() if ARMS[arm] else "")
     sp, dp = free_port(), free_port()
     stage = spawn_stage(None, sp, station=station, seed=seed)
     daemon = spawn_daemon(work / "daemon.toml", sp, dp, station=station, cwd=work,
