@@ -7,13 +7,15 @@ in this process (same stepper, controller and vision, no clock, no network), so 
 real time (frames arriving at 30 Hz against a 30 ms tick, a pulse confirmed only by a later
 stage state) is a ratio, not an absolute.
 
-    python bench/realtime.py [--alignments 20] [--range-um 0.5] [--record]
+    python bench/realtime.py [--alignments 20] [--range-um 0.5] [--record] [--daemon-config F]
+                             [--station NAME] [--stage-priority 40]
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -75,11 +77,16 @@ def lockstep(targets, config) -> dict[str, list[float]]:
     return out
 
 
-def realtime(targets, record: bool, daemon_config: Path | None = None, station: str = "sim1") -> dict[str, list[float]]:
+def realtime(targets, record: bool, daemon_config: Path | None = None, station: str = "sim1",
+             stage_priority: int = 0) -> dict[str, list[float]]:
     work = Path(tempfile.mkdtemp(prefix="nanoalign-bench-"))
     save_characteristic_matrix(work / "nanoalign-matrix.json", _matrix())
     sp, dp = free_port(), free_port()
     stage = spawn_stage(None, sp, station=station, seed=1)
+    if stage_priority:
+        # the stage process stands in for hardware, which other work on the machine does not slow down
+        subprocess.run(["chrt", "-a", "-f", "-p", str(stage_priority), str(stage.pid)], check=False,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     daemon = spawn_daemon(daemon_config, sp, dp, station=station, cwd=work,
                           record=work / "bench.rrd" if record else None)
     session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}", f"tcp/127.0.0.1:{sp}")))
@@ -109,6 +116,11 @@ def realtime(targets, record: bool, daemon_config: Path | None = None, station: 
             out["pulses"].append(st["last_result"]["pulses"])
             out["ok"].append(float(np.all(np.abs(e) <= 20.0)))
             out["err_nm"].append(float(np.max(np.abs(e))))
+            if not out["ok"][-1]:  # claimed aligned, truly not: say which, with what it reported
+                r = st["last_result"]
+                out.setdefault("misses", []).append(
+                    f"alignment {len(out['ok'])} (request {r.get('request')}): true error {e[0]:+.1f}, {e[1]:+.1f} nm; "
+                    f"reported {r.get('residual_nm')} nm after {r.get('pulses')} pulses, tick {st['tick']}")
         out["lateness_p50_ms"] = [st["lateness_ms"]["p50"]]
         out["lateness_p99_ms"] = [st["lateness_ms"]["p99"]]
         out["overruns"] = [st["overruns"]]
@@ -136,18 +148,23 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--daemon-config", type=Path, help="daemon TOML for the real-time run (default: defaults)")
     ap.add_argument("--station", default="sim1", help="station name (unique when others run benchmarks too)")
+    ap.add_argument("--stage-priority", type=int, default=0,
+                    help="run the simulated stage process at SCHED_FIFO this priority (it stands in for hardware)")
     args = ap.parse_args()
     config, _ = load_daemon_config(None)
     targets = _targets(args.alignments, args.range_um, args.seed)
     t0 = time.perf_counter()
     base = lockstep(targets, config)
-    rt = realtime(targets, args.record, args.daemon_config.resolve() if args.daemon_config else None, args.station)
+    rt = realtime(targets, args.record, args.daemon_config.resolve() if args.daemon_config else None, args.station,
+                  args.stage_priority)
     print(f"{args.alignments} alignments, starts within ±{args.range_um} µm, controller {config.align.controller}, "
           f"tolerance {config.align.tolerance_um * 1e3:.0f} nm, recording {'on' if args.record else 'off'}")
     _summary("lock-step", base)
     _summary("real time", rt)
     for why in rt.get("faults", []):
         print(f"  real-time fault: {why}")
+    for line in rt.get("misses", []):
+        print(f"  real-time miss: {line}")
     pr = statistics.median([x for x in rt["pulses"] if x == x]) / statistics.median(base["pulses"])
     print(f"  ratio real-time / lock-step pulses (medians): {pr:.2f}; ticks per alignment median "
           f"{statistics.median(rt['ticks']):.0f}; loop lateness p50 {rt['lateness_p50_ms'][0]:.2f} ms, "
