@@ -68,7 +68,7 @@ def _matrix():
 
 
 LESS_WORK = "idle_vision_hz = 5.0\nroi_tracking = true\n"
-PLAIN = "idle_vision_hz = 0.0\nroi_tracking = false\n"  # the code's defaults: vision on every frame
+PLAIN = "idle_vision_hz = 0.0\nroi_tracking = false\n"  # the former defaults: vision on every frame, full search
 
 
 def daemon_toml(policy: str, extra: str, top: str = "", less_work: bool = True) -> str:
@@ -208,7 +208,7 @@ def main() -> int:
     ap.add_argument("--stage-priority", type=int, default=0,
                     help="run the simulated stage process at SCHED_FIFO this priority (it stands in for hardware)")
     ap.add_argument("--vision-every-frame", action="store_true",
-                    help="the code's defaults: idle vision on every frame, no ROI tracking (the baseline)")
+                    help="the former defaults: idle vision on every frame, no ROI tracking (the baseline)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--extra-toml", default="", help="more [realtime] lines, e.g. 'others_priority = 10'")
     ap.add_argument("--top-toml", default="", help="top-level daemon TOML, e.g. 'switch_interval_s = 0.001'")
