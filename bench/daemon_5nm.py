@@ -65,11 +65,10 @@ def run_arm(controller: str, n: int, seed: int, work: Path) -> dict:
     d = open_daemon(cfg, None, stage=link, recorder=Quiet(), clock=link.clock.now, wall_ns=link.clock.wall_ns)
     start_s = time.perf_counter() - t0
     run_lockstep(d, link, 5)
-    home = np.asarray(d.mark.center_px)
     errors, pulses, ticks, ended = [], [], [], []
     for _ in range(n):
-        move_um = rng.uniform(-0.5, 0.5, 2)
-        target = home + A @ move_um + rng.uniform(-20.0, 20.0, 2)  # a new place, then ±0.5 µm from it
+        # ±0.5 µm from where the mark is (the last alignment's end): a random walk that stays in view
+        target = np.asarray(link.stage.truth().mark_center_px) + A @ rng.uniform(-0.5, 0.5, 2)
         d.submit("align", json.dumps({"target_px": target.tolist()}).encode())
         t_before = d.status().tick
         run_lockstep(d, link, 5000, until=lambda d: d.mode != "aligning" and d.last_result.get("op") == "align")

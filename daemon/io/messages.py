@@ -15,7 +15,7 @@ import json
 import math
 import struct
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -198,6 +198,9 @@ class StageState:
     pulses: int  # pulses (on-time quanta) executed since start
     fault: str = ""  # non-empty: the stage is in a fault state and holds 0 V
     owner: str = ""  # src of the sender holding the stage's lease ("" = none)
+    #: when the output last came back to 0 V (ns, the first such state's stamp; 0 = never driven, or
+    #: a stage that does not say): a frame exposed after it shows the stage at rest
+    settled_ns: int = 0
 
     @property
     def position_um(self) -> tuple[float, float]:
@@ -239,6 +242,7 @@ def decode_state(payload: bytes | str) -> StageState:
         pulses=_int(o, "pulses"),
         fault=fault,
         owner=owner,
+        settled_ns=_int(o, "settled_ns") if "settled_ns" in o else 0,  # optional: older stages do not say
     )
 
 
@@ -580,6 +584,8 @@ def jsonable(value: Any) -> Any:
         return jsonable(value.tolist())
     if isinstance(value, np.generic):
         return jsonable(value.item())
+    if is_dataclass(value) and not isinstance(value, type):
+        return jsonable({f.name: getattr(value, f.name) for f in fields(value)})
     raise TypeError(f"not JSON-encodable: {type(value).__name__}")
 
 
@@ -650,8 +656,28 @@ class Status:
     progress: dict[str, Any] | None = None
 
 
+_STATUS_FIELDS = tuple(Status.__dataclass_fields__)
+
+
+def _plain_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if is_dataclass(value) and not isinstance(value, type):
+        return {f.name: getattr(value, f.name) for f in fields(value)}
+    raise TypeError(f"not JSON-encodable: {type(value).__name__}")
+
+
 def encode_status(s: Status) -> bytes:
-    return _dump({"v": PROTOCOL_VERSION, "type": "status", **jsonable(asdict(s))})
+    """The status as JSON, at every tick: its fields straight to the C encoder (asdict's deep
+    copy and a Python walk cost ~5x the encoding itself); only a status holding a non-finite
+    number (which becomes null) takes the walk through ``jsonable``."""
+    doc = {"v": PROTOCOL_VERSION, "type": "status", **{k: getattr(s, k) for k in _STATUS_FIELDS}}
+    try:
+        return json.dumps(doc, separators=(",", ":"), allow_nan=False, default=_plain_default).encode()
+    except ValueError:  # NaN or infinity somewhere: null, as in every message
+        return _dump(jsonable(doc))
 
 
 def decode_status(payload: bytes | str) -> Status:
