@@ -112,7 +112,7 @@ def test_identify_then_align(station: Station) -> None:
     assert saved["kind"] == "characteristic_matrix"
     req = ctl.request("align", {"target_px": [390.0, 250.0]})
     st = ctl.wait_result(req["request"], 60.0)
-    assert st["mode"] == "idle" and st["last_result"]["success"], st
+    assert st["mode"] == "idle" and st["last_result"]["success"], (st["fault"], st["last_result"])
 
 
 @pytest.mark.parametrize(
@@ -150,9 +150,11 @@ def test_stage_killed_mid_alignment_faults_and_says_so(station: Station) -> None
     assert ctl.wait_mode(("idle",), 10.0)["mode"] == "idle"
     # a new stage process on the same port: free (it knows no key), the daemon claims it again
     station.spawned.append(spawn_stage(station.workdir / "sim.toml", station.stage_port, seed=2))
-    ctl.wait_status(lambda s: s["stage_alive"] and s["counts"] is not None, 60.0, "the new stage")
+    up = ctl.wait_status(lambda s: s["stage_alive"] and s["counts"] is not None, 60.0, "the new stage")
+    # a new stage process may pause in its first second (its threads starting): align once it runs
+    ctl.wait_status(lambda s: s["stage_alive"] and s["tick"] >= up["tick"] + 66, 30.0, "two seconds of the new stage")
     st = ctl.wait_result(ctl.request("align", {"target_px": [390.0, 250.0]})["request"], 60.0)
-    assert st["mode"] == "idle" and st["last_result"]["success"], st
+    assert st["mode"] == "idle" and st["last_result"]["success"], (st["fault"], st["last_result"])
 
 
 @pytest.mark.parametrize("station", [{"stage_toml": "[stage]\nstart_um = [300.0, 0.0]\n"}], indirect=True)
@@ -265,7 +267,7 @@ def test_characterize_over_zenoh_then_align_with_the_measured_steps(station: Sta
             assert abs(row.mean_um - mean) < 6 * sd / np.sqrt(12) + 0.02  # loose: 12 pulses a row
     req = ctl.request("align", {"target_px": [395.0, 240.0]})
     st = ctl.wait_result(req["request"], 60.0)
-    assert st["mode"] == "idle" and st["last_result"]["success"], st
+    assert st["mode"] == "idle" and st["last_result"]["success"], (st["fault"], st["last_result"])
 
 
 def test_station_with_password_authentication(tmp_path: Path) -> None:
