@@ -59,13 +59,15 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="recording.KEY=VALUE")
     ap.add_argument("--csv", type=Path, help="write t_s, rss_mb, recording_mb per sample here")
     ap.add_argument("--workdir", type=Path)
+    ap.add_argument("--station", default="sim1", help="station name (unique on a shared machine)")
     args = ap.parse_args()
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="nanoalign-soak-")).absolute()
     work.mkdir(parents=True, exist_ok=True)
     a = np.asarray(paper.TABLE4_CASE_I)
     moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0], [5.0, 5.0]])
-    save_characteristic_matrix(work / "nanoalign-matrix.json", identify_characteristic_matrix(moves, moves @ a.T))
+    save_characteristic_matrix(work / "nanoalign-matrix.json", identify_characteristic_matrix(moves, moves @ a.T),
+                               {"station": args.station})
     rec_lines = ["[recording]"]
     for kv in args.set:
         key, _, value = kv.partition("=")
@@ -77,9 +79,10 @@ def main() -> None:
     cfg.write_text("\n".join(rec_lines) + "\n")
     rrd = None if args.no_record else work / "rec" / "soak.rrd"
     sp, dp = free_port(), free_port()
-    stage = spawn_stage(None, sp, seed=1)
-    daemon = spawn_daemon(cfg, sp, dp, record=rrd, cwd=work)
-    station = Station.connect("sim1", f"tcp/127.0.0.1:{dp}")
+    stage = spawn_stage(None, sp, station=args.station, seed=1)
+    daemon = spawn_daemon(cfg, sp, dp, station=args.station, record=rrd, cwd=work)
+    print(f"daemon PID {daemon.pid}, stage PID {stage.pid}", flush=True)
+    station = Station.connect(args.station, f"tcp/127.0.0.1:{dp}")
     stop = threading.Event()
     aligns = {"n": 0, "ok": 0}
     samples: list[tuple[float, float, float]] = []

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -143,6 +144,10 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     config = resolve_state_paths(config)
     sys.stdout = _DroppingStream(sys.stdout)  # type: ignore[assignment]
     sys.setswitchinterval(config.switch_interval_s)
+    if os.environ.get("NANOALIGN_MEMWATCH"):  # diagnostics of the process's memory (docs/reliability.md)
+        from daemon.io.memory import watch
+
+        watch(os.environ["NANOALIGN_MEMWATCH"], float(os.environ.get("NANOALIGN_MEMWATCH_S", "60")))
     session = open_session(config.zenoh)
     recorder = None
     try:
