@@ -125,8 +125,13 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="recording.KEY=VALUE")
     ap.add_argument("--station", default="ops-mem")
     ap.add_argument("--csv", type=Path)
+    ap.add_argument("--watch", type=Path, help="daemon.io.memory.watch to this file (object counts, tracemalloc)")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="nanoalign-mem-"))
+    if args.watch:
+        from daemon.io.memory import watch
+
+        watch(args.watch, 60.0)
     t0 = time.monotonic()
     samples: list[tuple[float, dict[str, float]]] = []
     state = {"next_sample": t0, "next_trim": t0 + args.trim_s}

@@ -56,7 +56,7 @@ def main() -> None:
     ap.add_argument("--sample-s", type=float, default=10.0)
     ap.add_argument("--align", action="store_true", help="align to alternating targets all the time")
     ap.add_argument("--no-record", action="store_true")
-    ap.add_argument("--set", action="append", default=[], metavar="recording.KEY=VALUE")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--csv", type=Path, help="write t_s, rss_mb, recording_mb per sample here")
     ap.add_argument("--workdir", type=Path)
     ap.add_argument("--station", default="sim1", help="station name (unique on a shared machine)")
@@ -68,15 +68,15 @@ def main() -> None:
     moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0], [5.0, 5.0]])
     save_characteristic_matrix(work / "nanoalign-matrix.json", identify_characteristic_matrix(moves, moves @ a.T),
                                {"station": args.station})
-    rec_lines = ["[recording]"]
+    sections: dict[str, list[str]] = {"recording": []}
     for kv in args.set:
         key, _, value = kv.partition("=")
         section, _, name = key.partition(".")
-        if section != "recording" or not name:
-            raise SystemExit(f"--set {kv!r}: expected recording.KEY=VALUE")
-        rec_lines.append(f"{name} = {_toml_value(value)}")
+        if not section or not name:
+            raise SystemExit(f"--set {kv!r}: expected SECTION.KEY=VALUE")
+        sections.setdefault(section, []).append(f"{name} = {_toml_value(value)}")
     cfg = work / "daemon.toml"
-    cfg.write_text("\n".join(rec_lines) + "\n")
+    cfg.write_text("".join(f"[{sec}]\n" + "".join(line + "\n" for line in lines) for sec, lines in sections.items()))
     rrd = None if args.no_record else work / "rec" / "soak.rrd"
     sp, dp = free_port(), free_port()
     stage = spawn_stage(None, sp, station=args.station, seed=1)

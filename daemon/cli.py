@@ -144,6 +144,9 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     config = resolve_state_paths(config)
     sys.stdout = _DroppingStream(sys.stdout)  # type: ignore[assignment]
     sys.setswitchinterval(config.switch_interval_s)
+    from daemon.io.memory import set_arena_max
+
+    set_arena_max(config.realtime.malloc_arena_max)  # before Zenoh's and Rerun's threads exist
     if os.environ.get("NANOALIGN_MEMWATCH"):  # diagnostics of the process's memory (docs/reliability.md)
         from daemon.io.memory import watch
 

@@ -29,10 +29,22 @@ def _glibc() -> ctypes.CDLL | None:
             lib = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
             lib.malloc_trim.argtypes = [ctypes.c_size_t]
             lib.malloc_trim.restype = ctypes.c_int
+            lib.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+            lib.mallopt.restype = ctypes.c_int
             _libc = lib
         except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to trim
             _libc = None
     return _libc  # type: ignore[return-value]
+
+
+_M_ARENA_MAX = -8  # mallopt's parameter number (malloc.h)
+
+
+def set_arena_max(n: int) -> bool:
+    """Limit glibc to ``n`` malloc arenas (0: leave glibc's default); before other threads
+    start, or they already have theirs. True when glibc took it."""
+    lib = _glibc()
+    return bool(n) and lib is not None and bool(lib.mallopt(_M_ARENA_MAX, n))
 
 
 def malloc_trim() -> bool:
@@ -142,4 +154,4 @@ class Trimmer:
         return True
 
 
-__all__ = ["Trimmer", "malloc_trim", "regions_mb", "rss_mb", "watch"]
+__all__ = ["Trimmer", "malloc_trim", "regions_mb", "rss_mb", "set_arena_max", "watch"]

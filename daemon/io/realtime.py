@@ -75,6 +75,12 @@ class RealtimeConfig:
     gc_min_slack_ms: float = rule(5.0, min=0.0, max=1000.0)
     #: put threads that inherited the loop's real-time policy back to normal every n ticks (0: never)
     demote_every: int = rule(100, min=0, max=1_000_000)
+    #: glibc malloc arenas (M_ARENA_MAX, set before any other thread starts; 0: glibc's default,
+    #: 8 per core): each thread that allocates under contention gets its own, and memory freed
+    #: in one is never reused by another (docs/reliability.md, the soak)
+    malloc_arena_max: int = rule(0, min=0, max=1024)
+    #: malloc_trim(0) in the slack this often (s; 0: never): the arenas' free pages back to the system
+    malloc_trim_s: float = rule(0.0, min=0.0, max=86400.0)
     #: vision rate when no procedure runs (Hz; 0 = every frame, the default): the status and
     #: the live view need a few frames a second, not 30 (configs/daemon.toml sets 5)
     idle_vision_hz: float = rule(0.0, min=0.0, max=1000.0)
@@ -266,11 +272,17 @@ class Slack:
         self.gc_max_ms = 0.0
         self.demoted = 0
         self._ticks = 0
+        from daemon.io.memory import Trimmer
+
+        self.trimmer = Trimmer(cfg.malloc_trim_s, clock)
 
     def run(self, next_deadline_s: float) -> None:
         self._ticks += 1
         if self.cfg.gc_in_slack:
             self._collect(next_deadline_s)
+        now = self.clock()
+        if (next_deadline_s - now) * 1e3 >= self.cfg.gc_min_slack_ms:
+            self.trimmer.maybe(now)
         if self.loop_tid is not None and self.cfg.demote_every and self._ticks % self.cfg.demote_every == 0:
             self.demoted += demote_inherited(self.loop_tid, self.cfg.others_nice, self.cfg.others_priority)
 
@@ -295,7 +307,8 @@ class Slack:
         g = sorted(self.gc_ms)
         return {"collections_young": self.collections[0], "collections_gen1": self.collections[1],
                 "collections_gen2": self.collections[2], "gc_p50_ms": g[len(g) // 2] if g else 0.0,
-                "gc_max_ms": self.gc_max_ms, "demoted_threads": self.demoted}
+                "gc_max_ms": self.gc_max_ms, "demoted_threads": self.demoted,
+                "malloc_trims": self.trimmer.trims, "malloc_trim_max_ms": round(self.trimmer.max_ms, 3)}
 
 
 # ------------------------------------------------------------------------- the phase budget

@@ -447,7 +447,9 @@ class Recorder:
         """Close the file (footer written), open the next with the run's static data and state."""
         old = self._file
         self._file = None
+        self._replay = self._replay_file = None  # nothing keeps the closed file's stream alive
         self._close_stream(old, 10.0)
+        del old
         self.rotations += 1
         self._open_file()
         self._retain()

@@ -367,6 +367,32 @@ def test_rotation_leaves_complete_files_and_keeps_the_newest(tmp_path, verify_rr
     assert seen == sorted(seen) and seen[-1] == tick - 1
 
 
+def test_rotation_lets_go_of_the_closed_files_stream(tmp_path):
+    """Each closed file's RecordingStream (its sink, batcher and chunk manifest) is freed at the
+    rotation, not kept until the recorder closes: a station rotating every 5 minutes for months
+    holds one file's worth of Rerun state."""
+    import gc
+    import weakref
+
+    rec = Recorder(config(tmp_path, rotate_mb=1e-6, keep_files=0, flush_tick_s=0.05, image_every_n=0,
+                          idle_image_every_n=0), station="t1")
+    rec.log_static(static_record())
+    streams: list[weakref.ref] = []
+    tick = 0
+    for rotations in (1, 2, 3):
+        streams.append(weakref.ref(rec._file))
+        for _ in range(5):
+            rec.log_tick(tick_record(tick, image=False))
+            tick += 1
+        # (the stream of the next file is in place once the rotation's static data is written)
+        _wait_for(lambda n=rotations: rec.rotations >= n and rec._file is not None and rec._file is not streams[-1]())
+    _wait_for(lambda: rec.logged >= tick)  # the newest file has the stream that is kept
+    gc.collect()
+    assert [w() is None for w in streams] == [True, True, True]
+    assert rec.close()
+    assert len(rec.paths) >= 4
+
+
 def test_retention_counts_the_files_of_earlier_runs_of_a_time_template(tmp_path, verify_rrd):
     import os
 

@@ -96,6 +96,27 @@ def test_young_collection_waits_for_slack_and_is_timed() -> None:
             gc.enable()
 
 
+def test_malloc_trim_runs_in_the_slack_at_its_period() -> None:
+    from daemon.io.memory import set_arena_max
+
+    clock = FakeClock()
+    cfg = RealtimeConfig(gc_in_slack=False, gc_min_slack_ms=5.0, demote_every=0, malloc_trim_s=60.0)
+    slack = Slack(cfg, None, clock)
+    slack.run(next_deadline_s=clock.t + 0.010)
+    assert slack.summary()["malloc_trims"] == 0  # not due yet
+    clock.t += 61.0
+    slack.run(next_deadline_s=clock.t + 0.001)  # due, but 1 ms of slack: not now
+    assert slack.summary()["malloc_trims"] == 0
+    slack.run(next_deadline_s=clock.t + 0.010)
+    slack.run(next_deadline_s=clock.t + 0.010)  # once per period
+    assert slack.summary()["malloc_trims"] == 1 and slack.summary()["malloc_trim_max_ms"] >= 0.0
+    never = Slack(RealtimeConfig(demote_every=0), None, clock)  # the default: 0 = never
+    clock.t += 1e5
+    never.run(next_deadline_s=clock.t + 0.010)
+    assert never.summary()["malloc_trims"] == 0
+    assert set_arena_max(0) is False  # 0 leaves glibc's default
+
+
 def test_realtime_config_checks() -> None:
     with pytest.raises(ConfigError, match="others_priority"):
         RealtimeConfig(policy="fifo", priority=20, others_priority=20)
