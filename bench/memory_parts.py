@@ -71,13 +71,14 @@ def run_rerun(args, work: Path, tick_hook) -> None:
             if now >= next_align and d.mode == "idle":
                 t = centre + a @ rng.uniform(-0.5, 0.5, 2)
                 d.submit("align", json.dumps({"target_px": [float(t[0]), float(t[1])]}).encode())
-                next_align = now + 10.0
+                next_align = now + args.align_every_s
             if d.mode == "fault":
                 d.submit("reset")
             link.advance(period)
             d.tick(0.0)
             next_s += period
-            time.sleep(max(0.0, next_s - time.monotonic()))
+            if not args.fast:
+                time.sleep(max(0.0, next_s - time.monotonic()))
     finally:
         d.shutdown()
         if rec is not None:
@@ -124,6 +125,8 @@ def main() -> None:
     ap.add_argument("--no-record", action="store_true", help="rerun part: the same lock-step daemon, no recorder")
     ap.add_argument("--set", action="append", default=[], metavar="recording.KEY=VALUE")
     ap.add_argument("--station", default="ops-mem")
+    ap.add_argument("--align-every-s", type=float, default=10.0, help="rerun part: an alignment this often")
+    ap.add_argument("--fast", action="store_true", help="rerun part: as fast as the loop runs, not at its period")
     ap.add_argument("--csv", type=Path)
     ap.add_argument("--watch", type=Path, help="daemon.io.memory.watch to this file (object counts, tracemalloc)")
     args = ap.parse_args()

@@ -57,8 +57,10 @@ def _matrix(scale: float = 1.0):
 class Station:
     """A stage process and a daemon on free loopback ports, an operator and an observer."""
 
-    def __init__(self, work: Path, record: bool = False, matrix_scale: float = 1.0, seed: int = 1):
+    def __init__(self, work: Path, record: bool = False, matrix_scale: float = 1.0, seed: int = 1,
+                 config: Path | None = None):
         self.work = work
+        self.config = config
         work.mkdir(parents=True, exist_ok=True)
         save_characteristic_matrix(work / "nanoalign-matrix.json", _matrix(matrix_scale), {"station": STATION})
         self.sp, self.dp = free_port(), free_port()
@@ -71,7 +73,7 @@ class Station:
         self.start_daemon()
 
     def start_daemon(self) -> None:
-        self.daemon = spawn_daemon(None, self.sp, self.dp, station=STATION, record=self.record, cwd=self.work)
+        self.daemon = spawn_daemon(self.config, self.sp, self.dp, station=STATION, record=self.record, cwd=self.work)
         self.session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{self.dp}",)))
         self.ctl = DaemonClient(self.session, STATION)
         self.ctl.wait_status(lambda s: s["stage_alive"] and s["target_px"] is not None, 60.0, "the daemon")
@@ -363,9 +365,42 @@ def case_load(work: Path, clients: int, seconds: float) -> dict:
         s.close()
 
 
+SOAK_TOML = """[recording]
+rotate_minutes = 5.0
+keep_files = 6
+"""
+
+
+def _soak_trend(a: np.ndarray, period_s: float, warmup_s: float) -> dict:
+    """RSS growth after the warm-up, three ways: end to end (the last sample against the first),
+    and the lowest (floor) and highest (peak) RSS of the last full rotation period against the
+    first: the recording's memory is a saw-tooth of one period, so the floor and the peak
+    compare like with like."""
+    w = a[a[:, 0] >= warmup_s]
+    k = ((w[:, 0] - warmup_s) // period_s).astype(int)
+    full = [i for i in range(k.max() + 1) if (k == i).sum() >= 0.8 * period_s / 10.0]
+    first, last = (full[0], full[-1]) if full else (0, 0)
+    lo = [w[k == i, 1].min() for i in (first, last)]
+    hi = [w[k == i, 1].max() for i in (first, last)]
+    def pct(b: float, e: float) -> float:
+        return (e - b) / b * 100.0
+
+    mins = (w[-1, 0] - w[0, 0]) / 60.0
+    return {"start": w[0, 1], "end": w[-1, 1], "end_pct": pct(w[0, 1], w[-1, 1]), "floor": lo, "peak": hi,
+            "floor_pct": pct(*lo), "peak_pct": pct(*hi), "periods": (first, last), "minutes": mins,
+            "floor_mb_per_h": (lo[1] - lo[0]) / max((last - first) * period_s / 3600.0, 1e-9)}
+
+
 def case_soak(work: Path, minutes: float, out: Path) -> dict:
-    s = Station(work / "soak", record=True)
+    """Recording on (5-minute files, the newest 6 kept), an alignment every ~10 s, the daemon's
+    RSS (and where it lives, daemon.io.memory.regions_mb) every 10 s."""
+    from daemon.io.memory import regions_mb
+
+    (work / "soak").mkdir(parents=True, exist_ok=True)
+    (work / "soak" / "daemon.toml").write_text(SOAK_TOML)
+    s = Station(work / "soak", record=True, config=work / "soak" / "daemon.toml")
     samples = []
+    kinds = ("heap", "glibc_arenas", "rerun_alloc", "anon_other", "files")
     try:
         t0 = time.monotonic()
         rng = np.random.default_rng(5)
@@ -383,36 +418,50 @@ def case_soak(work: Path, minutes: float, out: Path) -> dict:
             wait_until = time.monotonic() + 10.0
             while time.monotonic() < wait_until:
                 time.sleep(min(1.0, wait_until - time.monotonic()))
-            size = sum(p.stat().st_size for p in s.work.glob("*.rrd"))
-            samples.append((time.monotonic() - t0, s.rss_mb(), size / 1e6))
+            files = list(s.work.glob("*.rrd"))
+            reg = regions_mb(s.daemon.pid)
+            samples.append((time.monotonic() - t0, s.rss_mb(), sum(p.stat().st_size for p in files) / 1e6,
+                            len(files), *(reg.get(k, 0.0) for k in kinds)))
         a = np.asarray(samples)
-        warm = a[a[:, 0] >= min(60.0, a[-1, 0] / 3)]
-        growth = (warm[-1, 1] - warm[0, 1]) / warm[0, 1] * 100 if len(warm) > 1 else float("nan")
-        np.savetxt(out / "reliability-soak.csv", a, delimiter=",", header="t_s,rss_mb,recording_mb", comments="",
-                   fmt="%.1f")
+        gcs = s.ctl.request("status").get("phases_ms", {}).get("gc", {})
+        warmup_s = 300.0 if minutes >= 15 else a[-1, 0] / 3
+        tr = _soak_trend(a, 300.0, warmup_s)
+        np.savetxt(out / "reliability-soak.csv", a, delimiter=",", comments="", fmt="%.1f",
+                   header="t_s,rss_mb,recording_mb,rrd_files," + ",".join(f"{k}_mb" for k in kinds))
         try:
             import matplotlib
 
             matplotlib.use("Agg")
             import matplotlib.pyplot as plt
 
-            fig, ax = plt.subplots(figsize=(7, 3.5))
+            fig, (ax, bx) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, height_ratios=(3, 2))
             ax.plot(a[:, 0] / 60, a[:, 1], label="daemon RSS (MB)")
-            ax2 = ax.twinx()
-            ax2.plot(a[:, 0] / 60, a[:, 2], color="tab:orange", label="recording (MB)")
-            ax.set_xlabel("minutes")
+            ax.axvline(warmup_s / 60, color="0.6", lw=0.8, ls=":")
             ax.set_ylabel("RSS (MB)")
+            ax2 = ax.twinx()
+            ax2.plot(a[:, 0] / 60, a[:, 2], color="tab:orange", label="recording on disk (MB)")
             ax2.set_ylabel("recording (MB)")
-            fig.legend(loc="upper left")
+            fig.legend(loc="upper left", fontsize=8)
+            for i, k in enumerate(kinds):
+                bx.plot(a[:, 0] / 60, a[:, 4 + i], label=k)
+            bx.set_ylabel("RSS by kind (MB)")
+            bx.set_xlabel("minutes")
+            bx.legend(fontsize=7, ncol=5, loc="upper left")
             fig.tight_layout()
             fig.savefig(out / "reliability-soak.png", dpi=100)
         except Exception as exc:  # the figures stand without the plot
             print("plot:", exc)
-        return {"case": f"soak, recording on, an alignment every ~10 s ({minutes:.0f} min)",
-                "ok": growth < 5.0, "detail": f"RSS {a[0, 1]:.0f} -> {a[-1, 1]:.0f} MB ({growth:+.1f} % after warm-up); "
-                                              f"recording {a[-1, 2]:.1f} MB ({a[-1, 2] / (a[-1, 0] / 60):.2f} MB/min); "
-                                              f"{n_align} alignments, {len(faults)} faults"
-                                              + (f" (first: {faults[0]})" if faults else "")}
+        ok = tr["floor_pct"] < 5.0 and tr["peak_pct"] < 5.0 and tr["end_pct"] < 5.0
+        return {"case": f"soak, recording on, an alignment every ~10 s ({minutes:.0f} min)", "ok": ok,
+                "detail": f"RSS after the {warmup_s / 60:.0f}-min warm-up {tr['start']:.0f} -> {tr['end']:.0f} MB "
+                          f"({tr['end_pct']:+.1f} % in {tr['minutes']:.0f} min); floor of the 5-min periods "
+                          f"{tr['floor'][0]:.0f} -> {tr['floor'][1]:.0f} MB ({tr['floor_pct']:+.1f} %, "
+                          f"{tr['floor_mb_per_h']:+.1f} MB/h), peak {tr['peak'][0]:.0f} -> {tr['peak'][1]:.0f} MB "
+                          f"({tr['peak_pct']:+.1f} %); recording {a[-1, 2]:.1f} MB on disk in {int(a[-1, 3])} files "
+                          f"(max {int(a[:, 3].max())}); "
+                          f"{n_align} alignments, {len(faults)} faults" + (f" (first: {faults[0]})" if faults else "")
+                          + f"; malloc_trim {gcs.get('malloc_trims', 0)} times, at most "
+                            f"{gcs.get('malloc_trim_max_ms', 0.0):.1f} ms"}
     finally:
         s.close()
 
@@ -426,7 +475,11 @@ def main() -> int:
     p.add_argument("--soak-min", type=float, default=3.0)
     p.add_argument("--only", help="comma-separated case names (restart,second,foreign,matrix,frozen,storm,fuzz,load,soak)")
     p.add_argument("--write-docs", action="store_true", help="write docs/reliability.md")
+    p.add_argument("--station", default=STATION, help="station name (unique on a shared machine)")
+    p.add_argument("--soak-out", type=Path, default=Path(__file__).resolve().parents[1] / "docs",
+                   help="where the soak writes reliability-soak.csv and .png")
     args = p.parse_args()
+    globals()["STATION"] = args.station
     work = Path(tempfile.mkdtemp(prefix="nanoalign-reliability-"))
     out = Path(__file__).resolve().parents[1] / "bench" / "out"
     out.mkdir(parents=True, exist_ok=True)
@@ -435,7 +488,7 @@ def main() -> int:
         "foreign": lambda: case_foreign(work), "matrix": lambda: case_wrong_matrix(work),
         "frozen": lambda: case_frozen_stage(work), "storm": lambda: case_stop_storm(work, args.storm),
         "fuzz": lambda: case_fuzz(work, args.fuzz), "load": lambda: case_load(work, args.clients, args.load_s),
-        "soak": lambda: case_soak(work, args.soak_min, Path(__file__).resolve().parents[1] / "docs"),
+        "soak": lambda: case_soak(work, args.soak_min, args.soak_out),
     }
     chosen = args.only.split(",") if args.only else list(cases)
     rows = []

@@ -78,9 +78,9 @@ class RealtimeConfig:
     #: glibc malloc arenas (M_ARENA_MAX, set before any other thread starts; 0: glibc's default,
     #: 8 per core): each thread that allocates under contention gets its own, and memory freed
     #: in one is never reused by another (docs/reliability.md, the soak)
-    malloc_arena_max: int = rule(0, min=0, max=1024)
+    malloc_arena_max: int = rule(2, min=0, max=1024)
     #: malloc_trim(0) in the slack this often (s; 0: never): the arenas' free pages back to the system
-    malloc_trim_s: float = rule(0.0, min=0.0, max=86400.0)
+    malloc_trim_s: float = rule(60.0, min=0.0, max=86400.0)
     #: vision rate when no procedure runs (Hz; 0 = every frame, the default): the status and
     #: the live view need a few frames a second, not 30 (configs/daemon.toml sets 5)
     idle_vision_hz: float = rule(0.0, min=0.0, max=1000.0)

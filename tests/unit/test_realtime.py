@@ -110,7 +110,7 @@ def test_malloc_trim_runs_in_the_slack_at_its_period() -> None:
     slack.run(next_deadline_s=clock.t + 0.010)
     slack.run(next_deadline_s=clock.t + 0.010)  # once per period
     assert slack.summary()["malloc_trims"] == 1 and slack.summary()["malloc_trim_max_ms"] >= 0.0
-    never = Slack(RealtimeConfig(demote_every=0), None, clock)  # the default: 0 = never
+    never = Slack(RealtimeConfig(demote_every=0, malloc_trim_s=0.0), None, clock)  # 0 = never
     clock.t += 1e5
     never.run(next_deadline_s=clock.t + 0.010)
     assert never.summary()["malloc_trims"] == 0
