@@ -14,7 +14,9 @@ so the old one-row-per-call recording (~160 chunks a second) grew by ~21 MB per 
 series with two instances (half the chunks, one colour each). ``rotate_mb`` / ``rotate_minutes``
 close the file (with its footer) and open the next, each a complete recording with its static
 data, under the same recording id (open them together and the viewer joins them); only the
-newest ``keep_files`` files this recorder wrote are kept.
+newest ``keep_files`` files this recorder wrote are kept. Nothing keeps a closed file's stream:
+its sink, batcher and manifest are freed at the rotation (the memory a file's stream holds,
+~10-15 MB after 5 minutes of aligning, comes back then: docs/reliability.md, the soak).
 
 Timelines: ``tick`` (sequence), ``time`` (wall clock, from ``stamp_ns``) and ``loop_s`` (time
 since the daemon's first tick, on its monotonic clock).
