@@ -259,6 +259,22 @@ def _check_port_free(bind: str, port: int) -> None:
                           f"another viewer server runs there: choose another port (--serve-rerun PORT)") from exc
 
 
+def release_dropped_streams() -> None:
+    """Free the native side of every Rerun stream that nothing refers to any more.
+
+    Rerun 0.46 keeps a dropped ``RecordingStream`` (its batcher and its thread, and the blueprint
+    stream ``set_sinks`` makes) registered until this sweep, which ``rr.init`` runs and explicit
+    streams never do: without it every rotation left two streams and four threads behind
+    (docs/reliability.md, the soak). It also flushes the live streams (without waiting for them).
+    """
+    import rerun_bindings
+
+    # twice: a file stream's default blueprint is a stream of its own, held by the file stream
+    # until that one is freed, so it is an orphan only at the second sweep
+    rerun_bindings.flush_and_cleanup_orphaned_recordings()
+    rerun_bindings.flush_and_cleanup_orphaned_recordings()
+
+
 def _yield_gil() -> None:
     # The background thread holding the GIL delays the control thread's wake-up (up to the
     # switch interval): release it between pieces of work.
@@ -345,6 +361,7 @@ class Recorder:
         self._mode_seen = "idle"
         self._file: Any = None  # the stream of the file sink (rotated)
         self._live: Any = None  # the stream of the gRPC server (never rotated)
+        self._blueprint_stream: Any = None  # logs the default blueprint for each new sink
         self._thread: threading.Thread | None = None
         # the worker's memory: what it logged last (logged on change only), buffered series
         self._series: dict[str, _Series] = {}
@@ -378,7 +395,7 @@ class Recorder:
                                        server_memory_limit=config.grpc_memory_limit)
             self.grpc_uri = server.uri
             self._live = self._stream()
-            self._live.set_sinks(server, default_blueprint=default_blueprint() if config.blueprint else None)
+            self._set_sinks(self._live, server)
             self._name(self._live)
         if config.path:
             self.paths = self._earlier_files()
@@ -394,6 +411,24 @@ class Recorder:
         # columns. Its flush period is the series' write period: a few chunks per write.
         return rr.RecordingStream(self.app_id, recording_id=self.recording_id,
                                   batcher_config=rr.ChunkBatcherConfig(flush_tick=self.config.flush_tick_s))
+
+    def _set_sinks(self, stream: Any, sink: Any) -> None:
+        """``stream.set_sinks(sink, default_blueprint=...)``, the blueprint logged by one blueprint
+        stream this recorder keeps: Rerun's ``set_sinks`` makes a new blueprint stream per call
+        and never frees it (a stream and two threads per rotated file, docs/reliability.md)."""
+        if not self.config.blueprint:
+            stream.set_sinks(sink)
+            return
+        import rerun_bindings
+
+        if self._blueprint_stream is None:
+            self._blueprint_stream = self._rr.RecordingStream._from_native(rerun_bindings.new_blueprint(
+                application_id=self.app_id, make_default=False, make_thread_default=False, default_enabled=True))
+        bp = self._blueprint_stream
+        bp.set_time("blueprint", sequence=0)
+        default_blueprint().to_blueprint()._log_to_stream(bp)
+        storage = bp.memory_recording().storage  # a fresh memory sink, drained into the new file
+        rerun_bindings.set_sinks([sink], default_blueprint=storage, recording=stream.to_native())
 
     def _name(self, stream: Any) -> None:
         if self.station:
@@ -414,8 +449,7 @@ class Recorder:
         self.path = self._part_path()
         Path(self.path).parent.mkdir(parents=True, exist_ok=True)
         stream = self._stream()
-        stream.set_sinks(rr.FileSink(self.path, write_footer=self.config.write_footer),
-                         default_blueprint=default_blueprint() if self.config.blueprint else None)
+        self._set_sinks(stream, rr.FileSink(self.path, write_footer=self.config.write_footer))
         self._name(stream)
         self._file = stream
         self._file_opened = time.monotonic()
@@ -452,6 +486,7 @@ class Recorder:
         self._replay = self._replay_file = None  # nothing keeps the closed file's stream alive
         self._close_stream(old, 10.0)
         del old
+        release_dropped_streams()
         self.rotations += 1
         self._open_file()
         self._retain()
@@ -610,9 +645,15 @@ class Recorder:
             if self.dropped:
                 _log.warning("recording: %d ticks dropped (queue full at %d)", self.dropped,
                              self.config.queue_max)
-            for s in self._streams:
-                self._close_stream(s, deadline - time.monotonic())
+            self._close_streams(deadline)
+            if not self._thread.is_alive():  # (a worker still in a call keeps its streams)
+                self._file = self._live = self._replay = self._replay_file = self._blueprint_stream = None
+                release_dropped_streams()
             return self._drained
+
+    def _close_streams(self, deadline: float) -> None:
+        for stream in self._streams:
+            self._close_stream(stream, deadline - time.monotonic())
 
     def __enter__(self) -> Recorder:
         return self
@@ -1031,5 +1072,5 @@ class Recorder:
         self._log("calibration/identify/residual_rms_px", rr.Scalars(float(np.sqrt(np.mean(res ** 2)))))
 
 
-__all__ = ["RerunConfig", "Recorder", "default_blueprint", "load_rerun_config", "resolve_path",
+__all__ = ["RerunConfig", "Recorder", "default_blueprint", "load_rerun_config", "release_dropped_streams", "resolve_path",
            "X_COLOR", "Y_COLOR"]

@@ -372,10 +372,16 @@ def test_rotation_lets_go_of_the_closed_files_stream(tmp_path):
     rotation, not kept until the recorder closes: a station rotating every 5 minutes for months
     holds one file's worth of Rerun state."""
     import gc
+    import os
     import weakref
+
+    def stream_threads() -> int:  # each native stream has a thread of this name
+        return sum(Path(f"/proc/self/task/{t}/comm").read_text().strip() == "RecordingStream"
+                   for t in os.listdir("/proc/self/task"))
 
     rec = Recorder(config(tmp_path, rotate_mb=1e-6, keep_files=0, flush_tick_s=0.05, image_every_n=0,
                           idle_image_every_n=0), station="t1")
+    at_start = stream_threads()
     rec.log_static(static_record())
     streams: list[weakref.ref] = []
     tick = 0
@@ -389,7 +395,9 @@ def test_rotation_lets_go_of_the_closed_files_stream(tmp_path):
     _wait_for(lambda: rec.logged >= tick)  # the newest file has the stream that is kept
     gc.collect()
     assert [w() is None for w in streams] == [True, True, True]
+    assert stream_threads() <= at_start  # the native streams went too, not only the Python objects
     assert rec.close()
+    assert stream_threads() <= 1  # the blueprint stream: Rerun never frees one (a leak bounded to one)
     assert len(rec.paths) >= 4
 
 
