@@ -397,7 +397,7 @@ def test_rotation_lets_go_of_the_closed_files_stream(tmp_path):
     assert [w() is None for w in streams] == [True, True, True]
     assert stream_threads() <= at_start  # the native streams went too, not only the Python objects
     assert rec.close()
-    assert stream_threads() <= 1  # the blueprint stream: Rerun never frees one (a leak bounded to one)
+    assert stream_threads() < at_start  # the file stream went (Rerun never frees a blueprint stream: one per recorder)
     assert len(rec.paths) >= 4
 
 
