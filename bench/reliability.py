@@ -519,8 +519,11 @@ def write_docs(rows, args, load0) -> None:
              "", "| case | result | what happened |", "| --- | --- | --- |"]
     for r in rows:
         lines.append(f"| {r['case']} | {'pass' if r['ok'] else '**FAIL**'} | {r['detail']} |")
-    lines += ["", "Soak: `docs/reliability-soak.csv` (t_s, rss_mb, recording_mb) and `docs/reliability-soak.png`.", ""]
-    path.write_text("\n".join(lines) + "\n")
+    # the soak's section (written by hand from the long runs) is kept as it is
+    old = path.read_text() if path.exists() else ""
+    kept = old[old.index("## Soak"):] if "## Soak" in old else (
+        "## Soak\n\n`docs/reliability-soak.csv` (t_s, rss_mb, recording_mb, ...) and `docs/reliability-soak.png`.\n")
+    path.write_text("\n".join(lines) + "\n\n" + kept)
 
 
 if __name__ == "__main__":
