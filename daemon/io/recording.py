@@ -415,7 +415,9 @@ class Recorder:
     def _set_sinks(self, stream: Any, sink: Any) -> None:
         """``stream.set_sinks(sink, default_blueprint=...)``, the blueprint logged by one blueprint
         stream this recorder keeps: Rerun's ``set_sinks`` makes a new blueprint stream per call
-        and never frees it (a stream and two threads per rotated file, docs/reliability.md)."""
+        and never frees it (a stream and two threads per rotated file, docs/reliability.md). This
+        is what ``rerun.sinks.set_sinks`` does inside, through the same functions of rerun-sdk
+        0.46 (pinned), but with one blueprint stream for the recorder's life."""
         if not self.config.blueprint:
             stream.set_sinks(sink)
             return
