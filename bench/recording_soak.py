@@ -56,30 +56,33 @@ def main() -> None:
     ap.add_argument("--sample-s", type=float, default=10.0)
     ap.add_argument("--align", action="store_true", help="align to alternating targets all the time")
     ap.add_argument("--no-record", action="store_true")
-    ap.add_argument("--set", action="append", default=[], metavar="recording.KEY=VALUE")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--csv", type=Path, help="write t_s, rss_mb, recording_mb per sample here")
     ap.add_argument("--workdir", type=Path)
+    ap.add_argument("--station", default="sim1", help="station name (unique on a shared machine)")
     args = ap.parse_args()
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="nanoalign-soak-")).absolute()
     work.mkdir(parents=True, exist_ok=True)
     a = np.asarray(paper.TABLE4_CASE_I)
     moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0], [5.0, 5.0]])
-    save_characteristic_matrix(work / "nanoalign-matrix.json", identify_characteristic_matrix(moves, moves @ a.T))
-    rec_lines = ["[recording]"]
+    save_characteristic_matrix(work / "nanoalign-matrix.json", identify_characteristic_matrix(moves, moves @ a.T),
+                               {"station": args.station})
+    sections: dict[str, list[str]] = {"recording": []}
     for kv in args.set:
         key, _, value = kv.partition("=")
         section, _, name = key.partition(".")
-        if section != "recording" or not name:
-            raise SystemExit(f"--set {kv!r}: expected recording.KEY=VALUE")
-        rec_lines.append(f"{name} = {_toml_value(value)}")
+        if not section or not name:
+            raise SystemExit(f"--set {kv!r}: expected SECTION.KEY=VALUE")
+        sections.setdefault(section, []).append(f"{name} = {_toml_value(value)}")
     cfg = work / "daemon.toml"
-    cfg.write_text("\n".join(rec_lines) + "\n")
+    cfg.write_text("".join(f"[{sec}]\n" + "".join(line + "\n" for line in lines) for sec, lines in sections.items()))
     rrd = None if args.no_record else work / "rec" / "soak.rrd"
     sp, dp = free_port(), free_port()
-    stage = spawn_stage(None, sp, seed=1)
-    daemon = spawn_daemon(cfg, sp, dp, record=rrd, cwd=work)
-    station = Station.connect("sim1", f"tcp/127.0.0.1:{dp}")
+    stage = spawn_stage(None, sp, station=args.station, seed=1)
+    daemon = spawn_daemon(cfg, sp, dp, station=args.station, record=rrd, cwd=work)
+    print(f"daemon PID {daemon.pid}, stage PID {stage.pid}", flush=True)
+    station = Station.connect(args.station, f"tcp/127.0.0.1:{dp}")
     stop = threading.Event()
     aligns = {"n": 0, "ok": 0}
     samples: list[tuple[float, float, float]] = []
