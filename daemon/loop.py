@@ -243,6 +243,9 @@ class Daemon:
             # said once per change, in any mode: an idle station should know its stage is gone
             self._event("info" if alive else "warn", "stage up" if alive else "stage gone (liveliness token withdrawn)")
             self._stage_was_alive = alive
+            if alive:  # a stage (re)gained: its frames and states are awaited from now, not from the last process's
+                self._last_frame_t = self.ports.clock()
+                self._supervisor.stage_up(self.ports.wall_ns(), state)
         return state, frame
 
     def _sense(self, frame, t0: float) -> tuple[FiducialResult | None, VisionRecord | None]:

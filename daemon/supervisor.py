@@ -76,6 +76,11 @@ class Supervisor:
     start_limits: dict[tuple[str, int], int] = field(default_factory=dict)
     stage_t_s: float = float("-inf")  # the stage's own clock in its newest state
     restarted: str = ""  # set when the stage's clock went back (a new stage process); read and cleared by the daemon
+    #: when the stage's liveliness token last appeared (the loop's wall clock, ns; 0: never said) and
+    #: the stamp of the state then in hand: that state, and any older, is the previous stage
+    #: process's (its last words), not evidence about the one now up (``stage_up``)
+    up_since_ns: int = 0
+    held_stamp_ns: int = -1
 
     def sent(self, seq: int, now_s: float, counts: tuple[int, int] | None = None, moves: bool = False) -> None:
         """A command went out: wait for its confirmation before the next decision."""
@@ -157,13 +162,28 @@ class Supervisor:
         """Is the stage there at all (its token, and a state not older than ``stage_timeout_s``)?"""
         if not alive:
             return Fault("stage gone (no liveliness token)")
-        if state is None:
-            return Fault("stage not responding (no state received)")
+        if not self._own(state):  # none yet from the stage process whose token is up: judged from its token
+            if not self.up_since_ns:
+                return Fault("stage not responding (no state received)")
+            age_s = (now_wall_ns - self.up_since_ns) * 1e-9
+            if age_s > self.faults.stage_timeout_s:
+                return Fault(f"stage not responding (no state in the {age_s:.2f} s since its liveliness token "
+                             f"appeared: the stage process is hung or overloaded)")
+            return None
         age_s = (now_wall_ns - state.stamp_ns) * 1e-9
         if age_s > self.faults.stage_timeout_s:
             return Fault(f"stage not responding (no state for {age_s:.2f} s while its liveliness token is "
                          f"still there: the stage process is hung or overloaded)")
         return None
+
+    def stage_up(self, now_wall_ns: int, held: Any) -> None:
+        """The stage's token appeared (a new stage process, or the same one back): ``held``, the
+        state in hand, may be the last one of a dead process; only newer states say it is there."""
+        self.up_since_ns, self.held_stamp_ns = now_wall_ns, held.stamp_ns if held is not None else -1
+
+    def _own(self, state: Any) -> bool:
+        """``state`` comes from the stage process now up (newer than the one held when its token appeared)."""
+        return state is not None and state.stamp_ns > self.held_stamp_ns
 
     def check(self, now_s: float, now_wall_ns: int, state: Any, alive: bool, frame_age_s: float | None,
               dropped: Callable[[int], Any]) -> Verdict:
@@ -176,6 +196,8 @@ class Supervisor:
         gone = self.stage_verdict(now_wall_ns, state, alive)
         if gone is not None:
             return gone
+        if not self._own(state):  # a stage just (re)gained: wait for its first state, decide nothing on the last one's
+            return Pending()
         if frame_age_s is not None and frame_age_s > self.faults.frame_timeout_s:
             age_s = (now_wall_ns - state.stamp_ns) * 1e-9
             if age_s > self.faults.stage_timeout_s / 2:  # states stopped too: the whole process is stuck

@@ -150,9 +150,8 @@ def test_stage_killed_mid_alignment_faults_and_says_so(station: Station) -> None
     assert ctl.wait_mode(("idle",), 10.0)["mode"] == "idle"
     # a new stage process on the same port: free (it knows no key), the daemon claims it again
     station.spawned.append(spawn_stage(station.workdir / "sim.toml", station.stage_port, seed=2))
-    up = ctl.wait_status(lambda s: s["stage_alive"] and s["counts"] is not None, 60.0, "the new stage")
-    # a new stage process may pause in its first second (its threads starting): align once it runs
-    ctl.wait_status(lambda s: s["stage_alive"] and s["tick"] >= up["tick"] + 66, 30.0, "two seconds of the new stage")
+    # at once: the daemon may still hold the dead process's last state and frame when the new token appears
+    ctl.wait_status(lambda s: s["stage_alive"] and s["counts"] is not None, 60.0, "the new stage")
     st = ctl.wait_result(ctl.request("align", {"target_px": [390.0, 250.0]})["request"], 60.0)
     assert st["mode"] == "idle" and st["last_result"]["success"], (st["fault"], st["last_result"])
 

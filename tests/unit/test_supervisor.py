@@ -188,3 +188,13 @@ def test_evidence_counts_from_when_the_stage_came_to_rest_when_it_says_so() -> N
     sup.sent(6, 9.9, (0, 0), moves=True)
     _check(sup, Settled(cmd_seq=6, settled_ns=11 * NS))  # a settled stamp after the state's own: not believed
     assert sup.confirmed_stamp_ns == 10 * NS
+
+
+def test_a_stage_just_regained_is_judged_from_its_token_not_the_last_process_state() -> None:
+    sup = Supervisor(FaultConfig(stage_timeout_s=0.5))
+    old = State(stamp_ns=int(9.0 * NS))
+    sup.stage_up(int(10.0 * NS), old)  # the new process's token appeared; the state in hand is the old one's
+    assert _check(sup, old, now=10.1) == Pending()  # no decision on the dead process's state
+    assert _check(sup, None, now=10.1) == Pending()
+    assert _check(sup, State(stamp_ns=int(10.05 * NS)), now=10.1) == Ready()  # its own state: decide
+    assert "since its liveliness token appeared" in _check(sup, old, now=10.6).reason
