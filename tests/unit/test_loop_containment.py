@@ -47,11 +47,11 @@ class BrokenLink(LockstepLink):
         raise ConnectionError("session closed")
 
 
-def _daemon(tmp_path, seed=1, link_cls=LockstepLink, recorder=None, matrix=True):
+def _daemon(tmp_path, seed=1, link_cls=LockstepLink, recorder=None, matrix=True, sim=None):
     if matrix:
         moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0]])
         save_characteristic_matrix(tmp_path / "m.json", identify_characteristic_matrix(moves, moves @ A.T))
-    link = link_cls(load_sim_config({}), seed=seed)
+    link = link_cls(load_sim_config(sim or {}), seed=seed)
     cfg, _ = load_daemon_config(None, {"calibration": {"matrix_file": str(tmp_path / "m.json"),
                                                        "characterization_file": ""}})
     rec = recorder or Ticks()
@@ -192,13 +192,7 @@ def test_motion_nobody_here_commanded_during_an_alignment_is_a_fault(tmp_path) -
 
 def test_a_travel_limit_faults_and_an_alignment_away_from_it_recovers(tmp_path) -> None:
     """At a limit switch the stage may only be driven off it: reset, then align away, succeeds."""
-    moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0]])
-    save_characteristic_matrix(tmp_path / "m.json", identify_characteristic_matrix(moves, moves @ A.T))
-    link = LockstepLink(load_sim_config({"stage": {"x": {"travel_um": [-0.6, 30.0]}}}), seed=3)
-    cfg, _ = load_daemon_config(None, {"calibration": {"matrix_file": str(tmp_path / "m.json"),
-                                                       "characterization_file": ""}})
-    d = open_daemon(cfg, None, stage=link, recorder=Ticks(), clock=link.clock.now, wall_ns=link.clock.wall_ns)
-    run_lockstep(d, link, 5)
+    d, link, _ = _daemon(tmp_path, seed=3, sim={"stage": {"x": {"travel_um": [-0.6, 30.0]}}})
     cx, cy = d.mark.center_px
     px_per_um = A @ np.array([1.0, 0.0])  # the mark's image motion per µm of x
     toward = (cx - 2.0 * px_per_um[0], cy - 2.0 * px_per_um[1])  # 2 µm of -x: past the -0.6 µm end
