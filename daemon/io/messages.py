@@ -158,7 +158,7 @@ def decode_command(payload: bytes | str, max_on_s: float = 10.0) -> StageCommand
         raise ProtocolError(f"src = {src!r}: expected a string of at most 64 characters")
     mac = o.get("mac", "")
     if not isinstance(mac, str) or len(mac) > 64:
-        raise ProtocolError(f"mac = {str(mac)[:40]!r}: expected a hex string of at most 64 characters")
+        raise ProtocolError(f"mac = {short(mac)}: expected a hex string of at most 64 characters")
     known = {"v", "type", "seq", "op", "vx", "vy", "on_s", "ttl_s", "stamp_ns", "src", "mac"}
     extra = sorted(set(o) - known)
     if extra:
@@ -327,10 +327,10 @@ def decode_claim(payload: bytes | str) -> tuple[str, str]:
     o = _obj(payload, "claim")
     src = o.get("src")
     if not isinstance(src, str) or not valid_owner(src):
-        raise ProtocolError(f"src = {str(src)[:80]!r}: expected 1-64 characters without / * $ ? # @ or spaces")
+        raise ProtocolError(f"src = {short(src, 80)}: expected 1-64 characters without / * $ ? # @ or spaces")
     key = o.get("key")
     if not (isinstance(key, str) and len(key) == LEASE_KEY_HEX and all(c in "0123456789abcdef" for c in key)):
-        raise ProtocolError(f"key = {str(key)[:40]!r}: expected {LEASE_KEY_HEX} lower-case hex digits "
+        raise ProtocolError(f"key = {short(key)}: expected {LEASE_KEY_HEX} lower-case hex digits "
                             "(16 random bytes the claimer signs its commands with)")
     return src, key
 

@@ -101,7 +101,7 @@ class StageRules:
     def owner_text(self) -> str:
         return msg.owner_text(self.lease.owner, self.lease.since_ns)
 
-    def claim(self, src: str, now: float, key: str = "") -> msg.LeaseReply:
+    def claim(self, src: str, now: float, key: str) -> msg.LeaseReply:
         """A claim query: granted when the lease is free, or already ``src``'s under the same key
         (a claim in the owner's name with another key is a forger's, and refused)."""
         lease = self.lease
