@@ -100,6 +100,7 @@ def realtime(targets, record: bool, daemon_config: Path | None = None, station: 
             req = ctl.request("align", {"target_px": list(t)})
             t0, tick0 = time.perf_counter(), st["tick"]
             st = ctl.wait_result(req["request"], 120.0)
+            done_ns = time.time_ns()
             out["s"].append(time.perf_counter() - t0)
             out["ticks"].append(st["tick"] - tick0)
             if st["mode"] == "fault":
@@ -110,9 +111,19 @@ def realtime(targets, record: bool, daemon_config: Path | None = None, station: 
                 ctl.request("reset")
                 st = ctl.wait_mode(("idle",), 10.0, after_tick=st["tick"])
                 continue
+            # the first truth to arrive after the result may be older than it (this process's
+            # callbacks lag on a loaded machine): judge on a frame exposed after the result
             obs.truth.pop("frame", None)
-            tr = obs.wait_for(lambda c: c.truth.get("frame"), 5.0, "truth")
+            first = obs.wait_for(lambda c: c.truth.get("frame"), 5.0, "truth")
+            tr = obs.truth_after("frame", done_ns, 5.0)
             e = np.linalg.solve(A, np.asarray(t) - np.asarray(tr.mark_center_px)) * 1e3
+            out["truth_before_result"] = out.get("truth_before_result", 0) + (first.stamp_ns <= done_ns)
+            e0 = np.linalg.solve(A, np.asarray(t) - np.asarray(first.mark_center_px)) * 1e3
+            if np.max(np.abs(e0 - e)) > 0.05:  # the stage was elsewhere when that frame was exposed
+                out.setdefault("stale_truth", []).append(
+                    f"alignment {len(out['ok']) + 1}: the first truth after the result was exposed "
+                    f"{(done_ns - first.stamp_ns) * 1e-6:.0f} ms before it; judged on it the error would read "
+                    f"{e0[0]:+.1f}, {e0[1]:+.1f} nm, on a later frame {e[0]:+.1f}, {e[1]:+.1f} nm")
             out["pulses"].append(st["last_result"]["pulses"])
             out["ok"].append(float(np.all(np.abs(e) <= 20.0)))
             out["err_nm"].append(float(np.max(np.abs(e))))
@@ -165,6 +176,11 @@ def main() -> None:
         print(f"  real-time fault: {why}")
     for line in rt.get("misses", []):
         print(f"  real-time miss: {line}")
+    stale = rt.get("stale_truth", [])
+    print(f"  the first truth to arrive after a result: exposed before the result {rt.get('truth_before_result', 0)} "
+          f"times, and showed the stage elsewhere than a frame exposed after it {len(stale)} times")
+    for line in stale[:20]:
+        print(f"    {line}")
     pr = statistics.median([x for x in rt["pulses"] if x == x]) / statistics.median(base["pulses"])
     print(f"  ratio real-time / lock-step pulses (medians): {pr:.2f}; ticks per alignment median "
           f"{statistics.median(rt['ticks']):.0f}; loop lateness p50 {rt['lateness_p50_ms'][0]:.2f} ms, "

@@ -32,7 +32,8 @@ from daemon.io.zenoh_session import free_port, open_session
 
 def _true_error_nm(truth_client: StageClient, target_px: tuple[float, float], a: np.ndarray) -> np.ndarray:
     """TRUE remaining stage error (nm): the true mark centre's offset from the target, through A."""
-    t = truth_client.wait_for(lambda c: c.truth.get("frame"), 5.0, "ground truth")
+    # a frame exposed after the alignment ended (the first truth to arrive may be older than it)
+    t = truth_client.truth_after("frame", time.time_ns(), 5.0)
     b = np.asarray(target_px) - np.asarray(t.mark_center_px)
     return np.linalg.solve(a, b) * 1e3
 
@@ -125,8 +126,6 @@ def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, floa
                 ok = False
                 ctl.reset()
                 continue
-            # a frame exposed after the alignment ended
-            truth.truth.pop("frame", None)
             e = _true_error_nm(truth, tgt, a_true)
             inside = bool(np.all(np.abs(e) <= 20.0))
             ok &= inside

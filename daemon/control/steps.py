@@ -155,7 +155,25 @@ class StepModel:
         """(|v|, mean, sd, stall) of one direction, sorted by |v| ascending."""
         return self._sides[positive]
 
+    @cached_property
+    def _scalar_memo(self) -> dict[tuple[float, int], np.ndarray]:
+        # The controllers ask about a handful of voltages, thousands of times: a scalar's answer
+        # is remembered (the model is immutable, so it never goes stale).
+        return {}
+
     def _interp(self, v: float | np.ndarray, column: int) -> np.ndarray:
+        if isinstance(v, (float, int)) and not isinstance(v, bool):
+            key = (float(v), column)
+            hit = self._scalar_memo.get(key)
+            if hit is None:
+                if len(self._scalar_memo) > 4096:  # a caller sweeping voltages: keep it bounded
+                    self._scalar_memo.clear()
+                hit = self._scalar_memo[key] = self._interp_array(v, column)
+                hit.setflags(write=False)
+            return hit
+        return self._interp_array(v, column)
+
+    def _interp_array(self, v: float | np.ndarray, column: int) -> np.ndarray:
         va = _as_array(v)
         out = np.zeros(va.shape)
         for positive in (True, False):

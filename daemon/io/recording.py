@@ -358,6 +358,7 @@ class Recorder:
         self._wake = threading.Event()
         self._abort = False
         self._frames_seen = 0
+        self._since_image = 1 << 30  # new frames since the last recorded image
         self._mode_seen = "idle"
         self._file: Any = None  # the stream of the file sink (rotated)
         self._live: Any = None  # the stream of the gRPC server (never rotated)
@@ -566,9 +567,14 @@ class Recorder:
         if not self.active or self._closed:
             return False
         if record.mode != self._mode_seen:
-            # the first frame after a mode change is always recorded: the end of a procedure
-            # shows where the mark ended up, whatever the image rate
-            self._frames_seen = 0
+            # the first frame after a procedure ends is always recorded: it shows where the mark
+            # ended up, whatever the image rate. The first of a procedure's too, unless an image
+            # was recorded within the procedure's image period: the stage has not moved since
+            # (the daemon would have said so), and back-to-back alignments would else record two
+            # images each, one of them a copy of the last
+            busy = record.mode not in ("idle", "fault")
+            if not busy or self._since_image >= self.config.image_every_n:
+                self._frames_seen = 0
             self._mode_seen = record.mode
         image = None
         if record.image is not None:
@@ -576,7 +582,9 @@ class Recorder:
             # count frames here, so skipped frames are never held in the queue
             if n > 0 and self._frames_seen % n == 0:
                 image = record.image
+                self._since_image = 0
             self._frames_seen += 1
+            self._since_image += 1
         return self._put((record, image), force=False)
 
     def _put(self, item: Any, force: bool) -> bool:

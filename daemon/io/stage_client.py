@@ -270,6 +270,16 @@ class StageClient(StageCommands):
                     raise StageError(f"timed out after {timeout_s} s waiting for {what}")
                 self._cond.wait(left)
 
+    def truth_after(self, source: str, after_ns: int, timeout_s: float = 5.0) -> msg.SimTruth:
+        """The simulator's truth (``source`` "frame" or "state") of a frame exposed, or a state
+        taken, after ``after_ns`` (CLOCK_REALTIME). The newest truth in hand is not enough to judge
+        a result by: on a loaded machine this client's callbacks can lag, and a truth published
+        before the result (before its last pulse) may arrive after it."""
+        def newer(c: "StageClient") -> msg.SimTruth | None:
+            t = c.truth.get(source)
+            return t if t is not None and t.stamp_ns > after_ns else None
+        return self.wait_for(newer, timeout_s, f"the simulator's {source} truth after {after_ns} ns")
+
     def wait_alive(self, timeout_s: float = 10.0) -> None:
         self.wait_for(lambda c: c.alive and c.state is not None, timeout_s, "the stage to come up")
 

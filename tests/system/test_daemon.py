@@ -6,6 +6,7 @@ import json
 import os
 import signal
 import textwrap
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,8 +79,8 @@ def station(tmp_path: Path, request) -> Iterator[Station]:
 
 
 def _true_error_nm(observer: StageClient, target_px) -> np.ndarray:
-    observer.truth.pop("frame", None)
-    t = observer.wait_for(lambda c: c.truth.get("frame"), 5.0, "ground truth")
+    # a frame exposed after the result: the first truth to arrive may be older than it
+    t = observer.truth_after("frame", time.time_ns(), 5.0)
     return np.linalg.solve(A, np.asarray(target_px) - np.asarray(t.mark_center_px)) * 1e3
 
 

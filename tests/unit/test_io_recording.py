@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import socket
 import time
@@ -166,8 +167,9 @@ def test_ticks_round_trip(tmp_path, verify_rrd):
 
     # images at the configured rate, decodable JPEG of the frame's size
     images = rows["camera/image"]
-    # every n-th frame, counted again from the first frame after the mode change at tick 10
-    assert [r["tick"] for r in images] == [*range(0, 10, every), *range(10, n, every)], [r["tick"] for r in images]
+    # every n-th frame; the procedure that starts at tick 10 does not restart the count, since
+    # an image (tick 8) was recorded within its image period
+    assert [r["tick"] for r in images] == [*range(0, n, every)], [r["tick"] for r in images]
     assert rec.images == len(images)
     jpeg = np.frombuffer(bytes(images[0]["EncodedImage:blob"][0]), np.uint8)
     decoded = cv2.imdecode(jpeg, cv2.IMREAD_GRAYSCALE)
@@ -209,6 +211,19 @@ def test_raw_images_and_no_images(tmp_path, verify_rrd):
     off.close()
     rows = read_rows(off.path)
     assert "camera/image" not in rows and len(scalars(rows, "loop/lateness_ms")) == 3
+
+
+def test_a_procedures_end_is_always_imaged_and_its_start_unless_just_imaged(tmp_path, verify_rrd):
+    # idle images every 30th frame, busy every 5th; modes by tick: idle 0-1, aligning 2-3 (an
+    # image at tick 0 is within 5 frames: no new one at 2), idle 4-11 (its end: imaged at 4),
+    # aligning 12-13 (8 frames since the image at 4: imaged at 12), idle 14 (imaged)
+    modes = ["idle"] * 2 + ["aligning"] * 2 + ["idle"] * 8 + ["aligning"] * 2 + ["idle"]
+    rec = Recorder(config(tmp_path, image_every_n=5, idle_image_every_n=30))
+    for i, mode in enumerate(modes):
+        rec.log_tick(dataclasses.replace(tick_record(i), mode=mode))
+    rec.close()
+    verify_rrd(rec.path)
+    assert [r["tick"] for r in read_rows(rec.path)["camera/image"]] == [0, 4, 12, 14]
 
 
 def test_recorder_without_ticks_still_writes_a_valid_file(tmp_path, verify_rrd):
