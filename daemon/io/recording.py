@@ -484,6 +484,8 @@ class Recorder:
 
     def _rotate(self) -> None:
         """Close the file (footer written), open the next with the run's static data and state."""
+        if getattr(self, "_replay", None) is not None:
+            self._replay.flush()  # its ticks belong in the file being closed
         old = self._file
         self._file = None
         self._replay = self._replay_file = None  # nothing keeps the closed file's stream alive
@@ -718,6 +720,8 @@ class Recorder:
         if self._file is None:
             return
         if getattr(self, "_replay_file", None) is not self._file:
+            if getattr(self, "_replay", None) is not None:
+                self._replay.flush()  # normally empty: written with the series before a rotation
             self._replay = ReplayLog(self._file, frames=self.config.decision_frames)
             self._replay_file = self._file
             if item[0] != "static" and self._static is not None:
@@ -725,8 +729,9 @@ class Recorder:
         if item[0] == "static":
             self._replay.write(item[1])
         else:
-            self._at(item[0])
-            self._replay.write(item[0])
+            if self.config.decision_frames and item[0].decision_image is not None:
+                self._at(item[0])  # the frame is logged at once, at the tick's time
+            self._replay.write(item[0], self._loop_s(item[0]))
 
     def _add(self, path: str, r: TickRecord, value: Any) -> None:
         s = self._series.get(path)
@@ -766,6 +771,8 @@ class Recorder:
                 stream.send_columns(path, indexes=indexes, columns=cols)
             self.chunks += 1
             s.ticks, s.stamps, s.loop, s.values = [], [], [], []
+        if getattr(self, "_replay", None) is not None:
+            self._replay.flush()
         _yield_gil()
         if self._cal.dirty:
             self._write_calibration()

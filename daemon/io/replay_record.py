@@ -98,8 +98,12 @@ def encode_frame_png(image: np.ndarray) -> bytes:
 
 
 class ReplayLog:
-    """Logs the replay entities on a recording stream, from the recorder's thread (whose time
-    for the tick is already set). Remembers the last result logged, so it is written on change."""
+    """Logs the replay entities on a recording stream, from the recorder's thread. The static
+    record and the decision frames are logged at once (the frames at the tick's time, already
+    set); the ticks' documents are buffered and written as one chunk by ``flush`` (the recorder
+    flushes with its series, before a rotation and at close): a ``log`` call per tick cost ~0.3 ms
+    of CPU, a column of them a few µs a tick. Remembers the last result logged, so it is
+    written on change."""
 
     def __init__(self, rec: Any, frames: bool = True):
         """``frames``: log the decision frames (PNG, ~200 KB each for a noisy 768x494 frame)."""
@@ -107,18 +111,39 @@ class ReplayLog:
 
         self._rec, self._rr, self._frames = rec, rr, frames
         self._last_result: Any = None
+        self._ticks: list[int] = []
+        self._stamps: list[int] = []
+        self._loop: list[float] = []
+        self._texts: list[str] = []
 
-    def write(self, record: StaticRecord | TickRecord) -> None:
+    def write(self, record: StaticRecord | TickRecord, loop_s: float = 0.0) -> None:
+        """``loop_s``: the tick's time on the recorder's ``loop_s`` timeline."""
         rr = self._rr
         if isinstance(record, StaticRecord):
             self._rec.log(STATIC_PATH, rr.TextDocument(encode_static(record)), static=True)
             return
         changed = record.last_result is not self._last_result
         self._last_result = record.last_result
-        self._rec.log(TICK_PATH, rr.TextDocument(encode_tick(record, last_result=changed)))
+        self._ticks.append(record.tick)
+        self._stamps.append(record.stamp_ns)
+        self._loop.append(loop_s)
+        self._texts.append(encode_tick(record, last_result=changed))
         if self._frames and record.decision_image is not None:
             self._rec.log(FRAME_PATH, rr.EncodedImage(contents=encode_frame_png(record.decision_image),
                                                       media_type="image/png"))
+
+    def flush(self) -> None:
+        """Write the buffered ticks' documents as one chunk."""
+        if not self._ticks:
+            return
+        rr = self._rr
+        ticks, stamps, loop, texts = self._ticks, self._stamps, self._loop, self._texts
+        self._ticks, self._stamps, self._loop, self._texts = [], [], [], []
+        self._rec.send_columns(TICK_PATH, indexes=[
+            rr.TimeColumn("tick", sequence=ticks),
+            rr.TimeColumn("time", timestamp=np.asarray(stamps, dtype="datetime64[ns]")),
+            rr.TimeColumn("loop_s", duration=np.asarray(loop, dtype=np.float64))],
+            columns=rr.TextDocument.columns(text=texts))
 
 
 # ------------------------------------------------------------------------------------ reading
