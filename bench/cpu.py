@@ -14,9 +14,12 @@ Arms (``--arms``), in alternation, ``--runs`` times each; medians reported, load
 - ``plain`` (``bench/daemon-plain.toml``): vision on every frame with the full search, the status
   at every tick, no early wake-up: the work the daemon did before, the baseline of the same run;
 - ``nowake`` (``bench/daemon-nowake.toml``): the defaults without the early wake-up on a frame's
-  arrival.
+  arrival;
+- ``before`` (with ``--before REV``): the daemon of an earlier revision (a git worktree of REV made
+  for the run, removed after) at its defaults, beside the same stage process: the same work by the
+  code before a change, in the same run.
 
-    python bench/cpu.py --runs 3 --idle-seconds 30 --align-seconds 30 [--record]
+    python bench/cpu.py --runs 3 --idle-seconds 30 --align-seconds 30 [--record] [--before REV --arms defaults,before]
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import argparse
 import collections
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -46,6 +50,7 @@ A = np.asarray(paper.TABLE4_CASE_I)
 CENTRE = np.array([383.5, 246.5])
 TCK = os.sysconf("SC_CLK_TCK")
 BENCH = Path(__file__).resolve().parent
+ROOT = BENCH.parent
 ARMS = {"defaults": None, "plain": BENCH / "daemon-plain.toml", "nowake": BENCH / "daemon-nowake.toml"}
 
 
@@ -74,15 +79,17 @@ def load() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
 
-def run(arm: str, idle_s: float, align_s: float, record: bool, seed: int, station: str) -> dict:
+def run(arm: str, idle_s: float, align_s: float, record: bool, seed: int, station: str,
+        before_tree: Path | None = None) -> dict:
     work = Path(tempfile.mkdtemp(prefix=f"nanoalign-cpu-{arm}-"))
     moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0], [5.0, 5.0], [-5.0, 5.0]])
     save_characteristic_matrix(work / "nanoalign-matrix.json", identify_characteristic_matrix(moves, moves @ A.T))
-    (work / "daemon.toml").write_text(ARMS[arm].read_text() if ARMS[arm] else "")
+    (work / "daemon.toml").write_text(ARMS[arm].read_text() if ARMS.get(arm) else "")
     sp, dp = free_port(), free_port()
     stage = spawn_stage(None, sp, station=station, seed=seed)
+    env = {"PYTHONPATH": str(before_tree)} if arm == "before" else None
     daemon = spawn_daemon(work / "daemon.toml", sp, dp, station=station, cwd=work,
-                          record=work / "run.rrd" if record else None)
+                          record=work / "run.rrd" if record else None, env=env)
     session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}",)))
     ctl = DaemonClient(session, station)
     out: dict = {"arm": arm, "load_start": load()}
@@ -132,13 +139,30 @@ def main() -> int:
     ap.add_argument("--record", action="store_true", help="the daemon records (Rerun) meanwhile")
     ap.add_argument("--arms", default="defaults,plain")
     ap.add_argument("--station", default="cpu-bench", help="station name prefix (unique per run)")
+    ap.add_argument("--before", help="git revision whose daemon is the arm 'before'")
     args = ap.parse_args()
+    before_tree = None
+    if "before" in args.arms.split(","):
+        if not args.before:
+            ap.error("the arm 'before' needs --before REV")
+        before_tree = Path(tempfile.mkdtemp(prefix="nanoalign-cpu-before-")) / "tree"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach", str(before_tree), args.before],
+                       check=True)
+    try:
+        return _runs(args, before_tree)
+    finally:
+        if before_tree is not None:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(before_tree)], check=False)
+
+
+def _runs(args: argparse.Namespace, before_tree: Path | None) -> int:
     print(f"# CPU per daemon: {args.runs} runs per arm, idle {args.idle_seconds:.0f} s, aligning "
           f"{args.align_seconds:.0f} s, recording {'on' if args.record else 'off'}; {os.cpu_count()} CPUs")
     results: dict[str, list[dict]] = collections.defaultdict(list)
     for i in range(args.runs):
         for arm in args.arms.split(","):
-            o = run(arm, args.idle_seconds, args.align_seconds, args.record, i + 1, f"{args.station}-{arm}-{i}")
+            o = run(arm, args.idle_seconds, args.align_seconds, args.record, i + 1, f"{args.station}-{arm}-{i}",
+                    before_tree)
             results[arm].append(o)
             line = f"run {i + 1} {arm:9} load {o['load_start']} -> {o['load_end']}"
             if "idle" in o:

@@ -752,6 +752,16 @@ def tick_record(d: Daemon, t0, lateness_s, state, frame, vision, vrec, crec) -> 
         **replay_inputs(d, state, frame, vision))
 
 
+_STATE_FIELDS = tuple(f.name for f in dataclasses.fields(StateRecord))
+_STATE_MEMO: list[Any] = [None, None]  # (the state, its record): ticks outnumber new states when idle
+
+
+def _state_record(state) -> StateRecord:
+    if _STATE_MEMO[0] is not state:
+        _STATE_MEMO[:] = [state, StateRecord(**{name: getattr(state, name) for name in _STATE_FIELDS})]
+    return _STATE_MEMO[1]
+
+
 def replay_inputs(d: Daemon, state, frame, vision) -> dict[str, Any]:
     """The TickRecord fields a replay feeds back (docs/recording.md): the state read, every field;
     the frame's stamp and size; the vision result; the frame a decision was taken on (the
@@ -766,8 +776,7 @@ def replay_inputs(d: Daemon, state, frame, vision) -> dict[str, Any]:
     d._replay_event_seq = max([seen, *(e.seq for e in new)])  # type: ignore[attr-defined]
     used = vision is not None and frame is not None and d._supervisor.used_frame_seq == frame.seq
     return dict(
-        state=StateRecord(**{f.name: getattr(state, f.name) for f in dataclasses.fields(StateRecord)})
-        if state is not None else None,
+        state=_state_record(state) if state is not None else None,
         stage_alive=bool(d.stage.alive), frame_stamp_ns=frame.stamp_ns if frame is not None else None,
         frame_size_px=(frame.image.shape[1], frame.image.shape[0]) if frame is not None else None,
         vision_result=vision, vision_tracked=vision is not None and d.sensing.tracked,

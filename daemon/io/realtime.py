@@ -362,12 +362,11 @@ class PhaseBudget:
             return self._cached
         n = min(self._n, self.window)
         out: dict[str, dict[str, float]] = {}
+        # one call for every phase (a call per phase cost ~2 ms a second)
+        q = np.percentile(self._buf[:, :n], (50, 99), axis=1) if n else np.zeros((2, len(KEYS)))
+        top = self._buf[:, :n].max(axis=1) if n else np.zeros(len(KEYS))
         for k, p in enumerate(KEYS):
-            if n:
-                p50, p99 = np.percentile(self._buf[k, :n], (50, 99))
-                wmax = float(self._buf[k, :n].max())
-            else:
-                p50 = p99 = wmax = 0.0
+            p50, p99, wmax = float(q[0, k]), float(q[1, k]), float(top[k])
             out[p] = {"p50": round(float(p50), 4), "p99": round(float(p99), 4), "max": round(wmax, 4),
                       "max_ever": round(self.max_ms[p], 4), "budget": self.budgets_ms.get(p, math.inf),
                       "over": self.over[p]}
