@@ -21,6 +21,7 @@ Everything here is pure: frozen dataclasses, numbers or numpy arrays in, new obj
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
@@ -36,6 +37,10 @@ __all__ = ["StepModel", "OnlineGainEstimator"]
 
 def _as_array(v: float | np.ndarray) -> np.ndarray:
     return np.asarray(v, dtype=float)
+
+
+def _scalar_or_array(out: float | np.ndarray) -> float | np.ndarray:
+    return out if isinstance(out, float) else float(out) if out.ndim == 0 else out
 
 
 @dataclass(frozen=True)
@@ -156,22 +161,36 @@ class StepModel:
         return self._sides[positive]
 
     @cached_property
-    def _scalar_memo(self) -> dict[tuple[float, int], np.ndarray]:
-        # The controllers ask about a handful of voltages, thousands of times: a scalar's answer
-        # is remembered (the model is immutable, so it never goes stale).
-        return {}
+    def _scalar_sides(self) -> dict[bool, tuple[list[float], list[float], list[float], list[float], bool]]:
+        # the same rows as plain floats, for one voltage at a time (the controllers ask thousands
+        # of times per alignment; numpy's per-call cost is ~100x the arithmetic)
+        out = {}
+        for positive, (mag, m, sd, p) in self._sides.items():
+            out[positive] = (mag.tolist(), m.tolist(), sd.tolist(), p.tolist(), bool(np.all(p > 0)))
+        return out
 
-    def _interp(self, v: float | np.ndarray, column: int) -> np.ndarray:
+    def _interp(self, v: float | np.ndarray, column: int) -> np.ndarray | float:
         if isinstance(v, (float, int)) and not isinstance(v, bool):
-            key = (float(v), column)
-            hit = self._scalar_memo.get(key)
-            if hit is None:
-                if len(self._scalar_memo) > 4096:  # a caller sweeping voltages: keep it bounded
-                    self._scalar_memo.clear()
-                hit = self._scalar_memo[key] = self._interp_array(v, column)
-                hit.setflags(write=False)
-            return hit
+            return self._interp_scalar(float(v), column)
         return self._interp_array(v, column)
+
+    def _interp_scalar(self, v: float, column: int) -> float:
+        """``_interp_array`` for one voltage, with numpy's interpolation formula (the same bits)."""
+        if not v > 0 and not v < 0:  # 0, or NaN (0 on every column, as the array path gives it)
+            return 1.0 if column == 2 and v == 0 else 0.0
+        mag, *cols, all_pos = self._scalar_sides[v > 0]
+        a = abs(v)
+        if a < mag[0]:
+            return 1.0 if column == 2 else 0.0  # dead band
+        log = column == 2 and all_pos
+        col = cols[column]
+        if a >= mag[-1]:
+            y = col[-1] if not log else math.log(col[-1])
+        else:
+            j = bisect.bisect_right(mag, a) - 1
+            y0, y1 = (col[j], col[j + 1]) if not log else (math.log(col[j]), math.log(col[j + 1]))
+            y = (y1 - y0) / (mag[j + 1] - mag[j]) * (a - mag[j]) + y0
+        return math.exp(y) if log else y
 
     def _interp_array(self, v: float | np.ndarray, column: int) -> np.ndarray:
         va = _as_array(v)
@@ -196,23 +215,19 @@ class StepModel:
 
     def mean(self, v: float | np.ndarray) -> np.ndarray | float:
         """Mean step when the axis moves (µm) at drive voltage(s) v; 0 in the dead band."""
-        out = self._interp(v, 0)
-        return float(out) if out.ndim == 0 else out
+        return _scalar_or_array(self._interp(v, 0))
 
     def sd(self, v: float | np.ndarray) -> np.ndarray | float:
         """SD of the step when the axis moves (µm) at v; 0 in the dead band."""
-        out = self._interp(v, 1)
-        return float(out) if out.ndim == 0 else out
+        return _scalar_or_array(self._interp(v, 1))
 
     def stall(self, v: float | np.ndarray) -> np.ndarray | float:
         """Chance that a pulse at v leaves the axis where it is (1 in the dead band)."""
-        out = self._interp(v, 2)
-        return float(out) if out.ndim == 0 else out
+        return _scalar_or_array(self._interp(v, 2))
 
     def expected_step_um(self, v: float | np.ndarray) -> np.ndarray | float:
         """Mean of the whole mixture (stalls included), µm: (1 - p) · mean."""
-        out = (1.0 - self._interp(v, 2)) * self._interp(v, 0)
-        return float(out) if out.ndim == 0 else out
+        return _scalar_or_array((1.0 - self._interp(v, 2)) * self._interp(v, 0))
 
     def step_variance_um2(self, v: float | np.ndarray) -> np.ndarray | float:
         """Variance of the whole mixture (stalls included), µm².
@@ -220,8 +235,7 @@ class StepModel:
         Var = (1 - p)(sd² + mean²) - ((1 - p) mean)²  =  (1 - p) sd² + p (1 - p) mean².
         """
         p, m, s = self._interp(v, 2), self._interp(v, 0), self._interp(v, 1)
-        out = (1.0 - p) * s**2 + p * (1.0 - p) * m**2
-        return float(out) if out.ndim == 0 else out
+        return _scalar_or_array((1.0 - p) * s**2 + p * (1.0 - p) * m**2)
 
     def range95_um(self, v: float) -> tuple[float, float]:
         """The paper's 95 % range of a moving step at v: mean ± 1.96 SD (µm)."""

@@ -149,3 +149,18 @@ def test_stage_filter_partial_encoder_update():
 def test_invalid_inputs_name_the_field(call, field):
     with pytest.raises(ConfigError, match=field):
         call()
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_step_model_answers_one_voltage_as_it_answers_an_array(axis):
+    # the controllers ask one voltage at a time (a plain-float path); it must agree with the
+    # array path everywhere: both directions, between and beyond rows, the dead band, 0, NaN
+    m = StepModel.paper(axis).scaled(1.07)
+    rng = np.random.default_rng(1)
+    vs = [*np.round(rng.uniform(-1.2, 1.2, 2000), 4), 0.0, -0.0, 0.3, -0.3, 0.35, -0.35, 1.0, -1.0, 1.5, -1.5,
+          0.29, -0.29, 0.7, 0.4, -0.4, math.nan]
+    for name in ("mean", "sd", "stall", "expected_step_um", "step_variance_um2"):
+        a = getattr(m, name)(np.asarray(vs, dtype=float))
+        b = np.array([getattr(m, name)(float(v)) for v in vs])
+        assert all(isinstance(getattr(m, name)(float(v)), float) for v in vs[:5])
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=0, err_msg=name)
