@@ -641,7 +641,8 @@ class AlignFactory:
 
 def daemon_status(d: Daemon) -> Status:
     """The daemon's status as published (docs/api.md)."""
-    st, v = d.stage.state, d.mark
+    v = d.mark
+    st = d.stage.state if d.stage.alive else None  # a gone stage's last counts are not where it is
     phases = d.phase_clock.budget.summary()  # cached: refreshed every 33 ticks, not sorted per status
     lat = phases["lateness"] if d.phase_clock.budget.ticks else None
     return Status(

@@ -145,6 +145,8 @@ def test_stage_killed_mid_alignment_faults_and_says_so(station: Station) -> None
     os.kill(station.stage.pid, signal.SIGKILL)
     st = ctl.wait_mode(("fault",), 10.0)
     assert "stage gone" in st["fault"]
+    gone = ctl.wait_status(lambda s: not s["stage_alive"], 10.0, "the stage gone in the status")
+    assert gone["counts"] is None and gone["homed"] is False  # not the dead process's last counts
     with pytest.raises(NanoalignError, match="in fault"):
         ctl.request("align")
     ctl.request("reset")
