@@ -771,6 +771,7 @@ class Recorder:
                 stream.send_columns(path, indexes=indexes, columns=cols)
             self.chunks += 1
             s.ticks, s.stamps, s.loop, s.values = [], [], [], []
+            _yield_gil()  # ~40 series a write: never one long hold of the interpreter
         if getattr(self, "_replay", None) is not None:
             self._replay.flush()
         _yield_gil()
