@@ -21,6 +21,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from daemon.vision import _kernels
 from daemon.vision._linalg import inv_spd
 from daemon.vision.robust import median
 
@@ -155,6 +156,11 @@ def sample_spoke_window(
     if x1 <= x0 or y1 <= y0:
         profiles = np.zeros((n, m), np.float32)
         return Spokes((cx, cy), angles, radii, profiles, np.zeros(n, bool), cos, sin)
+    if _kernels.ENABLED:
+        xs, ys, inside = _kernels.spoke_maps(cx, cy, cos, sin, radii, x0, y0, w, h)
+        roi = image[y0:y1, x0:x1].astype(np.float32)
+        profiles = cv2.remap(roi, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return Spokes((cx, cy), angles, radii, profiles, inside, cos, sin)
     # rows: radii, then the centre in the box's coordinates (constant along the spoke)
     v = np.empty((3, m))
     v[0] = radii
@@ -201,6 +207,10 @@ def edges_by_area(spokes: Spokes, end_samples: int = 3) -> EdgeEstimates:
     r = spokes.radii_px
     m = p.shape[1]
     dt = float(r[1] - r[0])
+    if _kernels.ENABLED and p.dtype == np.float32 and p.flags.c_contiguous and m >= end_samples:
+        radius, contrast, sigma, ok, inner = _kernels.edges_area(
+            p, float(r[0]), float(r[-1]), dt, int(end_samples), np.ascontiguousarray(spokes.inside))
+        return EdgeEstimates(radius, contrast, sigma, np.zeros(len(p)), ok, inner)
     # the inner and outer end levels and the profile's sum, all from one product
     sums = p @ _end_weights(m, end_samples)
     inner, outer, total = sums.T
@@ -272,13 +282,19 @@ def edges_linearised(
     first corrected ``width_iterations`` times by the spokes' median; ``relative_step`` is k.
     Derivation: docs/vision.md ("Edge model along a spoke").
     """
-    p = spokes.profiles.astype(np.float64)  # (n, m)
     r = spokes.radii_px
     r_ref = 0.5 * float(r[0] + r[-1])
     t = r - r_ref
     m = len(t)
     s = float(sigma_px)
     k = float(relative_step)
+    if _kernels.ENABLED and spokes.profiles.dtype == np.float32 and spokes.profiles.flags.c_contiguous:
+        coef, t0, s_out, misfit, rows, inv, ok = _kernels.edges_lin(
+            spokes.profiles, np.ascontiguousarray(t, dtype=np.float64), s, k, np.ascontiguousarray(spokes.inside),
+            int(width_iterations), _K)
+        if ok:  # else a singular design: the numpy path below says so as it always did
+            return EdgeModel(r_ref, coef[0], coef[1], coef[2], t0, float(s_out), misfit, rows, inv)
+    p = spokes.profiles.astype(np.float64)  # (n, m)
     rows = np.empty((5, m))  # the design's columns as rows: 1, t (1 + k S), S, S', S' t / s
     rows[0] = 1.0
     inside = spokes.inside

@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from daemon.errors import FitError
+from daemon.vision import _kernels
 from daemon.vision._linalg import inv_spd, solve_spd
 from daemon.vision.config import VisionConfig
 from daemon.vision.cross import find_cross
@@ -254,6 +255,11 @@ def _seed_circle(coarse: CoarseSearch, cfg: VisionConfig) -> Circle | str:
     the frame's border; RANSAC when part of the outline is not on one circle."""
     assert coarse.region is not None
     d = coarse.factor
+    if _kernels.ENABLED:
+        h, w = coarse.decimated.shape
+        status, x, y, r, _, within = _kernels.outline_kasa(coarse.region.outline_px, float(w), float(h), _OUTLINE_TOLERANCE_PX)
+        if status == 0 and within:  # else RANSAC or a reason: as below
+            return Circle((x + 0.5) * d - 0.5, (y + 0.5) * d - 0.5, r * d)
     outline = region_outline(coarse.region, coarse.decimated.shape)
     if len(outline) < 6:
         return "the mark's outline is too short to fit a circle"
@@ -402,10 +408,14 @@ def fit_spoke_circle(
     to place the next pass's windows) with a NaN covariance. See docs/vision.md ("Circle fit
     along spokes"). Returns the fit and the (n,) inlier mask over all spokes.
     """
+    cos_all, sin_all = spokes.cos_sin()
+    if _kernels.ENABLED:
+        got = _fit_spoke_circle_jit(spokes, cos_all, sin_all, radius_px, ok, outlier_sd, max_iterations, polish)
+        if got is not None:
+            return got
     idx = np.flatnonzero(ok)
     if len(idx) < 4:
         raise FitError(f"points: a circle with its scatter needs at least 4 points, got {len(idx)}")
-    cos_all, sin_all = spokes.cos_sin()
     # columns 1, cos, sin (the design) and rho: one product of the kept rows gives the
     # normal equations and their right-hand side
     ext = np.empty((len(idx), 4))
@@ -468,6 +478,29 @@ def fit_spoke_circle(
     return GeometricFit(Circle(x, y, r), cov, res, math.sqrt(cost / n_inl), 1), mask
 
 
+def _fit_spoke_circle_jit(
+    spokes: Spokes, cos_all: np.ndarray, sin_all: np.ndarray, radius_px: np.ndarray, ok: np.ndarray,
+    outlier_sd: float, max_iterations: int, polish: bool,
+) -> tuple[GeometricFit, np.ndarray] | None:
+    """``fit_spoke_circle`` by the compiled kernel; None when a system was singular (then the
+    numpy path, which says so as it always did)."""
+    status, sol, cov, res, mask = _kernels.spoke_fit(
+        cos_all, sin_all, np.ascontiguousarray(radius_px, dtype=np.float64), np.ascontiguousarray(ok, dtype=bool),
+        float(outlier_sd), int(max_iterations), bool(polish))
+    if status == 1:
+        raise FitError(f"points: a circle with its scatter needs at least 4 points, got {int(np.count_nonzero(ok))}")
+    if status == 2:
+        raise FitError("points: fewer than 4 remain after rejecting outliers")
+    if status == 3:
+        raise FitError("points: the circle fit diverged")
+    if status != 0:
+        return None
+    cx, cy = spokes.center_px
+    r, dx, dy = float(sol[0]), float(sol[1]), float(sol[2])
+    rms = math.sqrt(float(res @ res) / len(res))
+    return GeometricFit(Circle(cx + dx, cy + dy, r), cov, res, rms, 1 if polish else 0), mask
+
+
 def _centre_covariance(spokes: Spokes, model: EdgeModel, inliers: np.ndarray, residuals_px: np.ndarray) -> np.ndarray:
     """The centre's 2x2 covariance (px^2): the pixel noise, pooled from the profiles' misfits,
     propagated through each spoke's linear edge estimator (with the samples' shared pixels,
@@ -481,14 +514,22 @@ def _centre_covariance(spokes: Spokes, model: EdgeModel, inliers: np.ndarray, re
     radii = spokes.radii_px
     m = len(radii)
     mats = spoke_window_kernels(n, m, round(float(radii[1] - radii[0]), 6), float(round(float(radii[0]))))
+    if _kernels.ENABLED and spokes.profiles.dtype == np.float32 and spokes.profiles.flags.c_contiguous:
+        cos, sin = spokes.cos_sin()
+        cov2, ok = _kernels.centre_cov(
+            spokes.profiles, rows, inv, mats, np.ascontiguousarray(model.gamma), np.ascontiguousarray(model.misfit),
+            np.ascontiguousarray(inliers), float(model.sigma_px), np.ascontiguousarray(residuals_px),
+            np.ascontiguousarray(cos), np.ascontiguousarray(sin), SAMPLE_VARIANCE)
+        if ok:
+            return cov2
     # g' M_L g = c' (D M_L D') c, c the solve's column for eps (g = D' c), D the design's rows
     w = rows @ mats @ rows.T  # (L + 1, 5, 5)
     c = inv[:, 3]
     q = (w @ c) @ c
     e_rss = m * SAMPLE_VARIANCE - float(np.sum(inv * w[0]))
     # the inliers' contrasts (zero elsewhere) weigh the common part of the residual profiles
-    gam = np.where(inliers, model.gamma, 0.0).astype(np.float32)
-    v = (spokes.profiles.T @ gam).astype(np.float64)  # float32: its noise part is far above the rounding
+    gam = np.where(inliers, model.gamma, 0.0)
+    v = spokes.profiles.T @ gam  # (m,) float64
     common = v - rows.T @ (inv @ (rows @ v))  # (I - H) v
     mis = np.where(inliers, model.misfit, 0.0)
     rss = m * float(mis @ mis) - float(common @ common) / max(float(gam @ gam), 1e-300)
@@ -584,8 +625,10 @@ def _model_pass(
     )
     # the fraction of the circumference inside the frame (a spoke is used only if its whole
     # window is, so fewer spokes than that give edge points near the frame's border)
-    frame_coverage = _edge_coverage(img.shape, circle, n_spokes)
     model = edges_linearised(spokes, sigma_px, relative_step, width_iterations=width_iterations)
+    if _kernels.ENABLED:
+        return _model_pass_jit(spokes, model, circle, n_spokes, half_window_px, img.shape, coarse, cfg)
+    frame_coverage = _edge_coverage(img.shape, circle, n_spokes)
     # outer minus inner = -(mark - background); |t0| inside the window (NaN compares False)
     ok = spokes.inside & ((model.contrast * coarse.contrast) < 0)
     ok &= np.abs(model.t0_px) < half_window_px - model.sigma_px
@@ -612,6 +655,32 @@ def _model_pass(
     # profiles before they look wrong: leave a guard band of spokes on either side
     ok = _guard_band(ok, spokes.inside, circle.radius_px, 1.0 + 2.0 * model.sigma_px)
     if np.count_nonzero(ok) < cfg.min_edge_points:
+        return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
+    try:
+        fit, inliers = fit_spoke_circle(spokes, model.radius_px, ok, cfg.outlier_sd)
+    except FitError as exc:
+        return give_up(f"the circle fit failed ({exc})")
+    used = float(np.count_nonzero(inliers)) / n_spokes
+    return _PassOutcome(SpokePass(spokes, model, inliers, fit.circle), model, fit, frame_coverage, used, "")
+
+
+def _model_pass_jit(spokes: Spokes, model: EdgeModel, circle: Circle, n_spokes: int, half_window_px: float,
+                    shape: tuple[int, int], coarse: CoarseSearch, cfg: VisionConfig) -> _PassOutcome:
+    """``_model_pass`` after its edge model, by the compiled kernels (the same choices)."""
+    cos, sin = spokes.cos_sin()
+    h, w = shape
+    frame_coverage = _kernels.edge_coverage(h, w, circle.x_px, circle.y_px, circle.radius_px, cos, sin)
+    ok, stage = _kernels.model_select(
+        spokes.inside, np.ascontiguousarray(model.gamma), np.ascontiguousarray(model.t0_px),
+        np.ascontiguousarray(model.misfit), float(model.sigma_px), float(coarse.contrast),
+        float(half_window_px), int(cfg.min_edge_points), float(cfg.outlier_sd), float(circle.radius_px),
+        _CONTRAST_RANGE[0], _CONTRAST_RANGE[1], _MISFIT_FACTOR)
+
+    def give_up(reason: str) -> _PassOutcome:
+        used = float(np.count_nonzero(ok)) / n_spokes
+        return _PassOutcome(SpokePass(spokes, model, ok, None), model, None, frame_coverage, used, reason)
+
+    if stage != 0:
         return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
     try:
         fit, inliers = fit_spoke_circle(spokes, model.radius_px, ok, cfg.outlier_sd)

@@ -24,6 +24,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from daemon.vision import _kernels
 from daemon.vision._linalg import solve_spd
 from daemon.vision.config import VisionConfig
 from daemon.vision.robust import MAD_TO_SD, median
@@ -73,6 +74,11 @@ def noise_sd(image: np.ndarray) -> float:
     """Robust SD of an image's pixel noise (grey levels) from differences of horizontal
     neighbours on every third row: 1.4826 * median |difference| / sqrt(2) (robust to the few
     edges). For uint8 the median comes from a histogram (one pass, no sort)."""
+    if _kernels.ENABLED and image.ndim == 2 and image.flags.c_contiguous and image.shape[1] >= 2:
+        if image.dtype == np.uint8:
+            return MAD_TO_SD * _kernels.noise_u8(image) / math.sqrt(2.0)
+        if image.dtype == np.float32:
+            return MAD_TO_SD * _kernels.noise_float(image) / math.sqrt(2.0)
     rows = image[::3]
     if image.dtype == np.uint8:
         diff = cv2.absdiff(rows[:, 1:], rows[:, :-1])
@@ -161,9 +167,31 @@ def estimate_background(
     cells = cv2.resize(img[: hc * ch, : wc * cw], (wc, hc), interpolation=cv2.INTER_AREA)
     basis, basis_t, rows_basis, cols_basis = _quadratic_basis(hc, wc, h, w)
     values = cells.reshape(-1).astype(np.float64)
+    ring = _ring_mask(hc, wc)
+    coef = None
+    if _kernels.ENABLED:
+        got, ok = _kernels.background_fit(values, basis, ring if ring is not None else _NO_RING, ring is not None,
+                                          int(iterations), _BACKGROUND_SD, _MIN_SD)
+        coef = got if ok else None  # else the numpy path, which says what went wrong
+    if coef is None:
+        coef = _background_coefficients(values, basis, basis_t, ring, iterations)
+    c0, c1, c2, c3, c4, c5 = (float(c) for c in coef)
+    # c0 + c1 u + c2 v + c3 u^2 + c4 u v + c5 v^2 = [1, v, v^2] M [1, u, u^2]^T
+    m = np.array([[c0, c1, c3], [c2, c4, 0.0], [c5, 0.0, 0.0]], np.float32)
+    surface = rows_basis @ (m @ cols_basis)
+    sd = noise_sd(img) if noise_sd_grey is None else float(noise_sd_grey)
+    return Background(surface=surface, noise_sd=sd, coefficients=coef)
+
+
+_NO_RING = np.zeros(1, bool)
+_NO_RING.setflags(write=False)
+
+
+def _background_coefficients(values: np.ndarray, basis: np.ndarray, basis_t: np.ndarray, ring: np.ndarray | None,
+                             iterations: int) -> np.ndarray:
+    """``estimate_background``'s robust fit of the quadratic to the block means ``values``."""
     # start on the frame's outer ring of blocks (a mark may cover half the frame, but hardly
     # any of its border), without the most extreme tenth of them on either side
-    ring = _ring_mask(hc, wc)
     start = values[ring] if ring is not None else values
     k_lo, k_hi = start.size // 10, start.size - 1 - start.size // 10
     lo, hi = np.partition(start, [k_lo, k_hi])[[k_lo, k_hi]]
@@ -190,12 +218,7 @@ def estimate_background(
         keep = dev <= _BACKGROUND_SD * max(sd, _MIN_SD)
         if np.count_nonzero(keep) < 6:
             break
-    c0, c1, c2, c3, c4, c5 = (float(c) for c in coef)
-    # c0 + c1 u + c2 v + c3 u^2 + c4 u v + c5 v^2 = [1, v, v^2] M [1, u, u^2]^T
-    m = np.array([[c0, c1, c3], [c2, c4, 0.0], [c5, 0.0, 0.0]], np.float32)
-    surface = rows_basis @ (m @ cols_basis)
-    sd = noise_sd(img) if noise_sd_grey is None else float(noise_sd_grey)
-    return Background(surface=surface, noise_sd=sd, coefficients=coef)
+    return coef
 
 
 def flatten(image: np.ndarray, background: Background) -> np.ndarray:
@@ -370,20 +393,13 @@ def coarse_search(
     # what counts as "standing out": above the noise and above the configured floor
     level = max(min_contrast * 0.5, min_contrast_sd * bg.noise_sd)
 
-    def excess(side: float) -> np.ndarray:
-        """max(side * (small - surface) - level, 0): how far each pixel stands out on one side."""
-        e = cv2.addWeighted(small, side, bg.surface, -side, -level)
-        return cv2.threshold(e, 0.0, 0.0, cv2.THRESH_TOZERO)[1]
-
-    if polarity == "auto":
-        # the side whose deviations beyond the level carry more energy: the mark's deep ones
-        # outweigh the many shallow ones where the quadratic misses the illumination
-        dark_excess, bright_excess = excess(-1.0), excess(1.0)
-        dark = cv2.norm(dark_excess, cv2.NORM_L2SQR) >= cv2.norm(bright_excess, cv2.NORM_L2SQR)
-        polarity = "dark" if dark else "bright"
-        beyond = dark_excess if dark else bright_excess
+    if _kernels.ENABLED and small.flags.c_contiguous and bg.surface.flags.c_contiguous:
+        code, count, k90_value = _kernels.standing_out(small, bg.surface, float(level),
+                                                       -1 if polarity == "auto" else (0 if polarity == "dark" else 1))
+        polarity = "dark" if code == 0 else "bright"
+        standing_count, standing_k90 = int(count), float(k90_value)
     else:
-        beyond = excess(-1.0 if polarity == "dark" else 1.0)
+        polarity, standing_count, standing_k90 = _standing_out(small, bg.surface, level, polarity)
     sign = -1.0 if polarity == "dark" else 1.0
     flat = flatten(small, bg)
 
@@ -393,13 +409,10 @@ def coarse_search(
         return CoarseSearch(factor, small, bg, flat, polarity=polarity, contrast=contrast,
                             noise_sd=bg.noise_sd, reason=reason, **base)  # type: ignore[arg-type]
 
-    standing = beyond[beyond > 0.0]  # the deviations beyond the level, minus the level
-    if standing.size < min_area_px:
+    if standing_count < min_area_px:
         return miss(f"no mark: no {polarity} region stands out from the background by {level:.1f} grey levels")
     # the mark's level: a high percentile of the deviations, i.e. its interior, not its blurred rim
-    k90 = int(0.9 * (standing.size - 1))
-    standing.partition(k90)  # a copy of the pixels: partitioned in place
-    contrast = level + float(standing[k90])
+    contrast = level + standing_k90
     if contrast < min_contrast:
         return miss(f"no mark: contrast {contrast:.1f} below min_contrast {min_contrast:.1f} grey levels")
     bg_code = FLAT_OFFSET
@@ -429,6 +442,32 @@ def coarse_search(
         return miss(f"{len(big)} mark-like regions in the frame; expected one", sign * contrast, **kw)
     return CoarseSearch(factor, small, bg, flat, stretched, binary, cleaned, tuple(regions),
                         regions[0], polarity, sign * contrast, bg.noise_sd, "")
+
+
+def _standing_out(small: np.ndarray, surface: np.ndarray, level: float, polarity: str) -> tuple[str, int, float]:
+    """``coarse_search``'s pixels standing out beyond ``level`` on the mark's side: the polarity
+    ("dark", "bright"; for "auto" the side whose deviations beyond the level carry more energy:
+    the mark's deep ones outweigh the many shallow ones where the quadratic misses the
+    illumination), their count, and the 90th percentile of their excess (0 when none)."""
+
+    def excess(side: float) -> np.ndarray:
+        """max(side * (small - surface) - level, 0): how far each pixel stands out on one side."""
+        e = cv2.addWeighted(small, side, surface, -side, -level)
+        return cv2.threshold(e, 0.0, 0.0, cv2.THRESH_TOZERO)[1]
+
+    if polarity == "auto":
+        dark_excess, bright_excess = excess(-1.0), excess(1.0)
+        dark = cv2.norm(dark_excess, cv2.NORM_L2SQR) >= cv2.norm(bright_excess, cv2.NORM_L2SQR)
+        polarity = "dark" if dark else "bright"
+        beyond = dark_excess if dark else bright_excess
+    else:
+        beyond = excess(-1.0 if polarity == "dark" else 1.0)
+    standing = beyond[beyond > 0.0]  # the deviations beyond the level, minus the level
+    if standing.size == 0:
+        return polarity, 0, 0.0
+    k90 = int(0.9 * (standing.size - 1))
+    standing.partition(k90)  # a copy of the pixels: partitioned in place
+    return polarity, int(standing.size), float(standing[k90])
 
 
 def run_coarse_search(image: np.ndarray, config: VisionConfig, intermediates: bool = True) -> CoarseSearch:
