@@ -46,6 +46,14 @@ def _njit(fn):  # noqa: ANN001, ANN202
     return fn
 
 
+def _njit_sums(fn):  # noqa: ANN001, ANN202
+    """``_njit`` for kernels dominated by long sums: they may be reassociated (vectorised) and
+    fused; no other fast-math liberty (NaN and infinity keep their meaning)."""
+    if ENABLED:
+        return numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(fn)
+    return fn
+
+
 _MAD_TO_SD = 1.4826
 
 
@@ -215,7 +223,7 @@ def spoke_maps(cx, cy, cos, sin, radii, x0, y0, w, h):  # noqa: ANN001, ANN201
     return xs, ys, inside
 
 
-@_njit
+@_njit_sums
 def edges_area(p, r_first, r_last, dt, end_samples, inside):  # noqa: ANN001, ANN201
     """``edges.edges_by_area`` per spoke: radius, contrast, sigma, ok, inner level."""
     n, m = p.shape
@@ -253,6 +261,23 @@ def edges_area(p, r_first, r_last, dt, end_samples, inside):  # noqa: ANN001, AN
 
 
 @_njit
+def first_select(ok, contrast, sigma, inside, coarse_contrast):  # noqa: ANN001, ANN201
+    """``fiducial._first_pass``'s edge points (ok and of the mark's polarity), their count, the
+    count of spokes inside the frame and the median edge width over the points (NaN: none)."""
+    n = ok.size
+    ok1 = np.empty(n, np.bool_)
+    n_ok = 0
+    n_inside = 0
+    for i in range(n):
+        ok1[i] = ok[i] and contrast[i] * coarse_contrast < 0
+        if ok1[i]:
+            n_ok += 1
+        if inside[i]:
+            n_inside += 1
+    return ok1, n_ok, n_inside, _median_of(sigma, ok1)
+
+
+@_njit
 def _design_rows(t, s, k, kk):  # noqa: ANN001, ANN202
     m = t.size
     rows = np.empty((5, m))
@@ -282,7 +307,7 @@ def _gram(rows):  # noqa: ANN001, ANN202
     return g
 
 
-@_njit
+@_njit_sums
 def edges_lin(profiles, t, sigma, k, inside, width_iterations, kk):  # noqa: ANN001, ANN201
     """``edges.edges_linearised``: (coefficients (5, n), t0 (n,), final width, misfit (n,),
     design rows (5, m), normal inverse (5, 5), ok) - ok False when a normal matrix was singular."""
@@ -295,7 +320,7 @@ def edges_lin(profiles, t, sigma, k, inside, width_iterations, kk):  # noqa: ANN
     inv, ok = _inv_spd(_gram(rows))
     if not ok:
         return coef, t0, s, misfit, rows, inv, False
-    a = np.empty((m, 5))
+    a = np.empty((5, m))
     ratio1 = np.empty(n)
     good = np.empty(n, np.bool_)
     it = 0
@@ -306,17 +331,18 @@ def edges_lin(profiles, t, sigma, k, inside, width_iterations, kk):  # noqa: ANN
                 acc = 0.0
                 for q in range(5):
                     acc += rows[q, j] * inv[q, c + 2]
-                a[j, c] = acc
+                a[c, j] = acc
         any_good = False
+        a0, a1, a2 = a[0], a[1], a[2]
         for i in range(n):
             g0 = 0.0
             g1 = 0.0
             g2 = 0.0
             for j in range(m):
                 v = np.float64(profiles[i, j])
-                g0 += v * a[j, 0]
-                g1 += v * a[j, 1]
-                g2 += v * a[j, 2]
+                g0 += v * a0[j]
+                g1 += v * a1[j]
+                g2 += v * a2[j]
             r0 = g1 / g0
             r1 = g2 / g0
             ratio1[i] = -r1
@@ -330,9 +356,8 @@ def edges_lin(profiles, t, sigma, k, inside, width_iterations, kk):  # noqa: ANN
         if not ok:
             return coef, t0, s, misfit, rows, inv, False
         it += 1
-    for j in range(m):
-        for q in range(5):
-            a[j, q] = rows[q, j]
+    a[:, :] = rows
+    a0, a1, a2, a3, a4 = a[0], a[1], a[2], a[3], a[4]
     for i in range(n):
         pp = 0.0
         d0 = 0.0
@@ -343,11 +368,11 @@ def edges_lin(profiles, t, sigma, k, inside, width_iterations, kk):  # noqa: ANN
         for j in range(m):
             v = np.float64(profiles[i, j])
             pp += v * v
-            d0 += v * a[j, 0]
-            d1 += v * a[j, 1]
-            d2 += v * a[j, 2]
-            d3 += v * a[j, 3]
-            d4 += v * a[j, 4]
+            d0 += v * a0[j]
+            d1 += v * a1[j]
+            d2 += v * a2[j]
+            d3 += v * a3[j]
+            d4 += v * a4[j]
         dot = 0.0
         for c in range(5):
             acc = d0 * inv[0, c] + d1 * inv[1, c] + d2 * inv[2, c] + d3 * inv[3, c] + d4 * inv[4, c]
@@ -578,7 +603,7 @@ def edge_coverage(h, w, x, y, r, cos, sin):  # noqa: ANN001, ANN201
 # -- the covariance --------------------------------------------------------------------------
 
 
-@_njit
+@_njit_sums
 def centre_cov(profiles, rows, inv, mats, gamma, misfit, inliers, sigma_px, residuals, cos, sin, sample_variance):  # noqa: ANN001, ANN201
     """``fiducial._centre_covariance``: the 2x2 covariance (ok False when singular)."""
     n, m = profiles.shape
@@ -680,7 +705,7 @@ def centre_cov(profiles, rows, inv, mats, gamma, misfit, inliers, sigma_px, resi
 # -- the coarse search -----------------------------------------------------------------------
 
 
-@_njit
+@_njit_sums
 def background_fit(values, basis, ring, has_ring, iterations, background_sd, min_sd):  # noqa: ANN001, ANN201
     """``pipeline.estimate_background``'s robust fit on the block means: the 6 coefficients
     (ok False when an empty selection or a singular system made the numpy path fail)."""
@@ -796,41 +821,55 @@ def noise_float(image):  # noqa: ANN001, ANN201
     return _kth(buf, c // 2)
 
 
-@_njit
-def standing_out(small, surface, level, polarity):  # noqa: ANN001, ANN201
-    """``pipeline.coarse_search``'s excess over the level on the mark's side: the polarity
-    (0 dark, 1 bright; ``polarity`` -1 = decide by the energies), the count of pixels beyond the
-    level and the 90th percentile of their excess (float32 arithmetic as ``cv2.addWeighted``)."""
+@_njit_sums
+def _excess_energies(small, surface, g32):  # noqa: ANN001, ANN202
+    """Sum of squares of the positive excesses on the dark and on the bright side."""
     h, w = small.shape
-    g32 = np.float32(-level)
-    one = np.float32(1.0)
-    dark = np.empty(h * w, np.float32)
-    bright = np.empty(h * w, np.float32)
-    nd = 0
-    nb = 0
     e_dark = 0.0
     e_bright = 0.0
+    zero = np.float32(0.0)
     for i in range(h):
         for j in range(w):
             a = small[i, j]
             b = surface[i, j]
-            d = -a + (b + g32)
-            u = a + (-b + g32)
-            if d > 0:
-                dark[nd] = d
-                nd += 1
-                e_dark += np.float64(d) * np.float64(d)
-            if u > 0:
-                bright[nb] = u
-                nb += 1
-                e_bright += np.float64(u) * np.float64(u)
+            d = max(-a + (b + g32), zero)
+            u = max(a + (-b + g32), zero)
+            e_dark += np.float64(d) * np.float64(d)
+            e_bright += np.float64(u) * np.float64(u)
+    return e_dark, e_bright
+
+
+@_njit
+def standing_out(small, surface, level, polarity):  # noqa: ANN001, ANN201
+    """``pipeline.coarse_search``'s excess over the level on the mark's side: the polarity
+    (0 dark, 1 bright; ``polarity`` -1 = decide by the energies), the count of pixels beyond the
+    level and the 90th percentile of their excess (float32 arithmetic as ``cv2.addWeighted``),
+    and the flattened frame (``pipeline.flatten``, the same rounding)."""
+    h, w = small.shape
+    g32 = np.float32(-level)
     if polarity < 0:
+        e_dark, e_bright = _excess_energies(small, surface, g32)
         polarity = 0 if e_dark >= e_bright else 1
-    buf, c = (dark, nd) if polarity == 0 else (bright, nb)
+    side = np.float32(-1.0) if polarity == 0 else np.float32(1.0)
+    buf = np.empty(h * w, np.float32)
+    flat = np.empty((h, w), np.uint8)
+    half, offset = np.float32(0.5), np.float32(128.0)
+    c = 0
+    for i in range(h):
+        for j in range(w):
+            a = small[i, j]
+            b = surface[i, j]
+            e = a * side + (b * (-side) + g32)
+            if e > 0:
+                buf[c] = e
+                c += 1
+            # pipeline.flatten: cv2.addWeighted(small, 0.5, surface, -0.5, 128) rounded to 8 bits
+            f = np.rint(a * half + (b * (-half) + offset))
+            flat[i, j] = 0 if not f > 0 else (255 if f > 255 else np.uint8(f))
     if c == 0:
-        return polarity, 0, np.float32(0.0) * one
+        return polarity, 0, np.float32(0.0), flat
     k90 = int(0.9 * (c - 1))
-    return polarity, c, _kth(buf[:c], k90)
+    return polarity, c, _kth(buf[:c], k90), flat
 
 
 @_njit
@@ -887,6 +926,173 @@ def outline_kasa(pts, w, h, tolerance):  # noqa: ANN001, ANN201
             within = False
             break
     return 0, x, y, r, n, within
+
+
+@_njit
+def _kasa_masked(p, mask):  # noqa: ANN001, ANN202
+    """``fit.fit_circle_kasa(p[mask])``: (ok, x, y, r); ok False where it raises."""
+    n = 0
+    first = -1
+    for i in range(mask.size):
+        if mask[i]:
+            if first < 0:
+                first = i
+            n += 1
+    if n < 3:
+        return False, 0.0, 0.0, 0.0
+    ox, oy = p[first, 0], p[first, 1]
+    sxx = sxy = sxz = sx = syy = syz = sy = sz = 0.0
+    for i in range(mask.size):
+        if mask[i]:
+            qx, qy = p[i, 0] - ox, p[i, 1] - oy
+            z = qx * qx + qy * qy
+            sxx += qx * qx
+            sxy += qx * qy
+            sxz += qx * z
+            sx += qx
+            syy += qy * qy
+            syz += qy * z
+            sy += qy
+            sz += z
+    cxx, cxy, cyy = sxx - sx * sx / n, sxy - sx * sy / n, syy - sy * sy / n
+    bx, by = sxz - sx * sz / n, syz - sy * sz / n
+    det = cxx * cyy - cxy * cxy
+    if not det > 1e-12 * (cxx + cyy) ** 2:
+        return False, 0.0, 0.0, 0.0
+    a = -(cyy * bx - cxy * by) / det
+    b = -(cxx * by - cxy * bx) / det
+    d = -(sz + a * sx + b * sy) / n
+    r2 = 0.25 * (a * a + b * b) - d
+    x, y = ox - 0.5 * a, oy - 0.5 * b
+    if not (r2 > 0.0 and math.isfinite(x) and math.isfinite(y)):
+        return False, 0.0, 0.0, 0.0
+    return True, x, y, math.sqrt(r2)
+
+
+@_njit
+def ransac(p, idx, r_lo, r_hi, tolerance):  # noqa: ANN001, ANN201
+    """``fit.fit_circle_ransac`` on finite points ``p`` (N, 2) with the triples' indices ``idx``
+    (k, 3): (found, x, y, r, inlier mask, support); found False when no triple gives a circle
+    of the expected size."""
+    n = p.shape[0]
+    mx = 0.0
+    my = 0.0
+    for i in range(n):
+        mx += p[i, 0]
+        my += p[i, 1]
+    mx /= n
+    my /= n
+    qx = np.empty(n)
+    qy = np.empty(n)
+    for i in range(n):
+        qx[i] = p[i, 0] - mx
+        qy[i] = p[i, 1] - my
+    best = -1
+    best_count = -1
+    bux = buy = br = 0.0
+    for t in range(idx.shape[0]):
+        ia, ib, ic = idx[t, 0], idx[t, 1], idx[t, 2]
+        ax, ay, bx, by, cx, cy = qx[ia], qy[ia], qx[ib], qy[ib], qx[ic], qy[ic]
+        d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+        a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
+        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
+        r = math.hypot(ax - ux, ay - uy)
+        if not (math.isfinite(r) and r >= r_lo and r <= r_hi):
+            continue
+        count = 0
+        for i in range(n):
+            if abs(math.hypot(qx[i] - ux, qy[i] - uy) - r) <= tolerance:
+                count += 1
+        if count > best_count:
+            best, best_count = t, count
+            bux, buy, br = ux, uy, r
+    inl = np.zeros(n, np.bool_)
+    if best < 0:
+        return False, 0.0, 0.0, 0.0, inl, 0.0
+    n_inl = 0
+    for i in range(n):
+        inl[i] = abs(math.hypot(qx[i] - bux, qy[i] - buy) - br) <= tolerance
+        if inl[i]:
+            n_inl += 1
+    x, y, r = bux + mx, buy + my, br
+    new = np.empty(n, np.bool_)
+    for _ in range(2):
+        if n_inl < 3:
+            break
+        ok, rx, ry, rr = _kasa_masked(p, inl)
+        if not ok:
+            break
+        n_new = 0
+        for i in range(n):
+            new[i] = abs(math.hypot(p[i, 0] - rx, p[i, 1] - ry) - rr) <= tolerance
+            if new[i]:
+                n_new += 1
+        if n_new < n_inl // 2:
+            break
+        x, y, r = rx, ry, rr
+        inl[:] = new
+        n_inl = n_new
+    support = n_inl / max(2.0 * math.pi * r, 1e-9)
+    return True, x, y, r, inl, support
+
+
+@_njit
+def _interp_uniform(x, dk, kk, inv_step):  # noqa: ANN001, ANN202
+    """``np.interp(x, dk, kk)`` for a table on an equally spaced grid from 0: the same bracket
+    (dk[j] <= x < dk[j + 1]) and formula, found without a search."""
+    last = dk.size - 1
+    if x >= dk[last]:
+        return kk[last]
+    if x <= dk[0]:
+        return kk[0]
+    j = min(int(x * inv_step), last - 1)
+    while j > 0 and dk[j] > x:
+        j -= 1
+    while j < last - 1 and dk[j + 1] <= x:
+        j += 1
+    slope = (kk[j + 1] - kk[j]) / (dk[j + 1] - dk[j])
+    return slope * (x - dk[j]) + kk[j]
+
+
+@_njit
+def window_kernels(n, m, step_px, first_radius_px, dk, kk):  # noqa: ANN001, ANN201
+    """``noise.spoke_window_kernels``: (L + 1, m, m) covariances of the samples of one spoke
+    and of spokes L apart, per unit pixel variance."""
+    radii = first_radius_px + step_px * np.arange(m)
+    dth = 2.0 * math.pi / n
+    inv_step = (dk.size - 1) / dk[dk.size - 1]
+    lags = 1
+    for lag in range(1, n // 2):
+        if 2.0 * first_radius_px * math.sin(0.5 * lag * dth) >= dk[-1]:
+            break
+        lags += 1
+    out = np.empty((lags, m, m))
+    for a in range(m):
+        for b in range(a, m):
+            v = _interp_uniform(abs(radii[a] - radii[b]), dk, kk, inv_step)
+            out[0, a, b] = v
+            out[0, b, a] = v
+    for lag in range(1, lags):
+        c2 = 2.0 * math.cos(lag * dth)
+        for a in range(m):
+            for b in range(a, m):
+                d2 = (radii[a] ** 2 + radii[b] ** 2) - c2 * (radii[a] * radii[b])
+                v = _interp_uniform(math.sqrt(max(d2, 0.0)), dk, kk, inv_step)
+                out[lag, a, b] = v
+                out[lag, b, a] = v
+    return out
+
+
+@_njit
+def scale_to_f32(image, scale):  # noqa: ANN001, ANN201
+    """``image.astype(np.float32) * np.float32(scale)`` in one pass (``frame.as_grey``)."""
+    h, w = image.shape
+    out = np.empty((h, w), np.float32)
+    for i in range(h):
+        for j in range(w):
+            out[i, j] = np.float32(image[i, j]) * scale
+    return out
 
 
 def warm() -> float:

@@ -60,7 +60,7 @@ def spoke_angles(n: int) -> np.ndarray:
     return np.arange(n, dtype=np.float64) * (2.0 * np.pi / n)
 
 
-@lru_cache(maxsize=32)
+@lru_cache(maxsize=256)
 def _spoke_trig(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Angles, cos and sin of ``spoke_angles(n)`` (read-only; they depend only on n)."""
     th = spoke_angles(n)
@@ -110,7 +110,7 @@ def sample_spokes(
     return Spokes((cx, cy), angles, radii, profiles, inside, cos, sin)
 
 
-@lru_cache(maxsize=32)
+@lru_cache(maxsize=128)
 def _window_geometry(n: int, first_px: float, step_px: float, m: int) -> tuple[np.ndarray, np.ndarray]:
     """For ``n`` spokes (``spoke_angles(n)``) and radial offsets first + step * (0..m-1): the
     offsets (m,) and the (2n, 3) matrix whose rows (cos, 1, 0) and (sin, 0, 1) turn the
@@ -124,6 +124,14 @@ def _window_geometry(n: int, first_px: float, step_px: float, m: int) -> tuple[n
     for a in (offsets, u):
         a.setflags(write=False)
     return offsets, u
+
+
+@lru_cache(maxsize=128)
+def _window_offsets(first_px: float, step_px: float, m: int) -> np.ndarray:
+    """first + step * (0..m-1), as ``_window_geometry`` has them (read-only)."""
+    offsets = first_px + step_px * np.arange(m, dtype=np.float64)
+    offsets.setflags(write=False)
+    return offsets
 
 
 @lru_cache(maxsize=16)
@@ -145,7 +153,11 @@ def sample_spoke_window(
     the per-spoke geometry cached: the sample positions are one matrix product, the profiles
     one ``cv2.remap``. The radii must be positive (the spokes' ends are then their extremes)."""
     n, m = int(n), int(m)
-    offsets, u = _window_geometry(n, float(first_px), float(step_px), m)
+    if _kernels.ENABLED:
+        u = None
+        offsets = _window_offsets(float(first_px), float(step_px), m)
+    else:
+        offsets, u = _window_geometry(n, float(first_px), float(step_px), m)
     angles, cos, sin = _spoke_trig(n)
     radii = radius_px + offsets
     cx, cy = float(center_px[0]), float(center_px[1])

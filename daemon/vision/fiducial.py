@@ -291,13 +291,20 @@ def _first_pass(img: np.ndarray, c0: Circle, n: int, coarse: CoarseSearch, cfg: 
     m1 = math.ceil(2.0 * half1 + 0.5)  # the length of arange(-half1, half1 + 0.5, 1)
     s1 = sample_spoke_window(img, (c0.x_px, c0.y_px), n, c0.radius_px, -half1, 1.0, m1)
     e1 = edges_by_area(s1)
-    ok1 = e1.ok & (e1.contrast * coarse.contrast < 0)  # outer minus inner = -(mark - background)
-    n_ok = int(np.count_nonzero(ok1))
-    n_inside = int(np.count_nonzero(s1.inside))
+    if _kernels.ENABLED:
+        ok1, n_ok, n_inside, sigma_med = _kernels.first_select(e1.ok, e1.contrast, e1.sigma_px, s1.inside,
+                                                                float(coarse.contrast))
+    else:
+        ok1 = e1.ok & (e1.contrast * coarse.contrast < 0)  # outer minus inner = -(mark - background)
+        n_ok = int(np.count_nonzero(ok1))
+        n_inside = int(np.count_nonzero(s1.inside))
+        sigma_med = math.nan
     if n_ok < max(6, 0.25 * cfg.min_coverage * n):
         return _FirstPass(SpokePass(s1, e1, ok1, None), None, math.nan, False,
                           f"the mark's edge was found on only {n_ok} of {n} spokes")
-    sigma = min(max(median(e1.sigma_px[ok1]), 0.3), _MAX_SIGMA_PX)
+    if not _kernels.ENABLED:
+        sigma_med = median(e1.sigma_px[ok1])
+    sigma = min(max(sigma_med, 0.3), _MAX_SIGMA_PX)
     try:
         fit, inl = fit_spoke_circle(s1, e1.radius_px, ok1, cfg.outlier_sd, polish=False)
         if np.count_nonzero(inl) < 0.8 * n_ok:

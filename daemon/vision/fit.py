@@ -22,6 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from daemon.errors import FitError
+from daemon.vision import _kernels
 from daemon.vision.robust import MAD_TO_SD, median
 
 
@@ -316,9 +317,15 @@ def fit_circle_ransac(
     """
     p = _as_points(points)
     n = len(p)
+    idx = np.minimum((_TRIPLES[: min(samples, len(_TRIPLES))] * n).astype(np.intp), n - 1)
+    if _kernels.ENABLED:
+        found, x, y, r, inl, support = _kernels.ransac(
+            np.ascontiguousarray(p), idx, float(radius_range_px[0]), float(radius_range_px[1]), float(tolerance_px))
+        if not found:
+            raise FitError("points: no three of them give a circle of the expected size")
+        return Circle(float(x), float(y), float(r)), inl, float(support)
     mean = p.mean(axis=0)
     q = p - mean
-    idx = np.minimum((_TRIPLES[: min(samples, len(_TRIPLES))] * n).astype(np.intp), n - 1)
     a, b, c = q[idx[:, 0]], q[idx[:, 1]], q[idx[:, 2]]
     ax, ay, bx, by, cx, cy = a[:, 0], a[:, 1], b[:, 0], b[:, 1], c[:, 0], c[:, 1]
     d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))

@@ -26,6 +26,8 @@ import math
 import cv2
 import numpy as np
 
+from daemon.vision import _kernels
+
 #: the smallest frame side the coarse search can work with, in shrunk pixels
 _MIN_SHRUNK_PX = 4
 
@@ -67,6 +69,9 @@ def as_grey(image: object, bit_depth: int = 0, decimation: int = 4) -> tuple[np.
         grey = np.clip(f, -1e30, 1e30).astype(np.float32)
     else:
         top = float(img.max())
+        if (_kernels.ENABLED and img.ndim == 2 and img.dtype in (np.uint16, np.int16, np.int32, np.uint32)
+                and img.flags.c_contiguous):
+            return _kernels.scale_to_f32(img, np.float32(_scale(top, bit_depth))), ""
         grey = img.astype(np.float32)
         if img.dtype != np.uint8:
             grey *= np.float32(_scale(top, bit_depth))

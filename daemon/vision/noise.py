@@ -13,6 +13,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from daemon.vision import _kernels
+
 #: The variance of a bilinearly interpolated sample per unit pixel variance, averaged over its
 #: sub-pixel position: (2/3)^2.
 SAMPLE_VARIANCE = 4.0 / 9.0
@@ -44,6 +46,10 @@ def spoke_window_kernels(n: int, m: int, step_px: float, first_radius_px: float)
     samples ``step_px`` apart from ``first_radius_px`` (which callers round: the neighbours'
     terms change slowly with it: to a whole pixel). Read-only."""
     dk, kk = sample_noise_kernel()
+    if _kernels.ENABLED:
+        out = _kernels.window_kernels(int(n), int(m), float(step_px), float(first_radius_px), dk, kk)
+        out.setflags(write=False)
+        return out
     radii = first_radius_px + step_px * np.arange(m)
     dth = 2.0 * math.pi / n
     mats = [np.interp(np.abs(np.subtract.outer(radii, radii)), dk, kk)]

@@ -394,14 +394,14 @@ def coarse_search(
     level = max(min_contrast * 0.5, min_contrast_sd * bg.noise_sd)
 
     if _kernels.ENABLED and small.flags.c_contiguous and bg.surface.flags.c_contiguous:
-        code, count, k90_value = _kernels.standing_out(small, bg.surface, float(level),
-                                                       -1 if polarity == "auto" else (0 if polarity == "dark" else 1))
+        code, count, k90_value, flat = _kernels.standing_out(
+            small, bg.surface, float(level), -1 if polarity == "auto" else (0 if polarity == "dark" else 1))
         polarity = "dark" if code == 0 else "bright"
         standing_count, standing_k90 = int(count), float(k90_value)
     else:
         polarity, standing_count, standing_k90 = _standing_out(small, bg.surface, level, polarity)
+        flat = flatten(small, bg)
     sign = -1.0 if polarity == "dark" else 1.0
-    flat = flatten(small, bg)
 
     def miss(reason: str, contrast: float = 0.0, **kw: object) -> CoarseSearch:
         base = {"stretched": None, "binary": None, "cleaned": None, "regions": (), "region": None}
