@@ -202,15 +202,21 @@ def _inv_spd(a):  # noqa: ANN001, ANN202
 
 
 @_njit
-def spoke_maps(cx, cy, cos, sin, radii, x0, y0, w, h):  # noqa: ANN001, ANN201
-    """``edges.sample_spoke_window``'s sample positions in the box from (x0, y0), as
+def spoke_maps(cx, cy, cos, sin, radii, x0, y0, x1, y1, w, h):  # noqa: ANN001, ANN201
+    """``edges.sample_spoke_window``'s sample positions in the box [x0, x1) x [y0, y1), as
     ``cv2.remap`` takes them ((n, m) float32 x and y), and which spokes lie inside an (h, w)
-    frame (both ends, the extremes of a straight spoke)."""
+    frame (both ends, the extremes of a straight spoke). The positions of a spoke that leaves
+    the frame are clamped into the box, where the interpolation needs no border (twice as
+    fast): its profile is never used."""
     n, m = cos.size, radii.size
     xs = np.empty((n, m), np.float32)
     ys = np.empty((n, m), np.float32)
     inside = np.empty(n, np.bool_)
     bx, by = cx - x0, cy - y0
+    # the largest position whose right and lower neighbours are still in the box
+    x_hi = max(np.float32(x1 - x0 - 1) - np.float32(1.0 / 64.0), np.float32(0.0))
+    y_hi = max(np.float32(y1 - y0 - 1) - np.float32(1.0 / 64.0), np.float32(0.0))
+    zero = np.float32(0.0)
     r_first, r_last = radii[0], radii[m - 1]
     for i in range(n):
         c, s = cos[i], sin[i]
@@ -220,6 +226,10 @@ def spoke_maps(cx, cy, cos, sin, radii, x0, y0, w, h):  # noqa: ANN001, ANN201
         for j in range(m):
             xs[i, j] = c * radii[j] + bx
             ys[i, j] = s * radii[j] + by
+        if not inside[i]:
+            for j in range(m):
+                xs[i, j] = min(max(xs[i, j], zero), x_hi)
+                ys[i, j] = min(max(ys[i, j], zero), y_hi)
     return xs, ys, inside
 
 
@@ -851,21 +861,22 @@ def standing_out(small, surface, level, polarity):  # noqa: ANN001, ANN201
         e_dark, e_bright = _excess_energies(small, surface, g32)
         polarity = 0 if e_dark >= e_bright else 1
     side = np.float32(-1.0) if polarity == 0 else np.float32(1.0)
-    buf = np.empty(h * w, np.float32)
+    # pipeline.flatten: cv2.addWeighted(small, 0.5, surface, -0.5, 128), rounded half to even
+    # and saturated to 8 bits (the same float32 arithmetic: bit-identical)
     flat = np.empty((h, w), np.uint8)
     half, offset = np.float32(0.5), np.float32(128.0)
+    lo, hi = np.float32(0.0), np.float32(255.0)
+    for i in range(h):
+        for j in range(w):
+            f = np.rint(small[i, j] * half + (surface[i, j] * (-half) + offset))
+            flat[i, j] = np.uint8(min(max(f, lo), hi))
+    buf = np.empty(h * w, np.float32)
     c = 0
     for i in range(h):
         for j in range(w):
-            a = small[i, j]
-            b = surface[i, j]
-            e = a * side + (b * (-side) + g32)
-            if e > 0:
-                buf[c] = e
-                c += 1
-            # pipeline.flatten: cv2.addWeighted(small, 0.5, surface, -0.5, 128) rounded to 8 bits
-            f = np.rint(a * half + (b * (-half) + offset))
-            flat[i, j] = 0 if not f > 0 else (255 if f > 255 else np.uint8(f))
+            e = small[i, j] * side + (surface[i, j] * (-side) + g32)
+            buf[c] = e  # kept when positive: the next one overwrites it otherwise
+            c += 1 if e > 0 else 0
     if c == 0:
         return polarity, 0, np.float32(0.0), flat
     k90 = int(0.9 * (c - 1))

@@ -169,7 +169,7 @@ def sample_spoke_window(
         profiles = np.zeros((n, m), np.float32)
         return Spokes((cx, cy), angles, radii, profiles, np.zeros(n, bool), cos, sin)
     if _kernels.ENABLED:
-        xs, ys, inside = _kernels.spoke_maps(cx, cy, cos, sin, radii, x0, y0, w, h)
+        xs, ys, inside = _kernels.spoke_maps(cx, cy, cos, sin, radii, x0, y0, x1, y1, w, h)
         roi = image[y0:y1, x0:x1].astype(np.float32)
         profiles = cv2.remap(roi, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return Spokes((cx, cy), angles, radii, profiles, inside, cos, sin)
