@@ -80,6 +80,7 @@ from daemon.records import (
 )
 from daemon.supervisor import Fault, Pending, Supervisor
 from daemon.vision import FiducialResult, find_fiducial
+from daemon.vision._kernels import warm as warm_vision
 from daemon.vision.overlay import display_overlay
 from daemon.vision.track import Tracker
 
@@ -411,7 +412,11 @@ def watch_idle(d: Daemon, now: float, state) -> None:
 def run_loop(d: Daemon, max_ticks: int | None = None) -> None:
     """``Daemon.run``: the ``[realtime]`` settings applied to this thread (each refusal said
     once), then ticks on absolute deadlines; the slack after a tick, before the sleep, is where
-    the garbage collector runs (never inside a tick)."""
+    the garbage collector runs (never inside a tick). The vision kernels are compiled (or loaded
+    from their cache) first, so that no tick pays for it."""
+    warmed = warm_vision()
+    if warmed > 1.0:
+        log_line("info", f"nanoalign daemon: info: vision kernels compiled in {warmed:.1f} s (cached for later starts)")
     if d.ports.recorder is not None:
         d.ports.recorder.log_static(static_record(d))
     applied = apply_realtime(d.config.realtime)

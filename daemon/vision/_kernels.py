@@ -1106,24 +1106,200 @@ def scale_to_f32(image, scale):  # noqa: ANN001, ANN201
     return out
 
 
+# -- the ROI tracker ---------------------------------------------------------------------------
+
+
+@_njit
+def track_maps(cx, cy, radius, cos, sin, dx, dy, bx0, by0):  # noqa: ANN001, ANN201
+    """``track._sample``'s sample positions in the box from (bx0, by0): (n, k) float32 x, y."""
+    n, k = dx.shape
+    xs = np.empty((n, k), np.float32)
+    ys = np.empty((n, k), np.float32)
+    for i in range(n):
+        x0 = np.float32(cx - bx0 + radius * cos[i])
+        y0 = np.float32(cy - by0 + radius * sin[i])
+        for j in range(k):
+            xs[i, j] = dx[i, j] + x0
+            ys[i, j] = dy[i, j] + y0
+    return xs, ys
+
+
+@_njit
+def track_edges(prof, offsets, radius, sign, blur, step, basis, smoother, kk):  # noqa: ANN001, ANN201, C901
+    """``track._edges``: edge radius per spoke (n,), which spokes gave one, the contrast."""
+    n, k = prof.shape
+    h = math.ceil((2.0 + 3.0 * blur) / step)
+    g = 3
+    r = np.full(n, np.nan)
+    ok = np.zeros(n, np.bool_)
+    lo = np.empty(n, np.int64)
+    n_ok = 0
+    for i in range(n):
+        best = 0
+        bd = np.float64(prof[i, 1]) - np.float64(prof[i, 0])
+        for j in range(1, k - 1):
+            d = np.float64(prof[i, j + 1]) - np.float64(prof[i, j])
+            if (sign > 0 and d > bd) or (sign <= 0 and d < bd):
+                best, bd = j, d
+        lo[i] = best - h + 1
+        ok[i] = lo[i] >= g and best + h + g < k
+        if ok[i]:
+            n_ok += 1
+    if n_ok < 8:
+        return r, np.zeros(n, np.bool_), 0.0
+    size = 2 * h + 2 * g
+    sums = np.zeros((n, 3))
+    for i in range(n):
+        if not ok[i]:
+            lo[i] = g
+        base = lo[i] - g
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for q in range(g):
+            s0 += np.float64(prof[i, base + q]) * (1.0 / g)
+            s1 += np.float64(prof[i, base + size - g + q]) * (1.0 / g)
+        for q in range(g, size - g):
+            s2 += np.float64(prof[i, base + q])
+        sums[i, 0], sums[i, 1], sums[i, 2] = s0, s1, s2
+    # the two levels smoothed over angle: least squares on ``basis`` over the spokes used
+    coef = np.zeros((5, 2))
+    if n_ok == n:
+        for c in range(5):
+            for i in range(n):
+                coef[c, 0] += smoother[c, i] * sums[i, 0]
+                coef[c, 1] += smoother[c, i] * sums[i, 1]
+    else:
+        a5 = np.zeros((5, 5))
+        rhs0 = np.zeros(5)
+        rhs1 = np.zeros(5)
+        for i in range(n):
+            if ok[i]:
+                for p in range(5):
+                    rhs0[p] += basis[i, p] * sums[i, 0]
+                    rhs1[p] += basis[i, p] * sums[i, 1]
+                    for q in range(5):
+                        a5[p, q] += basis[i, p] * basis[i, q]
+        c0, ok0 = _solve_general(a5, rhs0)
+        c1, ok1 = _solve_general(a5, rhs1)
+        if not (ok0 and ok1):
+            return r, np.zeros(n, np.bool_), -1.0  # singular: the numpy path says so
+        coef[:, 0] = c0
+        coef[:, 1] = c1
+    s = max(blur, 0.3)
+    total = 0.0
+    for i in range(n):
+        a = 0.0
+        b = 0.0
+        for c in range(5):
+            a += basis[i, c] * coef[c, 0]
+            b += basis[i, c] * coef[c, 1]
+        ab = b - a
+        if abs(ab) <= 1e-6:
+            ab = 1e-6
+        if ok[i]:
+            total += abs(ab)
+        r_lo = radius + offsets[lo[i]]
+        ri = r_lo + step * ((2 * h) * b - sums[i, 2]) / ab - 0.5 * step
+        # a Gauss-Newton step of the blurred step edge (its logistic approximation)
+        u0 = (r_lo - ri) * (kk / s)
+        du = kk * step / s
+        num = 0.0
+        den = 0.0
+        base = lo[i]
+        for q in range(2 * h):
+            th = math.tanh(u0 + q * du)
+            resid = np.float64(prof[i, base + q]) - (a + 0.5 * ab) - (0.5 * ab) * th
+            slope = 1.0 - th * th
+            num += slope * resid
+            den += slope * slope
+        ri = ri - num / (den * ab * (0.5 * kk / s))
+        r[i] = ri
+        ok[i] = ok[i] and math.isfinite(ri)
+    return r, ok, total / n_ok
+
+
+@_njit
+def track_fit(r, design, use, outlier_sd):  # noqa: ANN001, ANN201
+    """``track._fit``: ((R, dx, dy), 3x3 covariance, inlier mask, RMS residual, ok)."""
+    n = r.size
+    keep = use.copy()
+    p = np.zeros(3)
+    a = np.zeros((3, 3))
+    res = np.empty(n)
+    cov = np.full((3, 3), np.nan)
+    for _ in range(2):
+        a[:, :] = 0.0
+        rhs = np.zeros(3)
+        for i in range(n):
+            if keep[i]:
+                for u in range(3):
+                    rhs[u] += design[i, u] * r[i]
+                    for v in range(3):
+                        a[u, v] += design[i, u] * design[i, v]
+        p, ok = _solve_spd(a, rhs)
+        if not ok:
+            return p, cov, keep, np.nan, False
+        for i in range(n):
+            res[i] = r[i] - (design[i, 0] * p[0] + design[i, 1] * p[1] + design[i, 2] * p[2])
+        dev = np.abs(res)
+        mad = _MAD_TO_SD * _median_of(dev, keep)
+        lim = outlier_sd * max(mad, 1e-3)
+        changed = False
+        new = np.empty(n, np.bool_)
+        for i in range(n):
+            new[i] = use[i] and abs(res[i]) <= lim
+            if new[i] != keep[i]:
+                changed = True
+        if not changed:
+            break
+        keep = new
+    ss = 0.0
+    cnt = 0
+    for i in range(n):
+        if keep[i]:
+            ss += res[i] * res[i]
+            cnt += 1
+    inv, ok = _inv_spd(a)
+    if not ok:
+        return p, cov, keep, np.nan, False
+    f = ss / max(cnt - 3, 1)
+    for u in range(3):
+        for v in range(3):
+            cov[u, v] = f * inv[u, v]
+    return p, cov, keep, math.sqrt(ss / max(cnt, 1)), True
+
+
+_WARMED = False
+
+
 def warm() -> float:
     """Compile (or load from the cache) every kernel by running the circle pipeline and the
-    tracker on synthetic frames of each kind; returns the seconds it took. A no-op with the
-    numpy path."""
+    tracker on synthetic frames of each kind; returns the seconds it took (0 when already done
+    in this process, or with the numpy path). Should a kernel fail to compile, the numpy path
+    is used from then on (``WHY_NOT`` says why)."""
+    global ENABLED, WHY_NOT, _WARMED
     import time
 
-    t = time.perf_counter()
-    if not ENABLED:
+    if not ENABLED or _WARMED:
         return 0.0
-    from daemon.vision.fiducial import find_fiducial
-    from daemon.vision.track import track_circle
+    t = time.perf_counter()
+    try:
+        from daemon.vision.fiducial import find_fiducial
+        from daemon.vision.fit import fit_circle_ransac
+        from daemon.vision.track import track_circle
 
-    yy, xx = np.mgrid[0:240, 0:320]
-    disk = np.hypot(xx - 161.3, yy - 119.6) < 50.0
-    u8 = np.where(disk, 40, 180).astype(np.uint8)
-    u8 = (u8 + (np.add.outer(np.arange(240), np.arange(320)) % 5)).astype(np.uint8)
-    for frame in (u8, u8.astype(np.float32) / 255.0):
-        res = find_fiducial(frame)
-        if res.found and frame.dtype == np.uint8:
-            track_circle(frame, res)
+        yy, xx = np.mgrid[0:240, 0:320]
+        disk = np.hypot(xx - 161.3, yy - 119.6) < 50.0
+        u8 = (np.where(disk, 40, 180) + np.add.outer(np.arange(240), np.arange(320)) % 5).astype(np.uint8)
+        for frame in (u8, u8.astype(np.float32) / 255.0, u8.astype(np.uint16) * 16):
+            res = find_fiducial(frame)
+            if res.found and frame.dtype == np.uint8:
+                track_circle(frame, res)
+        th = np.linspace(0.0, 5.0, 40)
+        fit_circle_ransac(np.stack([10.0 * np.cos(th), 10.0 * np.sin(th)], axis=1), 1.5, (5.0, 20.0))
+    except Exception as exc:  # noqa: BLE001 - a kernel that cannot compile: numpy it is
+        ENABLED = False
+        WHY_NOT = f"a kernel failed to compile ({type(exc).__name__}: {exc})"
+    _WARMED = True
     return time.perf_counter() - t

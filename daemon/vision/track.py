@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
 
-from daemon.vision import find_fiducial
+from daemon.vision import _kernels, find_fiducial
 from daemon.vision._linalg import inv_spd, solve_spd
 from daemon.vision.config import VisionConfig
 from daemon.vision.result import FiducialResult
@@ -95,9 +95,12 @@ def _sample(img: np.ndarray, c: tuple[float, float], radius_px: float, sp: _Spok
     # the spokes' bounding box, a pixel of margin for the interpolation
     bx0, by0 = max(int(c[0] - r_out) - 1, 0), max(int(c[1] - r_out) - 1, 0)
     bx1, by1 = min(int(c[0] + r_out) + 3, w), min(int(c[1] + r_out) + 3, h)
-    x0 = (c[0] - bx0 + radius_px * sp.cos).astype(np.float32)[:, None]  # each spoke's point at the radius
-    y0 = (c[1] - by0 + radius_px * sp.sin).astype(np.float32)[:, None]
-    xs, ys = sp.dx + x0, sp.dy + y0
+    if _kernels.ENABLED:
+        xs, ys = _kernels.track_maps(float(c[0]), float(c[1]), float(radius_px), sp.cos, sp.sin, sp.dx, sp.dy, bx0, by0)
+    else:
+        x0 = (c[0] - bx0 + radius_px * sp.cos).astype(np.float32)[:, None]  # each spoke's point at the radius
+        y0 = (c[1] - by0 + radius_px * sp.sin).astype(np.float32)[:, None]
+        xs, ys = sp.dx + x0, sp.dy + y0
     if min(c[0] - r_out, c[1] - r_out, w - 1 - c[0] - r_out, h - 1 - c[1] - r_out) >= 0.0:
         inside = np.ones(len(sp.cos), bool)  # the window's outer circle is in the frame
     else:
@@ -141,6 +144,11 @@ def _window_sums(h: int, g: int) -> np.ndarray:
 def _edges(prof: np.ndarray, sp: _Spokes, radius_px: float, sign: float, blur_px: float, step: float
            ) -> tuple[np.ndarray, np.ndarray, float]:
     """Edge radius per spoke (n,), which spokes gave one (n,), and the contrast |mask - mark|."""
+    if _kernels.ENABLED and prof.dtype == np.float32 and prof.flags.c_contiguous:
+        r, ok, contrast = _kernels.track_edges(prof, sp.offsets, float(radius_px), float(sign), float(blur_px),
+                                               float(step), sp.basis, sp.smoother, 0.851)
+        if contrast >= 0.0:  # else a singular smoothing: the numpy path below says so
+            return r, ok, contrast
     n, k = prof.shape
     prof = prof.astype(np.float64)
     d = prof[:, 1:] - prof[:, :-1]  # > 0 going from a dark mark into the mask
@@ -186,6 +194,11 @@ def _fit(r: np.ndarray, sp: _Spokes, use: np.ndarray, outlier_sd: float
          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """r ≈ R + dx·cos + dy·sin by least squares with outliers left out: ((R, dx, dy), 3x3
     covariance, inlier mask, RMS residual of the inliers)."""
+    if _kernels.ENABLED:
+        p, cov, keep, rms, ok = _kernels.track_fit(np.ascontiguousarray(r, dtype=np.float64), sp.design,
+                                                   np.ascontiguousarray(use), float(outlier_sd))
+        if ok:  # else a singular system: the numpy path below says so
+            return p, cov, keep, rms
     J = sp.design
     keep = use
     rz = np.where(use, r, 0.0)  # NaN where not used: never multiplied in
