@@ -1013,8 +1013,10 @@ def ransac(p, idx, r_lo, r_hi, tolerance):  # noqa: ANN001, ANN201
             continue
         count = 0
         for i in range(n):
-            if abs(math.hypot(qx[i] - ux, qy[i] - uy) - r) <= tolerance:
-                count += 1
+            # sqrt of the sum of squares: hypot's value to an ulp (no overflow here), and
+            # vectorised; a point exactly on the tolerance is a rounding either way
+            ex, ey = qx[i] - ux, qy[i] - uy
+            count += 1 if abs(math.sqrt(ex * ex + ey * ey) - r) <= tolerance else 0
         if count > best_count:
             best, best_count = t, count
             bux, buy, br = ux, uy, r
