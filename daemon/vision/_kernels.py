@@ -1098,14 +1098,24 @@ def window_kernels(n, m, step_px, first_radius_px, dk, kk):  # noqa: ANN001, ANN
 
 
 @_njit
+def int_max(image):  # noqa: ANN001, ANN201
+    """``float(image.max())`` of a C-contiguous integer frame (one vectorised pass)."""
+    flat = image.ravel()
+    top = flat[0]
+    for k in range(1, flat.size):
+        top = max(top, flat[k])
+    return float(top)
+
+
+@_njit
 def scale_to_f32(image, scale):  # noqa: ANN001, ANN201
-    """``image.astype(np.float32) * np.float32(scale)`` in one pass (``frame.as_grey``)."""
-    h, w = image.shape
-    out = np.empty((h, w), np.float32)
-    for i in range(h):
-        for j in range(w):
-            out[i, j] = np.float32(image[i, j]) * scale
-    return out
+    """``image.astype(np.float32) * np.float32(scale)`` of a C-contiguous frame in one
+    vectorised pass (``frame.as_grey``)."""
+    flat = image.ravel()
+    out = np.empty(flat.size, np.float32)
+    for k in range(flat.size):
+        out[k] = np.float32(flat[k]) * scale
+    return out.reshape(image.shape)
 
 
 # -- the ROI tracker ---------------------------------------------------------------------------

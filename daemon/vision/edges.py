@@ -170,7 +170,9 @@ def sample_spoke_window(
         return Spokes((cx, cy), angles, radii, profiles, np.zeros(n, bool), cos, sin)
     if _kernels.ENABLED:
         xs, ys, inside = _kernels.spoke_maps(cx, cy, cos, sin, radii, x0, y0, x1, y1, w, h)
-        roi = image[y0:y1, x0:x1].astype(np.float32)
+        roi = image[y0:y1, x0:x1]
+        if roi.dtype != np.float32:  # a float32 frame is remapped in place (a view)
+            roi = roi.astype(np.float32)
         profiles = cv2.remap(roi, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return Spokes((cx, cy), angles, radii, profiles, inside, cos, sin)
     # rows: radii, then the centre in the box's coordinates (constant along the spoke)

@@ -68,10 +68,11 @@ def as_grey(image: object, bit_depth: int = 0, decimation: int = 4) -> tuple[np.
             f = f * (255.0 / (2.0**bit_depth - 1.0) if bit_depth > 0 else 255.0 / top)
         grey = np.clip(f, -1e30, 1e30).astype(np.float32)
     else:
-        top = float(img.max())
         if (_kernels.ENABLED and img.ndim == 2 and img.dtype in (np.uint16, np.int16, np.int32, np.uint32)
                 and img.flags.c_contiguous):
+            top = _kernels.int_max(img)
             return _kernels.scale_to_f32(img, np.float32(_scale(top, bit_depth))), ""
+        top = float(img.max())
         grey = img.astype(np.float32)
         if img.dtype != np.uint8:
             grey *= np.float32(_scale(top, bit_depth))
