@@ -80,7 +80,7 @@ from daemon.records import (
 )
 from daemon.supervisor import Fault, Pending, Supervisor
 from daemon.vision import FiducialResult, find_fiducial
-from daemon.vision._kernels import warm as warm_vision
+from daemon.vision.warmup import warm as warm_vision
 from daemon.vision.overlay import display_overlay
 from daemon.vision.track import Tracker
 

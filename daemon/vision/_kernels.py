@@ -9,9 +9,9 @@ the numpy implementations next to their callers run. The choice is made once, at
 both on the same frames).
 
 Compiled with ``cache=True``: the first call of each kernel in a fresh checkout compiles it
-(seconds) and stores it under ``__pycache__``; later processes load it. ``warm()`` calls every
-kernel once on a synthetic frame, so that a process (the daemon, at start-up) pays that cost
-before its loop runs rather than on its first frame.
+(seconds) and stores it under ``__pycache__``; later processes load it. ``warmup.warm()`` calls
+every kernel once on synthetic frames, so that a process (the daemon, at start-up) pays that
+cost before its loop runs rather than on its first frame.
 
 Kernels never raise for a frame's values: they return a status the caller turns into the same
 ``FitError`` or reason as the numpy path.
@@ -1280,38 +1280,3 @@ def track_fit(r, design, use, outlier_sd):  # noqa: ANN001, ANN201
         for v in range(3):
             cov[u, v] = f * inv[u, v]
     return p, cov, keep, math.sqrt(ss / max(cnt, 1)), True
-
-
-_WARMED = False
-
-
-def warm() -> float:
-    """Compile (or load from the cache) every kernel by running the circle pipeline and the
-    tracker on synthetic frames of each kind; returns the seconds it took (0 when already done
-    in this process, or with the numpy path). Should a kernel fail to compile, the numpy path
-    is used from then on (``WHY_NOT`` says why)."""
-    global ENABLED, WHY_NOT, _WARMED
-    import time
-
-    if not ENABLED or _WARMED:
-        return 0.0
-    t = time.perf_counter()
-    try:
-        from daemon.vision.fiducial import find_fiducial
-        from daemon.vision.fit import fit_circle_ransac
-        from daemon.vision.track import track_circle
-
-        yy, xx = np.mgrid[0:240, 0:320]
-        disk = np.hypot(xx - 161.3, yy - 119.6) < 50.0
-        u8 = (np.where(disk, 40, 180) + np.add.outer(np.arange(240), np.arange(320)) % 5).astype(np.uint8)
-        for frame in (u8, u8.astype(np.float32) / 255.0, u8.astype(np.uint16) * 16):
-            res = find_fiducial(frame)
-            if res.found and frame.dtype == np.uint8:
-                track_circle(frame, res)
-        th = np.linspace(0.0, 5.0, 40)
-        fit_circle_ransac(np.stack([10.0 * np.cos(th), 10.0 * np.sin(th)], axis=1), 1.5, (5.0, 20.0))
-    except Exception as exc:  # noqa: BLE001 - a kernel that cannot compile: numpy it is
-        ENABLED = False
-        WHY_NOT = f"a kernel failed to compile ({type(exc).__name__}: {exc})"
-    _WARMED = True
-    return time.perf_counter() - t
