@@ -505,7 +505,7 @@ per repetition, then the median (range in brackets).
 SECTION_TAIL = """
 What the figures say (100 frames per condition, the run above; the accuracy figures are
 deterministic for the seed, the times are not: the 2-core machine ran at a load average of
-9–17 during this run (other engineers' benchmarks and daemons), so the ms figures are inflated
+8–14 during this run (other benchmarks and daemons on the machine), so the ms figures are inflated
 several times over and even the same-run ratios to Hough scatter from 0.3 to 2 between
 neighbouring conditions; the speed figures below come from a separate interleaved run):
 - **Failures: none** on any circle condition of either model where at least 55 % of the
@@ -540,6 +540,13 @@ neighbouring conditions; the speed figures below come from a separate interleave
   ran on 35–90 % of the frames; not kept. A shorter arc gets a larger covariance, and an honest
   one: the sandwich runs over the used spokes only (partial 40–45 %: 2.24; the unit test
   `test_coverage_and_covariance_grow_with_a_shorter_arc` checks the growth and the scatter).
+  A covariance floor was tried on paper and not applied: a per-axis floor f² of
+  (0.0003 px)², the smallest of the biases measured, would bring back-lit to ≈ 2.45 and 12-bit
+  to ≈ 2.43 but read noise 2 (1.54) to ≈ 1.52 and clean (2.03) to ≈ 1.58 (estimated as
+  RMS² / (RMS² / e·Σ⁻¹·e + f²) from the figures above), and the simulated camera's Gaussian
+  edge has no such bias to model; the two excesses over 2.5 (0.05 and 0.01) are inside the
+  sampling error of a 100-frame mean of e·Σ⁻¹·e (about ± 0.2: a χ² with 2 degrees of freedom
+  has an SD of 2), so nothing here would be fitting more than noise. Left as it is.
 - **Crosses**: 1.15–1.19× their bound on the simulated camera, 1.33× on the independent model,
   a cross with 20–50 % of an arm outside the frame 1.43× (0 failures). A cross with an arm
   covered by a bright strip: **0.0051 px RMS, 1.78× its bound, e·Σ⁻¹·e 1.90** (was 0.0208 px,
@@ -550,29 +557,41 @@ neighbouring conditions; the speed figures below come from a separate interleave
   windows stop short of a cover's edge found in a bar's median profile (where it runs parallel
   to the other bar, 9–20 px beyond its edge, through all its profiles); and profiles beside a
   covered stretch are left out. The worst frame is now 0.017 px off (was 0.144).
-- **Speed — not reached, and not changed by this work.** Interleaved in one process
-  (`bench/vision_speed.py --before 160c0b9 "sim:read noise 2" "model:R 53 (paper's hole)"
-  "model:R 200"`: 40 frames × 5 repetitions; the vision code before this work, this code and
-  HOUGH_GRADIENT on the same frames, the order of the first two alternated; load average
-  9–10): this code / the code before, per frame, median: 0.91 (simulated camera, read noise 2),
-  1.01 (independent model, radius 53), 1.04 (radius 200) — no gain beyond the noise; this code /
-  Hough: 0.91, 0.88, 0.47. Fastest of the 200 calls (the closest to an idle machine): 1.13 and
-  1.09 ms at radius 53 (Hough 1.16 and 1.22 ms), 1.80 ms at radius 200 (Hough 4.11 ms).
-  Targets ≤ 1.0 ms at radius 53: **not met**; ≤ 2 ms at radius 200: met on the fastest calls;
-  ≥ 2× faster than Hough: **not met** at radius 53 (about 1.1×), met at radius 200 and above.
-  Where the time goes (each stage's function timed alone with `timeit` on one simulated-camera
-  frame, fastest of 1500 calls): coarse search 0.22 ms, seed 0.02, first pass 0.09, model pass
-  0.26–0.30, covariance 0.04 ms; each stage is a few dozen
-  numpy calls of 1–5 µs on arrays of a few thousand values — the calls, not the arithmetic, so
-  halving the time means halving the calls (a compiled kernel for the edge passes, or fewer,
-  fused stages), not trimming work. Tried and dropped because the centre got less precise: a
-  continuous first-pass edge width with one width correction (contrast 20: 0.0274 → 0.0353 px),
-  one width correction with the counted width (contrast 20: 1.01 → 1.04× the bound, defocus 4:
-  1.34 → 1.35×). Kept, without a measurable effect here: the background fit skips its last,
-  unused outlier pass; the noise kernels are cached per whole pixel of radius (128 entries; a
-  miss costs 36–78 µs, on every frame of a varying radius before). Crosses 7–14 ms in this run
-  (Hough finds no circle there and returns early, so its ratio means nothing). HoughCircles is
-  ~100× less accurate on every condition and fails on low contrast, heavy noise and large radii.
+- **Speed — the compiled kernels (docs/vision.md, "Compiled kernels"): 2.3× faster, the
+  absolute targets met, 2× Hough not everywhere.** Interleaved in one process
+  (`bench/vision_speed.py --before df036a1 "sim:read noise 2" "model:R 53 (paper's hole)"
+  "model:R 200"`: 40 frames × 5 repetitions; the vision code before this work (df036a1), this
+  code and HOUGH_GRADIENT on the same frames, the order of the first two alternated; two runs,
+  12:45–12:46 UTC, load average 4.4–6.7): this code / the code before, per frame, median:
+  0.43–0.44 (simulated camera, read noise 2; independent model, radius 53), 0.52–0.54 (radius
+  200). Medians 0.74–0.88 ms (read noise 2), **0.81–0.83 ms at radius 53**, **1.39–1.72 ms at
+  radius 200**; fastest calls 0.64–0.72, 0.64–0.68 and 1.06–1.19 ms. This code / Hough:
+  0.49–0.52, 0.51–0.53, 0.20–0.26. Targets: ≤ 1.0 ms at radius 53: **met**; ≤ 2 ms at radius
+  200: **met**; ≥ 2× faster than Hough on every circle condition: **not met**. Over all 27
+  circle conditions (the same command with every circle condition of both models, 20 frames ×
+  3 repetitions, 12:46–12:49 UTC, load 4.4–6.5) this code / Hough, per frame: 0.16–0.49 on 12
+  of them (radius 53 0.49 in this run, 0.51–0.53 in the longer runs above; radius 60–200 0.43, 200 0.24, 230–250 0.16, read noise 10 0.38,
+  shot noise 0.35, defocus 0.42, contrast 20 0.38, back-lit 0.35, vignetting 0.41, dust +
+  scratch 0.41, occluded 0.44), but 0.51–0.58 on the others: the simulated camera's other eleven
+  conditions 0.52–0.57 (its frames are the cheapest for Hough: 1.3–1.7 ms), radius 8–20 0.54,
+  partial 20–40 % 0.51, 40–45 % 0.58, 12-bit 0.56 (Hough is given the frame shifted to 8 bits;
+  this code converts it to float). This code / the code before: 0.34–0.54 on every condition.
+  What was compiled: every stage's numpy glue (spoke positions, both edge estimators, the spoke
+  fit, the model pass's spoke choice, the covariance and its noise tables, the illumination
+  fit, the noise SD, the coarse search's standing-out pixels and flattened frame, the seed's
+  Kåsa and RANSAC fits, integer-frame conversion); what is left is OpenCV's own work (shrinking
+  the frame, block means, morphology, contours, two remaps: about 0.2 ms of the 0.65–0.8) and
+  Python's between the stages. Found on the way: the spoke trig and window caches held 32
+  entries, so a bench condition's 40 frames of different radii missed on every call (now 256
+  and 128), the covariance's noise tables took 0.3 ms on a miss (now 0.05 ms compiled), and
+  OpenCV's remap doubled its time on spokes that leave the frame (their positions are now
+  clamped into the box: their profiles are never used). The numpy path (without numba, or
+  `NANOALIGN_NO_JIT=1`) is the code before, as fast as it was; both paths give the same
+  results (3e-13 px apart on every condition). Precision is unchanged: every figure of the
+  tables above equals the run before this work to the digits shown. Crosses are not compiled
+  (4–7 ms; Hough finds no circle there and returns early, so its ratio means nothing).
+  HoughCircles is ~100× less accurate on every condition and fails on low contrast, heavy noise
+  and large radii.
 - What the independent model found, and what fixed it: the illumination surface was fitted to
   all blocks but the extreme tenth, so a mark covering a third of the frame pulled it into a
   bowl and flipped the polarity (radius ≥ 180 px: refused); it now starts on the frame's outer
