@@ -40,18 +40,23 @@ else:
         WHY_NOT = f"numba cannot be imported ({type(exc).__name__}: {exc})"
 
 
+def _compile(fn, **options):  # noqa: ANN001, ANN003, ANN202
+    """``numba.njit`` with the on-disk cache; without it where no cache directory is writable
+    (then each process compiles: set ``NUMBA_CACHE_DIR``, as the systemd unit does)."""
+    try:
+        return numba.njit(cache=True, nogil=True, error_model="numpy", **options)(fn)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return numba.njit(cache=False, nogil=True, error_model="numpy", **options)(fn)
+
+
 def _njit(fn):  # noqa: ANN001, ANN202
-    if ENABLED:
-        return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
-    return fn
+    return _compile(fn) if ENABLED else fn
 
 
 def _njit_sums(fn):  # noqa: ANN001, ANN202
     """``_njit`` for kernels dominated by long sums: they may be reassociated (vectorised) and
     fused; no other fast-math liberty (NaN and infinity keep their meaning)."""
-    if ENABLED:
-        return numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(fn)
-    return fn
+    return _compile(fn, fastmath={"reassoc", "contract"}) if ENABLED else fn
 
 
 _MAD_TO_SD = 1.4826
