@@ -65,12 +65,30 @@ def _check_config(config_path: Path | None) -> None:
     load_sim_config(read_toml(config_path))
 
 
+def _warm_vision() -> None:
+    """The compiled vision kernels into their on-disk cache before the daemon starts, saying so:
+    the first run on a machine compiles them (~40 s on 2 cores), later ones load them in about
+    a second, and the daemon then starts at once."""
+    from daemon.vision import _kernels
+    from daemon.vision.warmup import warm
+
+    if not _kernels.ENABLED:
+        print(f"demo: vision on numpy ({_kernels.WHY_NOT})", flush=True)
+        return
+    print("demo: loading the compiled vision kernels (the first run on a machine compiles them: "
+          "~40 s on 2 cores, once)", flush=True)
+    took = warm()
+    print(f"demo: vision kernels ready in {took:.1f} s"
+          + ("" if _kernels.ENABLED else f", numpy instead ({_kernels.WHY_NOT})"), flush=True)
+
+
 def run_demo(config_path: Path | None = None, targets_px: list[tuple[float, float]] | None = None,
              workdir: Path | None = None, record: bool = True, progress=None) -> int:
     _check_config(config_path)
     work = Path(workdir or tempfile.mkdtemp(prefix="nanoalign-demo-")).absolute()
     work.mkdir(parents=True, exist_ok=True)
     rrd = work / "demo.rrd" if record else None
+    _warm_vision()
     stage_port, daemon_port = free_port(), free_port()
     t_start = time.monotonic()
     stage = spawn_stage(config_path, stage_port)

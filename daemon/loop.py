@@ -415,13 +415,12 @@ def run_loop(d: Daemon, max_ticks: int | None = None) -> None:
     the garbage collector runs (never inside a tick). The vision kernels are compiled (or loaded
     from their cache) first, so that no tick pays for it."""
     warmed = warm_vision()
-    if warmed > 1.0:
-        log_line("info", f"nanoalign daemon: info: vision kernels compiled in {warmed:.1f} s (cached for later starts)")
     if d.ports.recorder is not None:
         d.ports.recorder.log_static(static_record(d))
     applied = apply_realtime(d.config.realtime)
     for level, line in zip(applied.levels, applied.lines):
         d._event(level, line)
+    d._event("info", vision_path_line(warmed))
     d.slack = Slack(d.config.realtime, applied.tid if applied.realtime else None, d.ports.clock)
     if d.config.realtime.wake_on_arrival and hasattr(d.stage, "on_frame"):
         d.wake = Wake(True, d.config.period_s, d.ports.clock)
@@ -436,6 +435,16 @@ def run_loop(d: Daemon, max_ticks: int | None = None) -> None:
     finally:
         if d.config.realtime.gc_in_slack:
             restore_gc()
+
+
+def vision_path_line(warmed_s: float) -> str:
+    """What vision runs on, said once at start: the compiled kernels (and what loading or, on a
+    first start, compiling them took) or numpy, and why."""
+    from daemon.vision import _kernels
+
+    if not _kernels.ENABLED:
+        return f"vision on numpy ({_kernels.WHY_NOT})"
+    return f"vision on compiled kernels (ready in {warmed_s:.1f} s; a first start compiles them, later ones load them)"
 
 
 class Wake:

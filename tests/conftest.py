@@ -6,7 +6,7 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -39,3 +39,23 @@ def verify_rrd(rerun_cli_env) -> Callable[[str | Path], None]:
         assert out.returncode == 0, out.stdout + out.stderr
 
     return verify
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_vision_kernels() -> Iterator[None]:
+    """The compiled vision kernels in their on-disk cache before any test (a fresh checkout
+    compiles them once here, ~40 s on 2 cores), for this process's tests. The processes the
+    tests start run vision on numpy (``NANOALIGN_NO_JIT=1``, inherited): loading the kernels
+    costs a daemon 1-4 s of start-up on this machine, and the two paths agree to 1e-6 px
+    (tests/unit/test_vision_kernels.py); tests/system/test_compiled_vision.py runs a daemon on
+    the compiled kernels end to end."""
+    from daemon.vision.warmup import warm
+
+    warm()
+    before = os.environ.get("NANOALIGN_NO_JIT")
+    os.environ["NANOALIGN_NO_JIT"] = "1"
+    yield
+    if before is None:
+        os.environ.pop("NANOALIGN_NO_JIT", None)
+    else:
+        os.environ["NANOALIGN_NO_JIT"] = before
