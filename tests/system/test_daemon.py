@@ -8,6 +8,7 @@ import signal
 import textwrap
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,19 +48,20 @@ def _write_matrix(path: Path) -> None:
     save_characteristic_matrix(path, identify_characteristic_matrix(moves, moves @ A.T))
 
 
-@pytest.fixture()
-def station(tmp_path: Path, request) -> Iterator[Station]:
-    opts = getattr(request, "param", {})
-    stage_cfg = tmp_path / "sim.toml"
+@contextmanager
+def _open_station(workdir: Path, opts: dict) -> Iterator[Station]:
+    """A stage and a daemon process on free loopback ports, in ``workdir``, idle (and with a first
+    frame unless ``wait_frame`` is false); ended when the block ends."""
+    stage_cfg = workdir / "sim.toml"
     stage_cfg.write_text(textwrap.dedent(opts.get("stage_toml", "")))
-    daemon_cfg = tmp_path / "daemon.toml"
+    daemon_cfg = workdir / "daemon.toml"
     daemon_cfg.write_text(textwrap.dedent(opts.get("daemon_toml", "")))
     if opts.get("matrix", True):
-        _write_matrix(tmp_path / "nanoalign-matrix.json")
+        _write_matrix(workdir / "nanoalign-matrix.json")
     sp, dp = free_port(), free_port()
     stage = spawn_stage(stage_cfg, sp, seed=opts.get("seed", 1))
-    daemon = spawn_daemon(daemon_cfg, sp, dp, cwd=tmp_path,
-                          record=tmp_path / "run.rrd" if opts.get("record") else None)
+    daemon = spawn_daemon(daemon_cfg, sp, dp, cwd=workdir,
+                          record=workdir / "run.rrd" if opts.get("record") else None)
     session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}", f"tcp/127.0.0.1:{sp}")))
     ctl = DaemonClient(session, "sim1")
     observer = StageClient(session, "sim1", src="test-observer", subscribe_frames=False, subscribe_truth=True)
@@ -68,7 +70,7 @@ def station(tmp_path: Path, request) -> Iterator[Station]:
         observer.wait_alive(30.0)
         if opts.get("wait_frame", True):
             ctl.wait_status(lambda s: s["target_px"] is not None, 30.0, "a first frame")
-        st = Station(ctl, observer, daemon, stage, tmp_path, sp)
+        st = Station(ctl, observer, daemon, stage, workdir, sp)
         yield st
     finally:
         ctl.close()
@@ -78,24 +80,80 @@ def station(tmp_path: Path, request) -> Iterator[Station]:
             end_process(p)
 
 
+@pytest.fixture()
+def station(tmp_path: Path, request) -> Iterator[Station]:
+    """A station of the test's own (``request.param``: its configs): for tests that fault, kill,
+    restart or re-calibrate it."""
+    with _open_station(tmp_path, getattr(request, "param", {})) as st:
+        yield st
+
+
+@pytest.fixture(scope="class")
+def _class_station(tmp_path_factory) -> Iterator[Station]:
+    with _open_station(tmp_path_factory.mktemp("shared-station"), {}) as st:
+        yield st
+
+
+@pytest.fixture()
+def shared_station(_class_station: Station) -> Station:
+    """The default station of a class whose tests leave it idle and calibrated: each test starts
+    from the same known state (idle, no fault, both processes up, target the frame's centre)."""
+    st = _class_station
+    ctl = st.ctl
+    for p in (st.daemon, st.stage):
+        assert p.poll() is None, p.output.text()[-2000:]
+    status = ctl.request("status")
+    assert status["mode"] == "idle" and not status["fault"] and status["matrix"] is not None, status
+    if status["target_px"] != list(CENTRE):
+        ctl.request("target", {"target_px": list(CENTRE)})
+    ctl.wait_status(lambda s: s["mode"] == "idle" and s["stage_alive"] and s["target_px"] == list(CENTRE), 10.0,
+                    "the shared station idle at its default target")
+    return st
+
+
 def _true_error_nm(observer: StageClient, target_px) -> np.ndarray:
     # a frame exposed after the result: the first truth to arrive may be older than it
     t = observer.truth_after("frame", time.time_ns(), 5.0)
     return np.linalg.solve(A, np.asarray(target_px) - np.asarray(t.mark_center_px)) * 1e3
 
 
-def test_align_to_targets_truly_within_20_nm(station: Station) -> None:
-    ctl = station.ctl
-    st = ctl.request("status")
-    assert st["mode"] == "idle" and st["matrix"] is not None and st["target_px"] == list(CENTRE)
-    for target in ((400.25, 240.5), (371.0, 255.75)):
-        req = ctl.request("align", {"target_px": list(target)})
-        st = ctl.wait_result(req["request"], 60.0)
-        assert st["mode"] == "idle", st["fault"]
-        r = st["last_result"]
-        assert r["op"] == "align" and r["success"] and r["pulses"] > 0
-        assert np.all(np.abs(r["residual_nm"]) <= 20.0)
-        assert np.all(np.abs(_true_error_nm(station.observer, target)) <= 20.0)
+class TestOnTheSharedStation:
+    """Requests that leave the station idle and calibrated: one station for them all, ended when
+    the last of them is done (each starts from the same known state: see ``shared_station``)."""
+
+    def test_align_to_targets_truly_within_20_nm(self, shared_station: Station) -> None:
+        station = shared_station
+        ctl = station.ctl
+        st = ctl.request("status")
+        assert st["mode"] == "idle" and st["matrix"] is not None and st["target_px"] == list(CENTRE)
+        for target in ((400.25, 240.5), (371.0, 255.75)):
+            req = ctl.request("align", {"target_px": list(target)})
+            st = ctl.wait_result(req["request"], 60.0)
+            assert st["mode"] == "idle", st["fault"]
+            r = st["last_result"]
+            assert r["op"] == "align" and r["success"] and r["pulses"] > 0
+            assert np.all(np.abs(r["residual_nm"]) <= 20.0)
+            assert np.all(np.abs(_true_error_nm(station.observer, target)) <= 20.0)
+
+    @pytest.mark.parametrize(
+        ("op", "body", "message"),
+        # every malformed case is checked on the pure parser (tests/unit/test_loop_requests.py);
+        # here: the error travels back over Zenoh, and state-dependent refusals
+        [
+            ("align", b'{"target_px": [NaN, 3.0]}', "target_px"),
+            ("align", b'{"target_px": [5000.0, 10.0]}', "outside the 768x494 image"),
+            ("fly", b"", "unknown request"),
+        ],
+    )
+    def test_bad_requests_get_a_clear_error_and_change_nothing(self, shared_station: Station, op, body, message) -> None:
+        ctl = shared_station.ctl
+        before = ctl.request("status")
+        replies = list(ctl.session.get(StationKeys("sim1").api(op), payload=body, timeout=5.0))
+        assert len(replies) == 1 and replies[0].err is not None
+        assert message in json.loads(replies[0].err.payload.to_bytes())["error"]
+        after = ctl.request("status")
+        assert after["mode"] == "idle" and after["target_px"] == before["target_px"]
+        assert after["counts"] == before["counts"]
 
 
 @pytest.mark.parametrize("station", [{"matrix": False}], indirect=True)
@@ -114,27 +172,6 @@ def test_identify_then_align(station: Station) -> None:
     req = ctl.request("align", {"target_px": [390.0, 250.0]})
     st = ctl.wait_result(req["request"], 60.0)
     assert st["mode"] == "idle" and st["last_result"]["success"], (st["fault"], st["last_result"])
-
-
-@pytest.mark.parametrize(
-    ("op", "body", "message"),
-    # every malformed case is checked on the pure parser (tests/unit/test_loop_requests.py);
-    # here: the error travels back over Zenoh, and state-dependent refusals
-    [
-        ("align", b'{"target_px": [NaN, 3.0]}', "target_px"),
-        ("align", b'{"target_px": [5000.0, 10.0]}', "outside the 768x494 image"),
-        ("fly", b"", "unknown request"),
-    ],
-)
-def test_bad_requests_get_a_clear_error_and_change_nothing(station: Station, op, body, message) -> None:
-    ctl = station.ctl
-    before = ctl.request("status")
-    replies = list(ctl.session.get(StationKeys("sim1").api(op), payload=body, timeout=5.0))
-    assert len(replies) == 1 and replies[0].err is not None
-    assert message in json.loads(replies[0].err.payload.to_bytes())["error"]
-    after = ctl.request("status")
-    assert after["mode"] == "idle" and after["target_px"] == before["target_px"]
-    assert after["counts"] == before["counts"]
 
 
 def test_stage_killed_mid_alignment_faults_and_says_so(station: Station) -> None:
