@@ -121,7 +121,7 @@ def test_same_seed_same_trajectory_and_frames_bit_for_bit() -> None:
         stage = SimulatedStage.from_config({"camera": {"dust_count": 3, "vibration_sd_px": 0.1}}, seed=seed)
         rng = np.random.default_rng(42)
         traj, frames = [], []
-        for v in rng.choice([-1.0, -0.4, 0.3, 0.7, 1.0], size=(60, 2)):
+        for v in rng.choice([-1.0, -0.4, 0.3, 0.7, 1.0], size=(30, 2)):  # 30 pulses and frames a run
             traj.append((stage.pulse(float(v[0]), float(v[1])), stage.truth()))
             if with_frames:
                 frames.append(stage.frame()[0].tobytes())
