@@ -62,9 +62,9 @@ def test_version_flag() -> None:
 
 def test_no_daemon_is_said_plainly() -> None:
     port = free_port()  # nobody listens there
-    out = nanoalign("watch", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1")
+    out = nanoalign("watch", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "0.5")
     assert out.returncode != 0 and "no daemon on station 'sim1'" in out.stderr
-    out = nanoalign("ctl", "status", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1")
+    out = nanoalign("ctl", "status", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "0.5")
     assert out.returncode != 0 and "no daemon answered on station 'sim1'" in out.stderr
 
 
