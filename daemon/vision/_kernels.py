@@ -293,6 +293,26 @@ def first_select(ok, contrast, sigma, inside, coarse_contrast):  # noqa: ANN001,
 
 
 @_njit
+def ratio_median(contrast, inner, inliers, min_count):  # noqa: ANN001, ANN201
+    """``fiducial._relative_step``'s median of contrast / inner level over the inliers whose
+    inner level exceeds 1 (``robust.median``: the upper median), and their count; NaN when
+    fewer than ``min_count``."""
+    n = 0
+    for i in range(inliers.size):
+        if inliers[i] and inner[i] > 1.0:
+            n += 1
+    if n < min_count:
+        return np.nan, n
+    buf = np.empty(n)
+    n = 0
+    for i in range(inliers.size):
+        if inliers[i] and inner[i] > 1.0:
+            buf[n] = contrast[i] / inner[i]
+            n += 1
+    return _kth(buf, n // 2), n
+
+
+@_njit
 def _design_rows(t, s, k, kk):  # noqa: ANN001, ANN202
     m = t.size
     rows = np.empty((5, m))

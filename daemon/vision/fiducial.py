@@ -358,6 +358,9 @@ def _relative_step(first: _FirstPass, coarse: CoarseSearch) -> float:
     (the levels at the ends of its windows, on the mark's own edge), else the coarse search's
     (a percentile of the whole region, which an illumination field shifts)."""
     e = first.record.edges
+    if isinstance(e, EdgeEstimates) and e.inner is not None and _kernels.ENABLED:
+        value, count = _kernels.ratio_median(e.contrast, e.inner, first.record.inliers, 8)
+        return float(value) if count >= 8 else relative_step(coarse)
     if isinstance(e, EdgeEstimates) and e.inner is not None:
         use = first.record.inliers & (e.inner > 1.0)
         if np.count_nonzero(use) >= 8:
