@@ -6,8 +6,9 @@ HOUGH_GRADIENT, in one process, one thread.
 The earlier revision's ``daemon/vision`` is read from git (``git show REV:path``) into a
 temporary package with its imports renamed, so both run side by side on the same frames
 (``bench/vision.py``'s conditions and seeds, "sim:" or "model:" before the name). Per frame
-and repetition: Hough, then the two versions in alternating order (the second call of a frame
-runs on warm caches); reported: medians of the calls, medians of the per-frame ratios, and the
+and repetition: Hough, then the two versions, the order alternated from call to call (the
+second call of a frame runs on warm caches; alternating per repetition only favoured one
+version when the repetitions were odd in number); reported: medians of the calls, medians of the per-frame ratios, and the
 fastest call of each (the closest to an idle machine), with the load average.
 """
 
@@ -71,18 +72,19 @@ def main() -> int:
             cfg, old_cfg = VisionConfig(mark=mark), old.VisionConfig(mark=mark)
             t_old, t_new, t_hough, r_old, r_hough = [], [], [], [], []
             for rep in range(args.reps):
-                for img, _, radius in frames:
+                for i, (img, _, radius) in enumerate(frames):
                     im8 = img if img.dtype == np.uint8 else (img >> 4).astype(np.uint8)
                     t = time.perf_counter()
                     bv.hough(im8, radius, cv2.HOUGH_GRADIENT)
                     h = time.perf_counter() - t
                     calls = [(old.find_fiducial, old_cfg), (find_fiducial, cfg)]
                     took = []
-                    for fn, c in calls if rep % 2 else calls[::-1]:
+                    flip = (rep + i) % 2  # alternated per frame: each version first on half the calls
+                    for fn, c in calls if flip else calls[::-1]:
                         t = time.perf_counter()
                         fn(img, c)
                         took.append(time.perf_counter() - t)
-                    o, n = took if rep % 2 else took[::-1]
+                    o, n = took if flip else took[::-1]
                     t_old.append(o)
                     t_new.append(n)
                     t_hough.append(h)
