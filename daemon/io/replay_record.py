@@ -222,7 +222,11 @@ def read_recording(path: str | Path, frames: bool = True) -> Recording:
         if entity == FRAME_PATH:
             images.update(_frames(batch, cv2))
             continue
-        for row in batch.to_pylist():
+        # only the text column: the time columns are not needed, and pyarrow refuses to turn a
+        # nanosecond duration that is not a whole microsecond into a Python value
+        names = [n for n in batch.schema.names if n.endswith(":text")]
+        rows = batch.select(names).to_pylist() if names else []
+        for row in rows:
             if entity == STATIC_PATH:
                 text = _text(row)
                 if text:

@@ -75,3 +75,36 @@ def test_a_recording_without_replay_data_is_refused_clearly(tmp_path) -> None:
         read_recording(tmp_path / "other.rrd")
     with pytest.raises(ReplayFormatError, match="no such recording"):
         read_recording(tmp_path / "missing.rrd")
+
+
+def test_ticks_at_any_time_of_the_run_are_read_back(tmp_path) -> None:
+    # loop times that are not whole microseconds (a real-time run's): the reader must not turn the
+    # recording's time columns into Python values (pyarrow refuses such a nanosecond duration)
+    from dataclasses import replace
+
+    from daemon.io.recording import Recorder, RerunConfig
+    from daemon.records import StaticRecord
+
+    path = tmp_path / "run.rrd"
+    rec = Recorder(RerunConfig(path=str(path), image_every_n=0, idle_image_every_n=0))
+    rec.log_static(StaticRecord(station="t1", period_s=0.03, image_size_px=(768, 494), um_per_count=0.02,
+                                tolerance_um=0.02, controller="greedy", target_px=None, stage_from_image=None,
+                                config_toml=""))
+    base = _tick(FiducialResult(found=False, reason="no edge points"))
+    for i in range(5):
+        rec.log_tick(replace(base, tick=i, t_s=1.0 + 0.0300001234567 * i, stamp_ns=base.stamp_ns + 30_000_123 * i,
+                             frame_seq=None, image=None, vision=None))
+    rec.close()
+    got = read_recording(path)
+    assert [d["tick"] for d in got.ticks] == [0, 1, 2, 3, 4] and not got.gaps
+    # and where pandas is not installed (the plain install): pyarrow then has no type for them
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys; sys.modules['pandas'] = None\n"
+            "from daemon.io.replay_record import read_recording\n"
+            f"print([d['tick'] for d in read_recording({str(path)!r}).ticks])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[2])
+    assert out.returncode == 0 and out.stdout.strip() == "[0, 1, 2, 3, 4]", out.stderr[-2000:]
