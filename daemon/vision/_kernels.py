@@ -928,34 +928,12 @@ def outline_kasa(pts, w, h, tolerance):  # noqa: ANN001, ANN201
     while not keep[first]:
         first += 1
     ox, oy = pts[first, 0], pts[first, 1]
-    sxx = sxy = sxz = sx = syy = syz = sy = sz = 0.0
     for i in range(n_all):
-        if keep[i]:
-            qx, qy = pts[i, 0] - ox, pts[i, 1] - oy
-            if not (math.isfinite(qx) and math.isfinite(qy)):
-                return 2, 0.0, 0.0, 0.0, n, False
-            z = qx * qx + qy * qy
-            sxx += qx * qx
-            sxy += qx * qy
-            sxz += qx * z
-            sx += qx
-            syy += qy * qy
-            syz += qy * z
-            sy += qy
-            sz += z
-    cxx, cxy, cyy = sxx - sx * sx / n, sxy - sx * sy / n, syy - sy * sy / n
-    bx, by = sxz - sx * sz / n, syz - sy * sz / n
-    det = cxx * cyy - cxy * cxy
-    if not det > 1e-12 * (cxx + cyy) ** 2:
+        if keep[i] and not (math.isfinite(pts[i, 0] - ox) and math.isfinite(pts[i, 1] - oy)):
+            return 2, 0.0, 0.0, 0.0, n, False
+    fine, x, y, r = _kasa_masked(pts, keep)
+    if not fine:
         return 3, 0.0, 0.0, 0.0, n, False
-    a = -(cyy * bx - cxy * by) / det
-    b = -(cxx * by - cxy * bx) / det
-    d = -(sz + a * sx + b * sy) / n
-    r2 = 0.25 * (a * a + b * b) - d
-    x, y = ox - 0.5 * a, oy - 0.5 * b
-    if not (r2 > 0.0 and math.isfinite(x) and math.isfinite(y)):
-        return 3, 0.0, 0.0, 0.0, n, False
-    r = math.sqrt(r2)
     within = True
     for i in range(n_all):
         if keep[i] and abs(math.hypot(pts[i, 0] - x, pts[i, 1] - y) - r) > tolerance:

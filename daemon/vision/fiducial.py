@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -666,6 +667,12 @@ def _model_pass(
     ok = _guard_band(ok, spokes.inside, circle.radius_px, 1.0 + 2.0 * model.sigma_px)
     if np.count_nonzero(ok) < cfg.min_edge_points:
         return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
+    return _fit_pass(spokes, model, ok, n_spokes, frame_coverage, cfg, give_up)
+
+
+def _fit_pass(spokes: Spokes, model: EdgeModel, ok: np.ndarray, n_spokes: int, frame_coverage: float,
+              cfg: VisionConfig, give_up: Callable[[str], _PassOutcome]) -> _PassOutcome:
+    """The end of a model pass (either path): the circle through the selected spokes' edges."""
     try:
         fit, inliers = fit_spoke_circle(spokes, model.radius_px, ok, cfg.outlier_sd)
     except FitError as exc:
@@ -692,12 +699,7 @@ def _model_pass_jit(spokes: Spokes, model: EdgeModel, circle: Circle, n_spokes: 
 
     if stage != 0:
         return give_up(_reason_few(int(np.count_nonzero(ok)), n_spokes, cfg))
-    try:
-        fit, inliers = fit_spoke_circle(spokes, model.radius_px, ok, cfg.outlier_sd)
-    except FitError as exc:
-        return give_up(f"the circle fit failed ({exc})")
-    used = float(np.count_nonzero(inliers)) / n_spokes
-    return _PassOutcome(SpokePass(spokes, model, inliers, fit.circle), model, fit, frame_coverage, used, "")
+    return _fit_pass(spokes, model, ok, n_spokes, frame_coverage, cfg, give_up)
 
 
 def _guard_band(ok: np.ndarray, inside: np.ndarray, radius_px: float, arc_px: float, min_run_px: float = 12.0) -> np.ndarray:
