@@ -80,6 +80,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from daemon.errors import ConfigError
+from daemon.io.replay_record import time_columns
 from daemon.records import StaticRecord, TickRecord, VisionRecord
 from daemon.schema import load_section, rule
 
@@ -363,6 +364,8 @@ class Recorder:
         self._file: Any = None  # the stream of the file sink (rotated)
         self._live: Any = None  # the stream of the gRPC server (never rotated)
         self._blueprint_stream: Any = None  # logs the default blueprint for each new sink
+        self._replay: Any = None  # the replay entities' writer (a ReplayLog) of the file now open
+        self._replay_file: Any = None  # the file it writes to
         self._thread: threading.Thread | None = None
         # the worker's memory: what it logged last (logged on change only), buffered series
         self._series: dict[str, _Series] = {}
@@ -484,7 +487,7 @@ class Recorder:
 
     def _rotate(self) -> None:
         """Close the file (footer written), open the next with the run's static data and state."""
-        if getattr(self, "_replay", None) is not None:
+        if self._replay is not None:
             self._replay.flush()  # its ticks belong in the file being closed
         old = self._file
         self._file = None
@@ -719,9 +722,7 @@ class Recorder:
 
         if self._file is None:
             return
-        if getattr(self, "_replay_file", None) is not self._file:
-            if getattr(self, "_replay", None) is not None:
-                self._replay.flush()  # normally empty: written with the series before a rotation
+        if self._replay_file is not self._file:
             self._replay = ReplayLog(self._file, frames=self.config.decision_frames)
             self._replay_file = self._file
             if item[0] != "static" and self._static is not None:
@@ -764,15 +765,13 @@ class Recorder:
             cols = rr.Scalars.columns(scalars=vals.reshape(-1))
             if vals.ndim == 2:
                 cols = cols.partition([vals.shape[1]] * vals.shape[0])
-            indexes = [rr.TimeColumn("tick", sequence=s.ticks),
-                       rr.TimeColumn("time", timestamp=np.asarray(s.stamps, dtype="datetime64[ns]")),
-                       rr.TimeColumn("loop_s", duration=np.asarray(s.loop, dtype=np.float64))]
+            indexes = time_columns(rr, s.ticks, s.stamps, s.loop)
             for stream in self._streams:
                 stream.send_columns(path, indexes=indexes, columns=cols)
             self.chunks += 1
             s.ticks, s.stamps, s.loop, s.values = [], [], [], []
             _yield_gil()  # ~40 series a write: never one long hold of the interpreter
-        if getattr(self, "_replay", None) is not None:
+        if self._replay is not None:
             self._replay.flush()
         _yield_gil()
         if self._cal.dirty:

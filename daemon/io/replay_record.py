@@ -97,6 +97,14 @@ def encode_frame_png(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+def time_columns(rr: Any, ticks: list[int], stamps_ns: list[int], loop_s: list[float]) -> list[Any]:
+    """The recording's three timelines for rows sent as columns: ``tick``, ``time`` (the wall
+    clock) and ``loop_s`` (since the run's first tick)."""
+    return [rr.TimeColumn("tick", sequence=ticks),
+            rr.TimeColumn("time", timestamp=np.asarray(stamps_ns, dtype="datetime64[ns]")),
+            rr.TimeColumn("loop_s", duration=np.asarray(loop_s, dtype=np.float64))]
+
+
 class ReplayLog:
     """Logs the replay entities on a recording stream, from the recorder's thread. The static
     record and the decision frames are logged at once (the frames at the tick's time, already
@@ -139,11 +147,8 @@ class ReplayLog:
         rr = self._rr
         ticks, stamps, loop, texts = self._ticks, self._stamps, self._loop, self._texts
         self._ticks, self._stamps, self._loop, self._texts = [], [], [], []
-        self._rec.send_columns(TICK_PATH, indexes=[
-            rr.TimeColumn("tick", sequence=ticks),
-            rr.TimeColumn("time", timestamp=np.asarray(stamps, dtype="datetime64[ns]")),
-            rr.TimeColumn("loop_s", duration=np.asarray(loop, dtype=np.float64))],
-            columns=rr.TextDocument.columns(text=texts))
+        self._rec.send_columns(TICK_PATH, indexes=time_columns(rr, ticks, stamps, loop),
+                               columns=rr.TextDocument.columns(text=texts))
 
 
 # ------------------------------------------------------------------------------------ reading
@@ -270,4 +275,4 @@ def finite(x: Any) -> bool:
 
 
 __all__ = ["FRAME_PATH", "Recording", "ReplayFormatError", "ReplayLog", "SCHEMA", "STATIC_PATH", "TICK_PATH",
-           "VERSION", "encode_static", "encode_tick", "read_recording", "vision_dict", "vision_result"]
+           "VERSION", "encode_static", "encode_tick", "read_recording", "time_columns", "vision_dict", "vision_result"]
