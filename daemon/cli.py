@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import threading
 import time
@@ -26,6 +25,7 @@ from typing import Any
 
 from daemon import __version__
 from daemon.errors import CalibrationError, NanoalignError, RequestRefused
+from daemon.io.stop_signals import on_stop_signals, wait_stop
 
 
 
@@ -55,16 +55,14 @@ def cmd_stage(args: argparse.Namespace) -> int:
     session = open_session(config.zenoh)
     try:
         server = make_server(config, session)
-        done = threading.Event()
-        signal.signal(signal.SIGTERM, lambda *_: done.set())
-        signal.signal(signal.SIGINT, lambda *_: done.set())
+        done = on_stop_signals()
         server.start()
     except BaseException:
         session.close()
         raise
     print(f"nanoalign stage: station {config.station!r} up (motion {config.motion.driver}, "
           f"camera {config.camera.driver}), zenoh {list(config.zenoh.listen) or 'loopback'}", flush=True)
-    done.wait()
+    wait_stop(done)
     server.stop()
     session.close()
     print("nanoalign stage: stopped at 0 V", flush=True)
@@ -163,11 +161,7 @@ def cmd_daemon(args: argparse.Namespace) -> int:
         session.close()
         raise
 
-    def on_signal(signum: int, _frame: object) -> None:
-        d.request_stop()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    on_stop_signals(d.request_stop)  # the loop's main thread returns to the interpreter every tick
     cal = config.calibration
     z = config.zenoh
     log_line("info", f"nanoalign daemon: station {config.station!r}, period {config.period_s * 1e3:.0f} ms, "
@@ -278,7 +272,6 @@ def cmd_watch(args: argparse.Namespace) -> int:
     from daemon.io.ctl import SilenceWatch, format_event, format_status_line
 
     station = _station(args)
-    done = threading.Event()
     last = {"t": 0.0}
     heard = threading.Event()
     silence = SilenceWatch(args.timeout)
@@ -315,8 +308,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
     subs = [station.session.declare_subscriber(station.keys.daemon_event, on_event),
             station.session.declare_subscriber(station.keys.daemon_status, on_status)]
-    signal.signal(signal.SIGINT, lambda *_: done.set())
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    done = on_stop_signals()
     try:
         if not heard.wait(args.timeout) and not answers():
             print(f"nanoalign watch: no daemon on {where} (nothing heard for {args.timeout:g} s): "
@@ -464,12 +456,10 @@ def cmd_fleet(args: argparse.Namespace) -> int:
 
     session = open_session(ZenohConfig(mode="client", listen=(), connect=tuple(args.connect or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])),
                                        config_file=str(args.zenoh_config or "")))
-    done = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: done.set())
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    done = on_stop_signals()
     fleet = Fleet(session)
     try:
-        done.wait(args.settle)  # the liveliness tokens alive now arrive within a few ms
+        wait_stop(done, args.settle)  # the liveliness tokens alive now arrive within a few ms
         print_fleet(fleet, args.watch, args.seconds, done, out=lambda line: print(line, flush=True))
     finally:
         fleet.close()

@@ -42,6 +42,7 @@ from typing import Any
 from daemon.errors import NanoalignError
 from daemon.io.api import querier_identity
 from daemon.io.messages import API_OPS, refusal
+from daemon.io.stop_signals import SLICE_S
 
 #: the operations of the daemon's API (docs/api.md)
 OPS = API_OPS  # every op a client may ask (daemon.io.messages)
@@ -411,7 +412,10 @@ class Station:
                     fault = f" ({st['fault']})" if st and st.get("fault") else ""
                     raise NanoalignError(f"timed out after {timeout_s:g} s waiting for the end of {op or 'request'} "
                                          f"{request_id}: mode {mode}{fault}")
-                self._cond.wait(min(left, max(0.01, next_progress - now)) if on_progress else left)
+                # in slices: a Ctrl-C the kernel handed to a Zenoh thread runs once this thread
+                # returns to the interpreter (daemon/io/stop_signals.py)
+                self._cond.wait(min(left, SLICE_S, max(0.01, next_progress - now)) if on_progress
+                                else min(left, SLICE_S))
 
     def wait_status(self, predicate: Callable[[Status], bool], timeout_s: float) -> Status:
         """Wait on the published status until ``predicate(status)`` holds."""
@@ -425,18 +429,23 @@ class Station:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise NanoalignError(f"timed out after {timeout_s:g} s waiting on {self._where()}'s status")
-                self._cond.wait(left)
+                self._cond.wait(min(left, SLICE_S))
 
     def events(self, timeout_s: float | None = None) -> Iterator[Event]:
         """The daemon's events as they come; ends after ``timeout_s`` without one (None: never)."""
         q: queue.Queue = queue.Queue()
         self._event_queues.append(q)
         try:
+            last = time.monotonic()
             while True:
-                try:
-                    yield q.get(timeout=timeout_s)
+                try:  # in slices, as above
+                    ev = q.get(timeout=SLICE_S)
                 except queue.Empty:
-                    return
+                    if timeout_s is not None and time.monotonic() - last >= timeout_s:
+                        return
+                    continue
+                yield ev
+                last = time.monotonic()
         finally:
             self._event_queues.remove(q)
 

@@ -10,14 +10,13 @@ role. Loopback only unless an endpoint says otherwise; multicast scouting off.
 from __future__ import annotations
 
 import json
-import signal
-import threading
 from collections.abc import Sequence
 
 import zenoh
 
 from daemon.errors import ConfigError
 from daemon.io.config import ZenohConfig
+from daemon.io.stop_signals import on_stop_signals, wait_stop
 from daemon.io.zenoh_session import zenoh_config
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
@@ -48,12 +47,10 @@ def open_router(listen: Sequence[str] = DEFAULT_LISTEN, config_file: str = "", d
 def run_router(listen: Sequence[str], config_file: str = "", dictionary_file: str = "") -> int:
     """Serve until SIGTERM/SIGINT."""
     session = open_router(listen, config_file, dictionary_file)
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    signal.signal(signal.SIGINT, lambda *_: done.set())
+    done = on_stop_signals()
     print(f"nanoalign router: listening on {', '.join(listen)} (zid {session.info.zid()})"
           + (f", config {config_file}" if config_file else ""), flush=True)
-    done.wait()
+    wait_stop(done)
     session.close()
     print("nanoalign router: stopped", flush=True)
     return 0
