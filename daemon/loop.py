@@ -849,7 +849,8 @@ def open_daemon(config: DaemonConfig, session=None, *, stage: StageLink | None =
     if stage is None:
         from daemon.io.stage_client import StageClient
 
-        stage = StageClient(session, config.station, src=f"nanoalign-daemon-{config.station}")
+        # the loop reads the state once a tick: the newest only, without a Python callback per state
+        stage = StageClient(session, config.station, src=f"nanoalign-daemon-{config.station}", latest_state=True)
     ports = Ports(stage=stage, calibration=calibration, recorder=recorder, clock=clock, wall_ns=wall_ns)
     try:
         d = Daemon(config, ports, config_text)

@@ -33,6 +33,8 @@ from daemon.io.keys import StationKeys
 
 #: stage events saying a command was not executed (their ``reason`` says why: msg.DROP_REASONS)
 DROPPED_KINDS = ("expired", "rejected", "stale", "cancelled")
+#: how often ``wait_for`` looks at the state of a ``latest_state`` client (s)
+STATE_POLL_S = 0.002
 #: commands that need the stage's lease
 MOTION_OPS = ("pulse", "jog", "home")
 
@@ -83,10 +85,15 @@ class StageClient(StageCommands):
     """Command a stage (simulated or hardware) and observe it over a Zenoh session."""
 
     def __init__(self, session: zenoh.Session, station: str, src: str | None = None,
-                 subscribe_frames: bool = True, subscribe_truth: bool = False, auto_claim: bool = True):
+                 subscribe_frames: bool = True, subscribe_truth: bool = False, auto_claim: bool = True,
+                 latest_state: bool = False):
         """``src``: a name for this sender; the wire ``src`` is ``fresh_src(src or station)``.
         ``auto_claim``: the first motion command claims the lease (StageOwnedError if it is
-        held by another sender); with False, motion without ``claim()`` is refused by the stage."""
+        held by another sender); with False, motion without ``claim()`` is refused by the stage.
+        ``latest_state``: Zenoh keeps only the newest state, in a ring of one, and ``state``
+        decodes it when asked: no Python thread is woken for each of the stage's 100 states a
+        second. For a loop that reads the state once a tick; ``wait_for`` then polls every
+        ``STATE_POLL_S``."""
         self.session = session
         self.station = station
         self.keys = StationKeys(station)
@@ -98,7 +105,8 @@ class StageClient(StageCommands):
         self._owner_token: Any = None
         self._seq = 0
         self._cond = threading.Condition()
-        self.state: msg.StageState | None = None
+        self._state: msg.StageState | None = None
+        self._state_lock = threading.Lock()
         self.frame: msg.Frame | None = None
         self.truth: dict[str, msg.SimTruth] = {}
         self.events: collections.deque[msg.StageEvent] = collections.deque(maxlen=1000)
@@ -109,8 +117,10 @@ class StageClient(StageCommands):
         self.on_frame: Callable[[msg.Frame], None] | None = None  # told of each new frame (its thread)
         k = self.keys
         self._pub = session.declare_publisher(k.stage_cmd)
+        self._state_ring = session.declare_subscriber(k.stage_state, zenoh.handlers.RingChannel(1)) \
+            if latest_state else None
         self._subs = [
-            session.declare_subscriber(k.stage_state, self._on_state),
+            *([self._state_ring] if latest_state else [session.declare_subscriber(k.stage_state, self._on_state)]),
             session.declare_subscriber(k.stage_event, self._on_event),
             session.liveliness().declare_subscriber(k.stage_alive, self._on_alive, history=True),
         ]
@@ -188,6 +198,24 @@ class StageClient(StageCommands):
             return
         self.claim()
 
+    # ------------------------------------------------------------------ state
+    @property
+    def state(self) -> msg.StageState | None:
+        """The newest state received (None before the first)."""
+        if self._state_ring is not None:
+            with self._state_lock:
+                sample = self._state_ring.try_recv()
+                if sample is not None:
+                    self._state = self._decode_state(sample) or self._state
+        return self._state
+
+    def _decode_state(self, sample: zenoh.Sample) -> msg.StageState | None:
+        try:
+            return msg.decode_state(sample.payload.to_bytes())
+        except ProtocolError:
+            self.bad_messages += 1
+            return None
+
     # ------------------------------------------------------------------ callbacks
     def _store(self, fn: Callable[[], None]) -> None:
         with self._cond:
@@ -195,12 +223,9 @@ class StageClient(StageCommands):
             self._cond.notify_all()
 
     def _on_state(self, sample: zenoh.Sample) -> None:
-        try:
-            st = msg.decode_state(sample.payload.to_bytes())
-        except ProtocolError:
-            self.bad_messages += 1
-            return
-        self._store(lambda: setattr(self, "state", st))
+        st = self._decode_state(sample)
+        if st is not None:
+            self._store(lambda: setattr(self, "_state", st))
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         try:
@@ -268,7 +293,7 @@ class StageClient(StageCommands):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise StageError(f"timed out after {timeout_s} s waiting for {what}")
-                self._cond.wait(left)
+                self._cond.wait(min(left, STATE_POLL_S) if self._state_ring is not None else left)
 
     def truth_after(self, source: str, after_ns: int, timeout_s: float = 5.0) -> msg.SimTruth:
         """The simulator's truth (``source`` "frame" or "state") of a frame exposed, or a state

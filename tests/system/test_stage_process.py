@@ -83,6 +83,29 @@ def test_deadman_stops_an_unrefreshed_jog(client) -> None:
     assert st.output_v == (0.0, 0.0)
 
 
+def test_a_latest_state_client_reads_the_newest_state_without_a_callback(stage_proc) -> None:
+    from daemon.io.config import ZenohConfig
+    from daemon.io.stage_client import StageClient
+    from daemon.io.zenoh_session import open_session
+
+    _, port = stage_proc
+    session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+    c = StageClient(session, "t1", src="latest", subscribe_frames=False, latest_state=True)
+    try:
+        c.wait_alive(timeout_s=30.0)
+        first = c.state
+        c.wait_for(lambda k: k.state.seq > first.seq + 5, 5.0, "newer states")
+        done = c.wait_done(c.pulse(1.0, 0.0, ttl_s=2.0), timeout_s=5.0)
+        assert done.pulses == first.pulses + 1 and done.counts[0] > first.counts[0]
+        # the state is the newest one: later reads never go back
+        seqs = [c.wait_for(lambda k, n=n: k.state if k.state.seq > n else None, 5.0, "a state").seq
+                for n in range(done.seq, done.seq + 3)]
+        assert seqs == sorted(seqs) and c.bad_messages == 0
+    finally:
+        c.close()
+        session.close()
+
+
 def test_stop_wins_and_sigterm_ends_at_zero_volts(client, stage_proc) -> None:
     proc, _ = stage_proc
     client.send("jog", 1.0, 1.0, ttl_s=5.0)
