@@ -80,6 +80,12 @@ def _pair(obj: dict[str, Any], key: str, kind: type) -> tuple[Any, Any]:
     return (kind(v[0]), kind(v[1]))
 
 
+def fields_of(obj: Any) -> dict[str, Any]:
+    """A flat dataclass's fields as a dict: ``dataclasses.asdict`` without its recursive deep copy
+    (~50 µs for a state), for the messages whose fields are numbers, strings and tuples of them."""
+    return dict(obj.__dict__)
+
+
 def _dump(obj: dict[str, Any]) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
 
@@ -109,12 +115,13 @@ class StageCommand:
     mac: str = ""
 
     def __post_init__(self) -> None:
-        # Validate on construction as well, so a bad command cannot even be built.
-        decode_command(encode_command(self))
+        # Validate on construction as well, so a bad command cannot even be built: the checks
+        # of decode_command on the fields (a round trip through JSON cost ~0.16 ms a command)
+        _command_fields(self.__dict__, 10.0)
 
 
 def encode_command(cmd: StageCommand) -> bytes:
-    d = asdict(cmd)
+    d = fields_of(cmd)
     if any(isinstance(v, float) and not math.isfinite(v) for v in d.values()):
         raise ProtocolError(f"command {cmd!r}: non-finite value")
     if not d["mac"]:
@@ -149,7 +156,19 @@ def mac_valid(key: str, cmd: StageCommand) -> bool:
 
 
 def decode_command(payload: bytes | str, max_on_s: float = 10.0) -> StageCommand:
-    o = _obj(payload, "cmd")
+    vals = _command_fields(_obj(payload, "cmd"), max_on_s, wire=True)
+    cmd = object.__new__(StageCommand)
+    for k, v in vals.items():
+        object.__setattr__(cmd, k, v)
+    return cmd
+
+
+_COMMAND_WIRE_FIELDS = frozenset({"v", "type", "seq", "op", "vx", "vy", "on_s", "ttl_s", "stamp_ns", "src", "mac"})
+
+
+def _command_fields(o: dict[str, Any], max_on_s: float, wire: bool = False) -> dict[str, Any]:
+    """A command's fields checked, from a decoded message (``wire``: no unknown field allowed)
+    or from a StageCommand's own fields."""
     op = o.get("op")
     if op not in COMMAND_OPS:
         raise ProtocolError(f"op = {op!r}: expected one of {', '.join(COMMAND_OPS)}")
@@ -159,12 +178,11 @@ def decode_command(payload: bytes | str, max_on_s: float = 10.0) -> StageCommand
     mac = o.get("mac", "")
     if not isinstance(mac, str) or len(mac) > 64:
         raise ProtocolError(f"mac = {short(mac)}: expected a hex string of at most 64 characters")
-    known = {"v", "type", "seq", "op", "vx", "vy", "on_s", "ttl_s", "stamp_ns", "src", "mac"}
-    extra = sorted(set(o) - known)
-    if extra:
-        raise ProtocolError(f"unknown field {extra[0]!r} in command")
-    cmd = object.__new__(StageCommand)
-    vals = dict(
+    if wire:
+        extra = sorted(set(o) - _COMMAND_WIRE_FIELDS)
+        if extra:
+            raise ProtocolError(f"unknown field {extra[0]!r} in command")
+    return dict(
         seq=_int(o, "seq"),
         op=op,
         vx=_num(o, "vx", -1.0, 1.0, default=0.0),
@@ -175,9 +193,6 @@ def decode_command(payload: bytes | str, max_on_s: float = 10.0) -> StageCommand
         src=src,
         mac=mac,
     )
-    for k, v in vals.items():
-        object.__setattr__(cmd, k, v)
-    return cmd
 
 
 # ----------------------------------------------------------------------------------- state
@@ -208,7 +223,7 @@ class StageState:
 
 
 def encode_state(s: StageState) -> bytes:
-    d = asdict(s)
+    d = fields_of(s)
     d["counts"], d["at_min"], d["at_max"], d["output_v"] = (
         list(s.counts), list(s.at_min), list(s.at_max), list(s.output_v))
     return _dump({"v": PROTOCOL_VERSION, "type": "state", **d})
@@ -268,7 +283,7 @@ class StageEvent:
 
 
 def encode_event(e: StageEvent) -> bytes:
-    return _dump({"v": PROTOCOL_VERSION, "type": "event", **asdict(e)})
+    return _dump({"v": PROTOCOL_VERSION, "type": "event", **fields_of(e)})
 
 
 def decode_event(payload: bytes | str) -> StageEvent:
@@ -336,7 +351,7 @@ def decode_claim(payload: bytes | str) -> tuple[str, str]:
 
 
 def encode_lease(r: LeaseReply) -> bytes:
-    return _dump({"v": PROTOCOL_VERSION, "type": "lease", **asdict(r)})
+    return _dump({"v": PROTOCOL_VERSION, "type": "lease", **fields_of(r)})
 
 
 def decode_lease(payload: bytes | str) -> LeaseReply:
@@ -360,7 +375,7 @@ class SimTruth:
 
 
 def encode_truth(t: SimTruth) -> bytes:
-    d = asdict(t)
+    d = fields_of(t)
     d["position_um"], d["mark_center_px"] = list(t.position_um), list(t.mark_center_px)
     return _dump({"v": PROTOCOL_VERSION, "type": "truth", **d})
 

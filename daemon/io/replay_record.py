@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from daemon.errors import NanoalignError
+from daemon.io.messages import fields_of
 from daemon.records import StaticRecord, TickRecord
 
 SCHEMA = "nanoalign-replay"
@@ -76,14 +77,14 @@ def encode_tick(r: TickRecord, last_result: bool = True) -> str:
     return json.dumps({
         "schema": SCHEMA, "v": VERSION, "tick": r.tick, "t_s": r.t_s, "stamp_ns": r.stamp_ns,
         "lateness_ms": r.lateness_ms, "mode": r.mode, "alive": r.stage_alive,
-        "state": _plain(asdict(r.state)) if r.state is not None else None,
+        "state": _plain(fields_of(r.state)) if r.state is not None else None,
         "frame": None if r.frame_seq is None else {"seq": r.frame_seq, "stamp_ns": r.frame_stamp_ns,
                                                    "size_px": _plain(r.frame_size_px)},
         "vision": vision_dict(r.vision_result), "tracked": r.vision_tracked,
         "decision_frame": r.decision_image is not None,
         "requests": [_plain(asdict(q)) for q in r.requests],
-        "stage_events": [_plain(asdict(e)) for e in r.stage_events],
-        "command": _plain(asdict(r.command)) if r.command is not None else None,
+        "stage_events": [_plain(fields_of(e)) for e in r.stage_events],
+        "command": _plain(fields_of(r.command)) if r.command is not None else None,
         "events": list(r.events),
         **({"last_result": _plain(r.last_result)} if last_result else {})})
 
