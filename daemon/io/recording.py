@@ -100,6 +100,16 @@ _TARGET_COLOR = (32, 220, 64)
 _BOUNDS_COLOR = (128, 128, 128)
 _MODE_COLORS = {"idle": (140, 140, 140), "homing": (148, 103, 189), "characterizing": (23, 190, 207),
                 "identifying": (188, 189, 34), "aligning": (44, 160, 44), "fault": (214, 39, 40)}
+
+
+def _packed(*rgb: tuple[int, int, int]) -> np.ndarray:
+    """Colours as Rerun's packed 0xRRGGBBAA: its fast path (from RGB tuples it converts each
+    batch through numpy at ~0.1 ms a call, on every recorded image)."""
+    return np.array([(r << 24) | (g << 16) | (b << 8) | 0xFF for r, g, b in rgb], dtype=np.uint32)
+
+
+_CENTER_U32, _CIRCLE_U32, _TARGET_U32 = _packed(_CENTER_COLOR), _packed(_CIRCLE_COLOR), _packed(_TARGET_COLOR)
+_FIT_U32, _REJECTED_U32 = _packed((60, 220, 90))[0], _packed((240, 60, 60))[0]
 _ZOOM_PX = 128  # side of the crop around the mark: the whole hole of the simulated mask and its edge
 _POLL_S = 0.1  # how often the background thread takes ticks from the queue
 
@@ -831,7 +841,7 @@ class Recorder:
 
     def _target_points(self, t: tuple[float, float]) -> Any:
         return self._rr.Points2D([[t[0] + 0.5, t[1] + 0.5]], radii=self._rr.Radius.ui_points(5.0),
-                                 colors=[_TARGET_COLOR])
+                                 colors=_TARGET_U32)
 
     def _write_tick(self, r: TickRecord, image: np.ndarray | None) -> None:
         rr = self._rr
@@ -946,16 +956,15 @@ class Recorder:
         else:
             self._log("camera/zoom", rr.Image(crop))
         c = [[v.center_px[0] - x0 + 0.5, v.center_px[1] - y0 + 0.5]]
-        pts, colors, labels = list(c), [_CENTER_COLOR], ["mark"]
+        pts, colors = list(c), _CENTER_U32
         if target is not None:
             pts.append([target[0] - x0 + 0.5, target[1] - y0 + 0.5])
-            colors.append(_TARGET_COLOR)
-            labels.append("target")
+            colors = np.concatenate([_CENTER_U32, _TARGET_U32])
         # one entity for both points: fewer chunks
         self._log("camera/zoom/marks", rr.Points2D(pts, radii=rr.Radius.ui_points(4.0), colors=colors))
         if math.isfinite(v.radius_px) and v.radius_px > 0:
             self._log("camera/zoom/circle", rr.Ellipses2D(centers=c, half_sizes=[[v.radius_px, v.radius_px]],
-                                                          colors=[_CIRCLE_COLOR], line_radii=rr.Radius.ui_points(1.0)))
+                                                          colors=_CIRCLE_U32, line_radii=rr.Radius.ui_points(1.0)))
 
     def _write_mark(self, v: VisionRecord) -> None:
         """The mark's centre and, when the vision kept them, the final pass's edge points (fit
@@ -963,12 +972,12 @@ class Recorder:
         rr = self._rr
         cx, cy = v.center_px
         pts = np.array([[cx + 0.5, cy + 0.5]], dtype=np.float32)
-        colors = np.array([_CENTER_COLOR], dtype=np.uint8)
+        colors = _CENTER_U32
         radii = np.array([rr.Radius.ui_points(5.0)], dtype=np.float32)
         if v.edge_points_px is not None and len(v.edge_points_px):
             edges = np.asarray(v.edge_points_px, dtype=np.float32) + 0.5
             ok = np.ones(len(edges), bool) if v.edge_inliers is None else np.asarray(v.edge_inliers, bool)
-            ecol = np.where(ok[:, None], np.array([[60, 220, 90]], np.uint8), np.array([[240, 60, 60]], np.uint8))
+            ecol = np.where(ok, _FIT_U32, _REJECTED_U32).astype(np.uint32)
             pts = np.concatenate([pts, edges])
             colors = np.concatenate([colors, ecol])
             radii = np.concatenate([radii, np.full(len(edges), 0.6, np.float32)])
@@ -1013,7 +1022,7 @@ class Recorder:
         self._write_mark(v)
         if math.isfinite(v.radius_px) and v.radius_px > 0:
             self._log("camera/image/circle", rr.Ellipses2D(centers=centre, half_sizes=[[v.radius_px, v.radius_px]],
-                                                           colors=[_CIRCLE_COLOR], line_radii=0.5))
+                                                           colors=_CIRCLE_U32, line_radii=0.5))
         if image is not None:
             self._write_zoom(image, v, r.target_px)
 
