@@ -162,6 +162,8 @@ def test_ticks_round_trip(tmp_path, verify_rrd):
     assert cleared == [i for i in range(n) if not found[i] and i in imaged]
     circle = [r for r in rows["camera/image/circle"] if "Ellipses2D:half_sizes" in r][0]
     assert circle["Ellipses2D:half_sizes"][0] == pytest.approx([12.0, 12.0])
+    assert circle["Ellipses2D:colors"] == [0xFFC800FF]  # (255, 200, 0), opaque
+    assert centres[0]["Points2D:colors"] == [0xFF4020FF]
     target = rows["camera/image/target"]
     assert len(target) == 1 and target[0]["Points2D:positions"][0] == pytest.approx([48.0, 32.0])
 
@@ -347,6 +349,8 @@ def test_vision_intermediates_are_shown_with_their_image(tmp_path, verify_rrd):
     pts = [r for r in rows["camera/image/mark"] if "Points2D:positions" in r]
     assert len(pts) == 3 and len(pts[0]["Points2D:positions"]) == 41  # the centre, then the edge points
     assert pts[0]["Points2D:positions"][1] == pytest.approx([52.5, 30.5])  # pixel-corner convention
+    # the centre, then fit edge points green and rejected ones red
+    assert pts[0]["Points2D:colors"] == [0xFF4020FF] + [0xF03C3CFF if i % 10 == 3 else 0x3CDC5AFF for i in range(40)]
     assert len(rows["vision/binary"]) == 3
 
 
