@@ -20,6 +20,12 @@ Arms (``--arms``), in alternation, ``--runs`` times each; medians reported, load
   code before a change, in the same run.
 
     python bench/cpu.py --runs 3 --idle-seconds 30 --align-seconds 30 [--record] [--before REV --arms defaults,before]
+        [--together]
+
+In alternation, an arm that runs while the machine's load rises or falls gets a CPU figure moved
+by it (this VM charges the same work up to 1.5× the CPU time at a load of 1 as at 12), so a
+difference of a few tenths of a percent between arms is not the code's. ``--together`` runs the
+arms at the same time instead: each daemon sees the same load.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -80,7 +87,7 @@ def load() -> str:
 
 
 def run(arm: str, idle_s: float, align_s: float, record: bool, seed: int, station: str,
-        before_tree: Path | None = None) -> dict:
+        before_tree: Path | None = None, barrier: threading.Barrier | None = None) -> dict:
     work = Path(tempfile.mkdtemp(prefix=f"nanoalign-cpu-{arm}-"))
     moves = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0], [0.0, -5.0], [5.0, 5.0], [-5.0, 5.0]])
     save_characteristic_matrix(work / "nanoalign-matrix.json", identify_characteristic_matrix(moves, moves @ A.T))
@@ -96,10 +103,14 @@ def run(arm: str, idle_s: float, align_s: float, record: bool, seed: int, statio
     try:
         ctl.wait_mode(("idle",), 60.0)
         ctl.wait_status(lambda s: s["target_px"] is not None and s["tick"] > 100, 30.0, "a first frame")
+        if barrier is not None:
+            barrier.wait(120.0)  # the arms' idle intervals begin together
         if idle_s > 0:
             a, t0 = threads(daemon.pid), time.monotonic()
             ctl.wait_status(lambda s, end=t0 + idle_s: time.monotonic() >= end, idle_s + 30, "idle time")
             out["idle"] = per_thread(a, threads(daemon.pid), time.monotonic() - t0)
+        if barrier is not None:
+            barrier.wait(120.0)  # and their aligning intervals
         if align_s > 0:
             rng = np.random.default_rng(seed)
             n, walls = 0, []
@@ -140,6 +151,10 @@ def main() -> int:
     ap.add_argument("--arms", default="defaults,plain")
     ap.add_argument("--station", default="cpu-bench", help="station name prefix (unique per run)")
     ap.add_argument("--before", help="git revision whose daemon is the arm 'before'")
+    ap.add_argument("--together", action="store_true",
+                    help="run the arms at the same time (each its own stage and daemon), their idle and "
+                         "aligning intervals together: the same load for every arm, at the price of their "
+                         "sharing the CPUs")
     args = ap.parse_args()
     before_tree = None
     if "before" in args.arms.split(","):
@@ -159,10 +174,26 @@ def _runs(args: argparse.Namespace, before_tree: Path | None) -> int:
     print(f"# CPU per daemon: {args.runs} runs per arm, idle {args.idle_seconds:.0f} s, aligning "
           f"{args.align_seconds:.0f} s, recording {'on' if args.record else 'off'}; {os.cpu_count()} CPUs")
     results: dict[str, list[dict]] = collections.defaultdict(list)
+    arms = args.arms.split(",")
     for i in range(args.runs):
-        for arm in args.arms.split(","):
-            o = run(arm, args.idle_seconds, args.align_seconds, args.record, i + 1, f"{args.station}-{arm}-{i}",
-                    before_tree)
+        if args.together:
+            outs: dict[str, dict] = {}
+            barrier = threading.Barrier(len(arms))
+
+            def one(arm: str, i: int = i) -> None:
+                outs[arm] = run(arm, args.idle_seconds, args.align_seconds, args.record, i + 1,
+                                f"{args.station}-{arm}-{i}", before_tree, barrier)
+
+            threads_ = [threading.Thread(target=one, args=(arm,)) for arm in arms]
+            for t in threads_:
+                t.start()
+            for t in threads_:
+                t.join()
+            done = [(arm, outs[arm]) for arm in arms]
+        else:
+            done = [(arm, run(arm, args.idle_seconds, args.align_seconds, args.record, i + 1,
+                              f"{args.station}-{arm}-{i}", before_tree)) for arm in arms]
+        for arm, o in done:
             results[arm].append(o)
             line = f"run {i + 1} {arm:9} load {o['load_start']} -> {o['load_end']}"
             if "idle" in o:
