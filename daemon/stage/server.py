@@ -249,11 +249,15 @@ class StageServer:
         while not self._stop.is_set():
             self.lateness_s.append(timer.wait())
             self._overruns = timer.overruns
-            now = time.monotonic()
             before = rules.output_v
             with self._lock:
                 while self._inbox:
                     rules.command(*self._inbox.popleft())
+                # the tick's time is taken after the drain, so that every command handed to the
+                # rules was received before it: a command stamped after ``now`` (it arrived while
+                # this thread waited for the lock or the interpreter) would have a negative age,
+                # and a pulse that must expire (ttl shorter than its wait) would run instead
+                now = time.monotonic()
                 # a driver that raised latches its fault for the life of the process; what the
                 # hardware reports in read().fault clears when the hardware clears it
                 rules.set_fault(self._driver_fault or self._reading.fault)

@@ -3,7 +3,12 @@ here: what a driver's failures do (latched fault, 0 V, motion refused) and a sta
 
 from __future__ import annotations
 
+import threading
+import time
+
 import pytest
+
+from daemon.io import messages as msg
 
 from daemon.io.config import ZenohConfig
 from daemon.io.stage_client import StageClient
@@ -43,11 +48,13 @@ class CountingMotion(MotionDriver):
 
 @pytest.fixture()
 def served():
-    def start(motion: MotionDriver):
+    def start(motion: MotionDriver, before_start=None):
         port = free_port()
         s1 = open_session(ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",)))
         s2 = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
         server = StageServer(s1, "srv1", motion, None, ServerConfig())
+        if before_start is not None:
+            before_start(server)
         server.start()
         client = StageClient(s2, "srv1", subscribe_frames=False)
         client.wait_alive(10.0)
@@ -86,3 +93,49 @@ def test_a_fault_the_hardware_reports_holds_motion_until_it_clears(served) -> No
     motion.hw_fault = ""
     c.wait_for(lambda k: k.state.fault == "", 5.0, "the fault cleared")
     assert c.wait_done(c.pulse(0.5, 0.0), 5.0).counts == (1, 0)
+
+
+class GateLock:
+    """The server's lock, with a gate the test holds: ``waiting`` is set once the output tick
+    asks for the lock while the test holds it."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.held_by_test = False
+        self.waiting = threading.Event()
+
+    def hold(self) -> None:
+        self._lock.acquire()
+        self.held_by_test = True
+
+    def let_go(self) -> None:
+        self.held_by_test = False
+        self._lock.release()
+
+    def __enter__(self):
+        if self.held_by_test and threading.current_thread().name == "stage-output":
+            self.waiting.set()
+        self._lock.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._lock.release()
+
+
+def test_a_pulse_arriving_while_the_tick_waits_for_the_lock_still_expires(served) -> None:
+    """A command that arrives while the output tick waits for the lock (a claim or an owner
+    token being handled holds it) is judged by a tick time taken after it arrived: its ttl
+    cannot be met, so it expires unexecuted; it never runs with a negative age."""
+    motion, gate = CountingMotion(), GateLock()
+    server, c = served(motion, before_start=lambda s: setattr(s, "_lock", gate))
+    c.claim()
+    gate.hold()
+    try:
+        assert gate.waiting.wait(5.0), "the output tick never asked for the lock"
+        seq = c._seq = c._seq + 1
+        cmd = c.sign(msg.StageCommand(seq=seq, op="pulse", vx=1.0, ttl_s=1e-6, stamp_ns=time.time_ns(), src=c.src))
+        server._inbox.append((msg.encode_command(cmd), time.monotonic()))  # as the subscriber callback does
+    finally:
+        gate.let_go()
+    assert c.wait_for(lambda k: k.dropped(seq), 5.0, "the pulse's expiry").reason == "expired"
+    assert motion.drives == 0 and motion.x == 0
