@@ -50,7 +50,9 @@ def test_malformed_stale_and_expired_commands_change_nothing(client) -> None:
     assert "vx" in client.wait_event("rejected", 5.0, after_seq=ev.seq).message
     # an old seq from the same sender is ignored
     client._seq = 10
-    client.pulse(0.0, 0.0)
+    # a long ttl: this pulse must run, however late the stage's output tick wakes on a loaded
+    # machine (with the default 0.1 s it could expire, and the counts below would be off by it)
+    zero = client.pulse(0.0, 0.0, ttl_s=5.0)
     client._seq = 3
     client.pulse(1.0, 1.0)
     stale = client.wait_event("stale", 5.0)
@@ -58,7 +60,8 @@ def test_malformed_stale_and_expired_commands_change_nothing(client) -> None:
     # a pulse that cannot start within its ttl expires unexecuted
     client._seq = 20
     seq = client.pulse(1.0, 1.0, ttl_s=1e-6)
-    assert client.wait_event("expired", 5.0).cmd_seq == seq
+    assert client.wait_for(lambda c: c.dropped(seq), 5.0, "the pulse's expiry").reason == "expired"
+    assert client.dropped(zero) is None
     after = client.wait_for(lambda c: c.state if c.state.seq > before.seq + 3 else None, 5.0, "new states")
     # only the valid 0 V pulse ran
     assert after.counts == before.counts and after.pulses == before.pulses + 1
