@@ -274,57 +274,91 @@ class Conformance:
                           f"jog -> 0 V in median {_median(times) * 1e3:.1f} ms, max {max(times) * 1e3:.1f} ms "
                           f"({self.repeat} stops)", "", {"stop_median_s": _median(times), "stop_max_s": max(times)})
 
+    def _deadman_after(self, e0: int) -> msg.StageEvent | None:
+        return next((e for e in list(self.c.events) if e.seq > e0 and e.kind == "deadman"), None)
+
+    def _tick_overruns(self) -> int | None:
+        """The stage's count of output ticks that woke more than a quantum late (its info), if it says."""
+        try:
+            n = self.c.query_info().get("output_tick", {}).get("overruns")
+        except StageError:
+            return None
+        return int(n) if isinstance(n, (int, float)) else None
+
     def _refreshed_jog(self, v: float, ttl: float) -> tuple[int, int] | None:
         """Jog at v, refreshed 4 times every ~3 quanta; the last seq and the event seq before it,
-        or None when this client itself was too late with a refresh (a loaded machine: retry)."""
+        or None when the run says nothing about the stage (a loaded machine: retry): this client
+        was too late with a refresh, or a refresh reached the stage too late (the dead-man's
+        ``held_s``, on the stage's clock, is the full ttl: the stage did what the rule says). A
+        dead-man before the ttl, or 0 V without one, is the stage's failure."""
         e0 = self._last_event_seq()
         seq = self.c.send("jog", v, 0.0, ttl_s=ttl)
         sent = time.monotonic()
-        self.c.wait_for(lambda c: c.state.output_v == (v, 0.0), 2.0, "jog output")
+        self.c.wait_for(lambda c: c.state.output_v == (v, 0.0) or self._deadman_after(e0), 2.0, "jog output")
         for _ in range(4):  # refreshed every ~3 quanta: it keeps going, no dead-man
             n = self.c.state.pulses
             try:
-                self.c.wait_for(lambda c: c.state.pulses >= n + 3 or c.state.output_v == ZERO, 2.0, "jog progress")
+                self.c.wait_for(lambda c: c.state.pulses >= n + 3 or c.state.output_v == ZERO
+                                or self._deadman_after(e0), 2.0, "jog progress")
             except StageError:
                 pass
             late = time.monotonic() - sent > 0.8 * ttl
-            fired = [e for e in list(self.c.events) if e.seq > e0 and e.kind == "deadman"]
-            if fired or self.c.state.output_v == ZERO:
+            if self._deadman_after(e0) is not None or self.c.state.output_v == ZERO:
                 if late:
                     return None
-                raise AssertionError(f"the output went to 0 V while refreshed every "
-                                     f"{(time.monotonic() - sent) * 1e3:.0f} ms (ttl {ttl * 1e3:.0f} ms)")
+                try:  # the state at 0 V may arrive before its event
+                    ev = self._event_after(e0, lambda e: e.kind == "deadman", 2.0, "the dead-man event")
+                except StageError:
+                    raise AssertionError("the output went to 0 V during a refreshed jog without a dead-man "
+                                         "event") from None
+                if ev.held_s >= ttl:
+                    return None
+                raise AssertionError(f"dead-man after {ev.held_s * 1e3:.0f} ms (stage clock), before the ttl of "
+                                     f"{ttl * 1e3:.0f} ms, while refreshed every ~{3 * self.quantum_s * 1e3:.0f} ms")
             seq = self.c.send("jog", v, 0.0, ttl_s=ttl)
             sent = time.monotonic()
         return seq, e0
 
     def rule_deadman_jog(self) -> RuleResult:
         ttl = 0.1
+        limit = ttl + 3 * self.quantum_s
         held, seen = [], []
-        retries = 0
+        retries = tick_late = 0
         while len(held) < self.repeat:
+            overruns = self._tick_overruns()
             got = self._refreshed_jog(self._jog_v(), ttl)
             if got is None:
                 retries += 1
-                assert retries <= 3 * self.repeat, "this client could not refresh in time (machine overloaded)"
+                assert retries <= 3 * self.repeat, ("no run without a late refresh: this client refreshed late, "
+                                                    "or its refreshes reached the stage after the ttl (machine "
+                                                    "overloaded, or the stage does not take refreshes)")
                 self._quiet()
                 continue
             seq, e0 = got
             t = time.monotonic()
             self.c.wait_for(lambda c: c.state.output_v == ZERO, 2.0, "0 V after the last refresh")
-            seen.append(time.monotonic() - t)
+            seen_s = time.monotonic() - t
             ev = self._event_after(e0, lambda e: e.kind == "deadman" and e.cmd_seq == seq, 2.0, "deadman")
+            if (ev.held_s > limit or seen_s > ttl + 0.1) and overruns is not None \
+                    and (self._tick_overruns() or 0) > overruns:
+                # the stage's own output tick woke more than a quantum late during this run: the
+                # machine was overloaded, the measurement says nothing about the rule
+                tick_late += 1
+                assert tick_late <= 3 * self.repeat, "the stage's output tick ran late in every run (machine overloaded)"
+                self._quiet()
+                continue
+            seen.append(seen_s)
             held.append(ev.held_s)
-        limit = ttl + 3 * self.quantum_s
         ok = min(held) >= ttl and max(held) <= limit and max(seen) <= ttl + 0.1
+        repeated = [f"{retries} runs repeated: a refresh was late" if retries else "",
+                    f"{tick_late} runs repeated: the stage's output tick ran late" if tick_late else ""]
         return RuleResult("dead-man: an unrefreshed jog goes to 0 V", ok,
                           f"ttl {ttl * 1e3:.0f} ms: held median {_median(held) * 1e3:.1f} ms (max "
                           f"{max(held) * 1e3:.1f}, stage clock); 0 V seen {_median(seen) * 1e3:.1f} ms after the "
                           f"last refresh (max {max(seen) * 1e3:.1f})",
-                          f"stated: >= ttl and <= ttl + 3 quanta ({limit * 1e3:.0f} ms)"
-                          + (f"; {retries} runs repeated: this client refreshed late" if retries else ""),
+                          "; ".join([f"stated: >= ttl and <= ttl + 3 quanta ({limit * 1e3:.0f} ms)", *filter(None, repeated)]),
                           {"held_median_s": _median(held), "held_max_s": max(held), "seen_median_s": _median(seen),
-                           "seen_max_s": max(seen), "late_refresh_retries": retries})
+                           "seen_max_s": max(seen), "late_refresh_retries": retries, "late_tick_retries": tick_late})
 
     def rule_ownership(self) -> RuleResult:
         self.c.claim()

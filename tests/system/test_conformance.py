@@ -31,3 +31,45 @@ def test_every_rule_passes_on_the_simulated_stage(stage_proc, tmp_path) -> None:
     assert "stop_median_s" in results["stop always wins (from the owner and from anyone)"]["figures"]
     # small moves only: the net travel stays within a few µm
     assert abs(report["travel_counts"][0]) < 500 and report["travel_counts"][1] == 0
+
+
+def test_a_refresh_that_reaches_the_stage_after_the_ttl_is_repeated_not_failed() -> None:
+    """Refreshes sent in time but delivered late (a loaded machine) let the jog run out after its
+    full ttl on the stage's clock: the stage did what the rule says, so the dead-man rule repeats
+    that run instead of failing the stage. Here the stage loses three refreshes in a row."""
+    from daemon.io.config import ZenohConfig
+    from daemon.io.zenoh_session import free_port, open_session
+    from daemon.stage.conformance import Conformance
+    from daemon.stage.config import ServerConfig
+    from daemon.stage.server import StageServer
+    from test_stage_server import CountingMotion
+
+    port = free_port()
+    s1 = open_session(ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+    cfg = ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",))
+    s2 = open_session(cfg)
+    server = StageServer(s1, "cf1", CountingMotion(), None, ServerConfig())
+    jogs = []
+
+    def losing_refreshes(sample) -> None:
+        if json.loads(sample.payload.to_bytes()).get("op") == "jog":
+            jogs.append(1)
+            if 2 <= len(jogs) <= 4:  # the first run's first three refreshes never arrive
+                return
+        StageServer._on_command(server, sample)
+
+    server._on_command = losing_refreshes
+    server.start()
+    conf = Conformance(s2, "cf1", cfg, repeat=2, log=lambda line: None)
+    try:
+        conf.quantum_s = 0.01
+        conf.c.wait_alive(10.0)
+        conf.c.claim()
+        r = conf.rule_deadman_jog()
+        assert len(jogs) > 5 and r.figures["late_refresh_retries"] >= 1, (jogs, r)
+        assert r.passed, r
+    finally:
+        conf.close()
+        server.stop()
+        s2.close()
+        s1.close()
