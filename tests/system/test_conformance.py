@@ -36,7 +36,7 @@ def test_every_rule_passes_on_the_simulated_stage(stage_proc, tmp_path) -> None:
 def test_a_refresh_that_reaches_the_stage_after_the_ttl_is_repeated_not_failed() -> None:
     """Refreshes sent in time but delivered late (a loaded machine) let the jog run out after its
     full ttl on the stage's clock: the stage did what the rule says, so the dead-man rule repeats
-    that run instead of failing the stage. Here the stage loses three refreshes in a row."""
+    that run instead of failing the stage. Here the stage loses every refresh of the first jog."""
     from daemon.io.config import ZenohConfig
     from daemon.io.zenoh_session import free_port, open_session
     from daemon.stage.conformance import Conformance
@@ -49,24 +49,33 @@ def test_a_refresh_that_reaches_the_stage_after_the_ttl_is_repeated_not_failed()
     cfg = ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",))
     s2 = open_session(cfg)
     server = StageServer(s1, "cf1", CountingMotion(), None, ServerConfig())
-    jogs = []
+    lost = []  # the refreshes of the first jog, lost until it has run out
+    first = {"seen": False, "ran_out": False}
 
     def losing_refreshes(sample) -> None:
-        if json.loads(sample.payload.to_bytes()).get("op") == "jog":
-            jogs.append(1)
-            if 2 <= len(jogs) <= 4:  # the first run's first three refreshes never arrive
+        if json.loads(sample.payload.to_bytes()).get("op") == "jog" and not first["ran_out"]:
+            if first["seen"]:
+                lost.append(1)
                 return
+            first["seen"] = True
         StageServer._on_command(server, sample)
 
     server._on_command = losing_refreshes
     server.start()
+    event = server.rules.event
+
+    def noting_the_deadman(kind: str, *args, **kwargs) -> None:
+        first["ran_out"] = first["ran_out"] or kind == "deadman"  # from here on every command arrives
+        event(kind, *args, **kwargs)
+
+    server.rules.event = noting_the_deadman
     conf = Conformance(s2, "cf1", cfg, repeat=2, log=lambda line: None)
     try:
         conf.quantum_s = 0.01
         conf.c.wait_alive(10.0)
         conf.c.claim()
         r = conf.rule_deadman_jog()
-        assert len(jogs) > 5 and r.figures["late_refresh_retries"] >= 1, (jogs, r)
+        assert lost and r.figures["late_refresh_retries"] >= 1, (len(lost), r)
         assert r.passed, r
     finally:
         conf.close()
