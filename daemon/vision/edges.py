@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from daemon.vision import _kernels
+from daemon.vision._records import quick_init
 from daemon.vision._linalg import inv_spd
 from daemon.vision.robust import median
 
@@ -30,6 +31,7 @@ from daemon.vision.robust import median
 _K = 0.851
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class Spokes:
     """Intensity profiles along rays from ``center_px``.
@@ -190,6 +192,7 @@ def sample_spoke_window(
     return Spokes((cx, cy), angles, radii, profiles, inside, cos, sin)
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class EdgeEstimates:
     """One edge per spoke: ``radius_px`` (n,) along the spoke, ``contrast`` (n,) outer minus
@@ -252,6 +255,7 @@ def _end_weights(m: int, end_samples: int) -> np.ndarray:
     return wts
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class EdgeModel:
     """Per-spoke edge model ``y(t) = alpha + beta t (1 + k S) + gamma S((t - t0) / s)``.

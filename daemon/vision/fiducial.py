@@ -36,6 +36,7 @@ import numpy as np
 
 from daemon.errors import FitError
 from daemon.vision import _kernels
+from daemon.vision._records import quick_init
 from daemon.vision._linalg import inv_spd, solve_spd
 from daemon.vision.config import VisionConfig
 from daemon.vision.cross import find_cross
@@ -272,6 +273,7 @@ def _seed_circle(coarse: CoarseSearch, cfg: VisionConfig) -> Circle | str:
     return Circle((cs.x_px + 0.5) * d - 0.5, (cs.y_px + 0.5) * d - 0.5, cs.radius_px * d)
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class _FirstPass:
     """A pass that places the model pass: its record, circle fit (None: gave up, ``reason``),
@@ -596,6 +598,7 @@ def _edge_coverage(shape: tuple[int, int], circle: Circle, n: int) -> float:
     return float(np.count_nonzero(inside)) / n
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class _PassOutcome:
     """A model pass: its record, edge model, fit (None: gave up, ``reason``), the fraction of the

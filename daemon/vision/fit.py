@@ -23,6 +23,7 @@ import numpy as np
 
 from daemon.errors import FitError
 from daemon.vision import _kernels
+from daemon.vision._records import quick_init
 from daemon.vision.robust import MAD_TO_SD, median
 
 
@@ -56,6 +57,7 @@ class Circle(NamedTuple):
     radius_px: float
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class GeometricFit:
     """The geometric (least-distance) fit with its uncertainty.

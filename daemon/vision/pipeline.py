@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from daemon.vision import _kernels
+from daemon.vision._records import quick_init
 from daemon.vision._linalg import solve_spd
 from daemon.vision.config import VisionConfig
 from daemon.vision.robust import MAD_TO_SD, median
@@ -95,6 +96,7 @@ def small_to_full_px(xy_small: np.ndarray, factor: int) -> np.ndarray:
     return (np.asarray(xy_small, dtype=np.float64) + 0.5) * factor - 0.5
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class Background:
     """The smooth illumination under the mark: a quadratic surface fitted robustly.
@@ -293,6 +295,7 @@ def _ellipse(radius_px: int) -> np.ndarray:
     return k
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class Region:
     """A connected object region of a binary image (coordinates in that image's pixels).
@@ -343,6 +346,7 @@ def region_outline(region: Region, shape: tuple[int, int]) -> np.ndarray:
     return pts[inside.reshape(-1) != 0]
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class CoarseSearch:
     """The coarse search's outcome and intermediates (shrunk-frame images, for display).

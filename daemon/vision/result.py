@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from daemon.vision._records import quick_init
 from daemon.vision.edges import EdgeEstimates, EdgeModel, Spokes
 from daemon.vision.fit import Circle
 from daemon.vision.pipeline import CoarseSearch
@@ -15,6 +16,7 @@ _NAN2 = (math.nan, math.nan)
 _NAN22 = ((math.nan, math.nan), (math.nan, math.nan))
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class SpokePass:
     """One pass of spokes: the spokes, their edge estimates, the (n,) mask of edge points the
@@ -26,6 +28,7 @@ class SpokePass:
     circle: Circle | None
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class Intermediates:
     """Everything the pipeline computed on the way, for display (e.g. in Rerun).
@@ -40,6 +43,7 @@ class Intermediates:
     passes: tuple[SpokePass, ...] = ()
 
 
+@quick_init
 @dataclass(frozen=True, eq=False)
 class FiducialResult:
     """One frame's answer.
