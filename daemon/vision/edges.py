@@ -26,6 +26,9 @@ from daemon.vision._records import quick_init
 from daemon.vision._linalg import inv_spd
 from daemon.vision.robust import median
 
+_F32 = np.dtype(np.float32)
+_LINEAR, _REPLICATE = cv2.INTER_LINEAR, cv2.BORDER_REPLICATE
+
 # S(u) = (1 + tanh(K u)) / 2 matches the Gaussian CDF Phi(u) to within 0.01 for K = 0.851
 # (the logistic approximation Phi(u) ~ 1 / (1 + exp(-1.702 u))); tanh is much cheaper than erf.
 _K = 0.851
@@ -155,7 +158,8 @@ def sample_spoke_window(
     the per-spoke geometry cached: the sample positions are one matrix product, the profiles
     one ``cv2.remap``. The radii must be positive (the spokes' ends are then their extremes)."""
     n, m = int(n), int(m)
-    if _kernels.ENABLED:
+    jit = _kernels.ENABLED
+    if jit:
         u = None
         offsets = _window_offsets(float(first_px), float(step_px), m)
     else:
@@ -164,19 +168,19 @@ def sample_spoke_window(
     radii = radius_px + offsets
     cx, cy = float(center_px[0]), float(center_px[1])
     h, w = image.shape[:2]
-    r_max = max(abs(float(radii[0])), abs(float(radii[-1])))
+    r_first, r_last = radii[0].item(), radii[-1].item()
+    r_max = max(abs(r_first), abs(r_last))
     x0, y0 = max(int(cx - r_max) - 1, 0), max(int(cy - r_max) - 1, 0)
     x1, y1 = min(int(cx + r_max) + 3, w), min(int(cy + r_max) + 3, h)
     if x1 <= x0 or y1 <= y0:
         profiles = np.zeros((n, m), np.float32)
         return Spokes((cx, cy), angles, radii, profiles, np.zeros(n, bool), cos, sin)
-    if _kernels.ENABLED:
+    if jit:
         xs, ys, inside = _kernels.spoke_maps(cx, cy, cos, sin, radii, x0, y0, x1, y1, w, h)
         roi = image[y0:y1, x0:x1]
-        if roi.dtype != np.float32:  # a float32 frame is remapped in place (a view)
-            roi = roi.astype(np.float32)
-        profiles = cv2.remap(roi, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return Spokes((cx, cy), angles, radii, profiles, inside, cos, sin)
+        if roi.dtype != _F32:  # a float32 frame is remapped in place (a view)
+            roi = roi.astype(_F32)
+        return Spokes((cx, cy), angles, radii, cv2.remap(roi, xs, ys, _LINEAR, borderMode=_REPLICATE), inside, cos, sin)
     # rows: radii, then the centre in the box's coordinates (constant along the spoke)
     v = np.empty((3, m))
     v[0] = radii
@@ -184,7 +188,7 @@ def sample_spoke_window(
     v[2] = cy - y0
     xy = (u @ v).astype(np.float32)  # (2n, m): x of every sample, then y
     lo, hi = _frame_bounds(n, h, w)
-    ends = u @ np.array([[float(radii[0]), float(radii[-1])], [cx, cx], [cy, cy]])
+    ends = u @ np.array([[r_first, r_last], [cx, cx], [cy, cy]])
     ok = cv2.inRange(ends, lo, hi)
     inside = ok.reshape(2, n, 2).min(axis=(0, 2)) != 0
     roi = image[y0:y1, x0:x1].astype(np.float32)

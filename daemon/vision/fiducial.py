@@ -192,12 +192,13 @@ def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialR
     if not cfg.min_radius_px <= r <= cfg.max_radius_px:
         return miss(f"the mark's radius {r:.1f} px is outside [{cfg.min_radius_px}, {cfg.max_radius_px}] px", out.coverage)
     cov = _centre_covariance(out.record.spokes, out.model, inliers, fit.residuals_px)
+    rows = cov[:2, :2].tolist()  # Python floats, as float() of each entry
     return FiducialResult(
         found=True,
         reason="",
         center_px=(x, y),
         radius_px=r,
-        covariance_px2=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[1, 0]), float(cov[1, 1]))),
+        covariance_px2=(tuple(rows[0]), tuple(rows[1])),
         n_edge_points=n_used,
         rms_residual_px=fit.rms_residual_px,
         coverage=out.coverage,
@@ -310,14 +311,16 @@ def _first_pass(img: np.ndarray, c0: Circle, n: int, coarse: CoarseSearch, cfg: 
     sigma = min(max(sigma_med, 0.3), _MAX_SIGMA_PX)
     try:
         fit, inl = fit_spoke_circle(s1, e1.radius_px, ok1, cfg.outlier_sd, polish=False)
-        if np.count_nonzero(inl) < 0.8 * n_ok:
+        n_inl = np.count_nonzero(inl)
+        if n_inl < 0.8 * n_ok:
             # many outliers may have pulled the least-squares start: start from least median
             start = _lmeds_start(s1, e1.radius_px, ok1)
             fit, inl = fit_spoke_circle(s1, e1.radius_px, start, cfg.outlier_sd, polish=False)
+            n_inl = np.count_nonzero(inl)
     except FitError as exc:
         return _FirstPass(SpokePass(s1, e1, ok1, None), None, sigma, False, f"the first circle fit failed ({exc})")
     # the edge seen on at least half the spokes whose windows are in the frame
-    trusted = np.count_nonzero(inl) >= 0.5 * max(n_inside, 1) and abs(fit.circle.radius_px - c0.radius_px) < half1
+    trusted = n_inl >= 0.5 * max(n_inside, 1) and abs(fit.circle.radius_px - c0.radius_px) < half1
     return _FirstPass(SpokePass(s1, e1, inl, fit.circle), fit, sigma, bool(trusted))
 
 
@@ -509,8 +512,8 @@ def _fit_spoke_circle_jit(
     if status != 0:
         return None
     cx, cy = spokes.center_px
-    r, dx, dy = float(sol[0]), float(sol[1]), float(sol[2])
-    rms = math.sqrt(float(res @ res) / len(res))
+    r, dx, dy = sol.tolist()
+    rms = math.sqrt(float(res.dot(res)) / len(res))  # ndarray.dot: the same BLAS dot as @, less overhead
     return GeometricFit(Circle(cx + dx, cy + dy, r), cov, res, rms, 1 if polish else 0), mask
 
 

@@ -177,13 +177,18 @@ def estimate_background(
         coef = got if ok else None  # else the numpy path, which says what went wrong
     if coef is None:
         coef = _background_coefficients(values, basis, basis_t, ring, iterations)
-    c0, c1, c2, c3, c4, c5 = (float(c) for c in coef)
-    # c0 + c1 u + c2 v + c3 u^2 + c4 u v + c5 v^2 = [1, v, v^2] M [1, u, u^2]^T
-    m = np.array([[c0, c1, c3], [c2, c4, 0.0], [c5, 0.0, 0.0]], np.float32)
-    surface = rows_basis @ (m @ cols_basis)
+    # c0 + c1 u + c2 v + c3 u^2 + c4 u v + c5 v^2 = [1, v, v^2] M [1, u, u^2]^T,
+    # M = [[c0, c1, c3], [c2, c4, 0], [c5, 0, 0]] in float32
+    m = np.zeros(9, np.float32)
+    m[_SURFACE_SLOTS] = coef
+    surface = rows_basis @ (m.reshape(3, 3) @ cols_basis)
     sd = noise_sd(img) if noise_sd_grey is None else float(noise_sd_grey)
     return Background(surface=surface, noise_sd=sd, coefficients=coef)
 
+
+# where c0..c5 go in the row-major 3 x 3 matrix M of ``estimate_background``
+_SURFACE_SLOTS = np.array([0, 1, 3, 2, 4, 6])
+_SURFACE_SLOTS.setflags(write=False)
 
 _NO_RING = np.zeros(1, bool)
 _NO_RING.setflags(write=False)
@@ -284,8 +289,12 @@ def morphology(binary: np.ndarray, radius_px: int = 1) -> np.ndarray:
     if radius_px <= 0:
         return np.array(binary, dtype=np.uint8)
     k = _ellipse(radius_px)
-    opened = cv2.morphologyEx(binary, cv2.MORPH_OPEN, k)
-    return cv2.morphologyEx(opened, cv2.MORPH_CLOSE, k)
+    # opening = erosion then dilation, closing = dilation then erosion (what cv2.morphologyEx
+    # runs, with the same default borders), the later steps in place: fewer calls and copies
+    out = cv2.erode(binary, k)
+    cv2.dilate(out, k, dst=out)
+    closed = cv2.dilate(out, k)
+    return cv2.erode(closed, k, dst=closed)
 
 
 @lru_cache(maxsize=8)
