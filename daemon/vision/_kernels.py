@@ -842,18 +842,55 @@ def noise_u8(image):  # noqa: ANN001, ANN201
 
 @_njit
 def noise_float(image):  # noqa: ANN001, ANN201
-    """``pipeline.noise_sd``'s median for a float32 image."""
+    """``pipeline.noise_sd``'s median for a float32 image: the (c // 2)-th smallest of the
+    float32 |differences| (``_kth_nonnegative_f32``; a NaN difference: the quickselect, as
+    before)."""
     h, w = image.shape
     rows = (h + 2) // 3
     if w < 2 or rows == 0:
         return np.nan
-    buf = np.empty(rows * (w - 1))
+    buf = np.empty(rows * (w - 1), np.float32)
     c = 0
+    nan = False
     for i in range(0, h, 3):
         for j in range(w - 1):
-            buf[c] = abs(image[i, j + 1] - image[i, j])
+            d = abs(image[i, j + 1] - image[i, j])
+            nan = nan or d != d
+            buf[c] = d
             c += 1
-    return _kth(buf, c // 2)
+    if nan:
+        return _kth(buf.astype(np.float64), c // 2)
+    return np.float64(_kth_nonnegative_f32(buf, c, c // 2))
+
+
+@_njit
+def _kth_nonnegative_f32(buf, n, k):  # noqa: ANN001, ANN202
+    """The k-th smallest of ``buf[:n]``, float32 values >= 0 and not NaN, from their bit
+    patterns (for such floats ordered as the values) by three histogram passes of 11, 11 and
+    10 bits: the same value as the quickselect ``_kth``, without its data-dependent branches
+    (several times faster on a frame the branch predictor has not seen)."""
+    bits = buf.view(np.uint32)
+    hist = np.empty(2048, np.int64)
+    prefix = np.uint32(0)
+    mask = np.uint32(0)
+    for shift, width in ((21, 11), (10, 11), (0, 10)):
+        hist[:] = 0
+        digit_mask = np.uint32((1 << width) - 1)
+        for a in range(n):
+            b = bits[a]
+            if (b & mask) == prefix:
+                hist[(b >> np.uint32(shift)) & digit_mask] += 1
+        below = 0
+        digit = 0
+        while below + hist[digit] <= k:
+            below += hist[digit]
+            digit += 1
+        k -= below
+        prefix |= np.uint32(digit) << np.uint32(shift)
+        mask |= digit_mask << np.uint32(shift)
+    out = np.empty(1, np.uint32)
+    out[0] = prefix
+    return out.view(np.float32)[0]
 
 
 @_njit_sums
@@ -905,7 +942,7 @@ def standing_out(small, surface, level, polarity):  # noqa: ANN001, ANN201
     if c == 0:
         return polarity, 0, np.float32(0.0), flat
     k90 = int(0.9 * (c - 1))
-    return polarity, c, _kth(buf[:c], k90), flat
+    return polarity, c, _kth_nonnegative_f32(buf, c, k90), flat  # the kept excesses are > 0
 
 
 @_njit
