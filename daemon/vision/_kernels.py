@@ -855,7 +855,7 @@ def noise_float(image):  # noqa: ANN001, ANN201
     for i in range(0, h, 3):
         for j in range(w - 1):
             d = abs(image[i, j + 1] - image[i, j])
-            nan = nan or d != d
+            nan = nan or math.isnan(d)
             buf[c] = d
             c += 1
     if nan:

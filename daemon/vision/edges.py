@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from daemon.vision import _kernels
-from daemon.vision._records import quick_init
 from daemon.vision._linalg import inv_spd
+from daemon.vision._records import quick_init
 from daemon.vision.robust import median
 
 _F32 = np.dtype(np.float32)

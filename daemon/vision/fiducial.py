@@ -36,8 +36,8 @@ import numpy as np
 
 from daemon.errors import FitError
 from daemon.vision import _kernels
-from daemon.vision._records import quick_init
 from daemon.vision._linalg import inv_spd, solve_spd
+from daemon.vision._records import quick_init
 from daemon.vision.config import VisionConfig
 from daemon.vision.cross import find_cross
 from daemon.vision.edges import (

@@ -25,8 +25,8 @@ import cv2
 import numpy as np
 
 from daemon.vision import _kernels
-from daemon.vision._records import quick_init
 from daemon.vision._linalg import solve_spd
+from daemon.vision._records import quick_init
 from daemon.vision.config import VisionConfig
 from daemon.vision.robust import MAD_TO_SD, median
 
