@@ -145,6 +145,7 @@ class Daemon:
         self._last_frame_t = ports.clock()
         self._stage_was_alive = False
         self._events: list[str] = []
+        self._state_memo: tuple[Any, StateRecord | None] = (None, None)  # the last state read, its record
         self.mark: FiducialResult | None = None  # the newest vision result
         self._tick = 0
         self._timer = Deadlines(config.period_s, clock=ports.clock)
@@ -768,13 +769,13 @@ def tick_record(d: Daemon, t0, lateness_s, state, frame, vision, vrec, crec) -> 
 
 
 _STATE_FIELDS = tuple(f.name for f in dataclasses.fields(StateRecord))
-_STATE_MEMO: list[Any] = [None, None]  # (the state, its record): ticks outnumber new states when idle
 
 
-def _state_record(state) -> StateRecord:
-    if _STATE_MEMO[0] is not state:
-        _STATE_MEMO[:] = [state, StateRecord(**{name: getattr(state, name) for name in _STATE_FIELDS})]
-    return _STATE_MEMO[1]
+def _state_record(d: Daemon, state) -> StateRecord:
+    """The record of the state read, built once per state: ticks outnumber new states when idle."""
+    if d._state_memo[0] is not state:
+        d._state_memo = (state, StateRecord(**{name: getattr(state, name) for name in _STATE_FIELDS}))
+    return d._state_memo[1]
 
 
 def replay_inputs(d: Daemon, state, frame, vision) -> dict[str, Any]:
@@ -791,7 +792,7 @@ def replay_inputs(d: Daemon, state, frame, vision) -> dict[str, Any]:
     d._replay_event_seq = max([seen, *(e.seq for e in new)])  # type: ignore[attr-defined]
     used = vision is not None and frame is not None and d._supervisor.used_frame_seq == frame.seq
     return dict(
-        state=_state_record(state) if state is not None else None,
+        state=_state_record(d, state) if state is not None else None,
         stage_alive=bool(d.stage.alive), frame_stamp_ns=frame.stamp_ns if frame is not None else None,
         frame_size_px=(frame.image.shape[1], frame.image.shape[0]) if frame is not None else None,
         vision_result=vision, vision_tracked=vision is not None and d.sensing.tracked,

@@ -117,10 +117,11 @@ class StageClient(StageCommands):
         self.on_frame: Callable[[msg.Frame], None] | None = None  # told of each new frame (its thread)
         k = self.keys
         self._pub = session.declare_publisher(k.stage_cmd)
-        self._state_ring = session.declare_subscriber(k.stage_state, zenoh.handlers.RingChannel(1)) \
-            if latest_state else None
+        states = session.declare_subscriber(k.stage_state, zenoh.handlers.RingChannel(1) if latest_state
+                                            else self._on_state)
+        self._state_ring = states if latest_state else None
         self._subs = [
-            *([self._state_ring] if latest_state else [session.declare_subscriber(k.stage_state, self._on_state)]),
+            states,
             session.declare_subscriber(k.stage_event, self._on_event),
             session.liveliness().declare_subscriber(k.stage_alive, self._on_alive, history=True),
         ]
