@@ -18,6 +18,7 @@ from typing import Any, Protocol
 
 import zenoh
 
+from daemon.io import qos
 from daemon.io.keys import StationKeys
 from daemon.errors import NanoalignError
 from daemon.io.audit import AuditLog, sender, who_text
@@ -45,8 +46,8 @@ class OperatorEndpoint:
                  refused: Callable[[], None] = lambda: None, audit: AuditLog | None = None):
         self._submit, self._status, self._refused, self._audit = submit, status, refused, audit
         keys = StationKeys(station)
-        self._pub_status = session.declare_publisher(keys.daemon_status)
-        self._pub_event = session.declare_publisher(keys.daemon_event)
+        self._pub_status = session.declare_publisher(keys.daemon_status, **qos.STATUS)
+        self._pub_event = session.declare_publisher(keys.daemon_event, **qos.EVENT)
         self._queryable = session.declare_queryable(keys.api("*"), self._on_query)
         self._token = session.liveliness().declare_token(keys.daemon_alive)
 

@@ -28,6 +28,7 @@ import zenoh
 
 from daemon.errors import ProtocolError, StageError
 from daemon.io import messages as msg
+from daemon.io import qos
 from daemon.io.keys import StationKeys
 
 
@@ -116,7 +117,7 @@ class StageClient(StageCommands):
         self.alive = False
         self.on_frame: Callable[[msg.Frame], None] | None = None  # told of each new frame (its thread)
         k = self.keys
-        self._pub = session.declare_publisher(k.stage_cmd)
+        self._pub = session.declare_publisher(k.stage_cmd, **qos.COMMAND)
         states = session.declare_subscriber(k.stage_state, zenoh.handlers.RingChannel(1) if latest_state
                                             else self._on_state)
         self._state_ring = states if latest_state else None

@@ -24,6 +24,7 @@ import zenoh
 from daemon import __version__
 from daemon.errors import ProtocolError
 from daemon.io import messages as msg
+from daemon.io import qos
 from daemon.io.clock import Deadlines
 from daemon.io.keys import PROTOCOL_VERSION, StationKeys
 from daemon.stage.config import ServerConfig
@@ -76,11 +77,11 @@ class StageServer:
         if self.camera is not None:
             self.camera_info = self.camera.open()
         s, k = self.session, self.keys
-        self._pub_state = s.declare_publisher(k.stage_state)
-        self._pub_event = s.declare_publisher(k.stage_event)
-        self._pub_frame = s.declare_publisher(k.camera_frame, congestion_control=zenoh.CongestionControl.DROP)
+        self._pub_state = s.declare_publisher(k.stage_state, **qos.STATE)
+        self._pub_event = s.declare_publisher(k.stage_event, **qos.EVENT)
+        self._pub_frame = s.declare_publisher(k.camera_frame, **qos.FRAME)
         has_truth = hasattr(self.motion, "truth")
-        self._pub_truth = s.declare_publisher(k.sim_truth) if c.publish_truth and has_truth else None
+        self._pub_truth = s.declare_publisher(k.sim_truth, **qos.TRUTH) if c.publish_truth and has_truth else None
         self._subs = [
             s.declare_subscriber(k.stage_cmd, self._on_command),
             s.liveliness().declare_subscriber(k.stage_owner("*"), self._on_owner_token, history=True),

@@ -139,3 +139,22 @@ def test_a_pulse_arriving_while_the_tick_waits_for_the_lock_still_expires(served
         gate.let_go()
     assert c.wait_for(lambda k: k.dropped(seq), 5.0, "the pulse's expiry").reason == "expired"
     assert motion.drives == 0 and motion.x == 0
+
+
+def test_frames_ride_below_states_and_events_and_commands_are_never_dropped_by_their_sender(served) -> None:
+    # Zenoh keeps one transmit queue per priority on a link: the stage's frames (11 MB/s) must not
+    # share theirs with the states and events, and a command (a stop) is not dropped by the
+    # client's own queue (daemon/io/qos.py)
+    import zenoh
+
+    from daemon.io import qos
+
+    server, c = served(CountingMotion())
+    assert qos.FRAME["priority"] == qos.TRUTH["priority"] == zenoh.Priority.DATA_LOW
+    assert server._pub_state.priority == server._pub_event.priority == zenoh.Priority.DATA_HIGH
+    assert c._pub.priority == zenoh.Priority.REAL_TIME
+    assert c._pub.congestion_control == zenoh.CongestionControl.BLOCK
+    # lower numbers are higher priorities in Zenoh
+    assert int(zenoh.Priority.REAL_TIME) < int(zenoh.Priority.DATA_HIGH) < int(zenoh.Priority.DATA_LOW)
+    done = c.wait_done(c.pulse(0.5, 0.0, ttl_s=2.0), timeout_s=5.0)
+    assert done.counts[0] == 1
