@@ -56,6 +56,7 @@ from daemon.vision.pipeline import (
     CoarseSearch,
     region_outline,
     relative_step,
+    run_circle_coarse_search,
     run_coarse_search,
 )
 from daemon.vision.result import FiducialResult, Intermediates, SpokePass
@@ -105,7 +106,7 @@ def find_fiducial(
 
 def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialResult:
     """The circle pipeline (module docstring) on a grey frame from ``as_grey``."""
-    coarse = run_coarse_search(img, cfg, keeping)
+    coarse = run_circle_coarse_search(img, cfg, keeping, _one_circle)
     passes: list[SpokePass] = []
     c0: Circle | None = None
 
@@ -251,6 +252,28 @@ def _pick_circle_region(coarse: CoarseSearch, cfg: VisionConfig) -> CoarseSearch
     if not scored or (len(scored) > 1 and scored[1][0] > 0.5 * scored[0][0]):
         return coarse
     return dataclasses.replace(coarse, region=scored[0][1], reason="")
+
+
+def _one_circle(coarse: CoarseSearch) -> bool:
+    """Whether the region's outline (without the pixels on the frame's border) lies within
+    ``_OUTLINE_TOLERANCE_PX`` of its Kåsa circle: the seed needs no RANSAC. On the coarser frame
+    of ``run_circle_coarse_search`` that tolerance is twice as wide in full-resolution pixels,
+    so a structure merged with the mark is left to the finer frame."""
+    assert coarse.region is not None
+    if _kernels.ENABLED:
+        h, w = coarse.decimated.shape
+        status, _, _, _, _, within = _kernels.outline_kasa(coarse.region.outline_px, float(w), float(h),
+                                                           _OUTLINE_TOLERANCE_PX)
+        return bool(status == 0 and within)
+    outline = region_outline(coarse.region, coarse.decimated.shape)
+    if len(outline) < 6:
+        return False
+    try:
+        c = fit_circle_kasa(outline)
+    except FitError:
+        return False
+    res = np.abs(np.hypot(outline[:, 0] - c.x_px, outline[:, 1] - c.y_px) - c.radius_px)
+    return bool(float(res.max()) <= _OUTLINE_TOLERANCE_PX)
 
 
 def _seed_circle(coarse: CoarseSearch, cfg: VisionConfig) -> Circle | str:
