@@ -281,11 +281,15 @@ def _seed_circle(coarse: CoarseSearch, cfg: VisionConfig) -> Circle | str:
     the frame's border; RANSAC when part of the outline is not on one circle."""
     assert coarse.region is not None
     d = coarse.factor
+    # the outline runs through the region's boundary pixels, about half a shrunk pixel inside
+    # the edge: from a frame shrunk more than ``decimation`` the seed grows by the difference,
+    # so that the first pass's windows sit on the edge as from the configured decimation
+    grow = 0.5 * max(d - cfg.decimation, 0)
     if _kernels.ENABLED:
         h, w = coarse.decimated.shape
         status, x, y, r, _, within = _kernels.outline_kasa(coarse.region.outline_px, float(w), float(h), _OUTLINE_TOLERANCE_PX)
         if status == 0 and within:  # else RANSAC or a reason: as below
-            return Circle((x + 0.5) * d - 0.5, (y + 0.5) * d - 0.5, r * d)
+            return Circle((x + 0.5) * d - 0.5, (y + 0.5) * d - 0.5, r * d + grow)
     outline = region_outline(coarse.region, coarse.decimated.shape)
     if len(outline) < 6:
         return "the mark's outline is too short to fit a circle"
@@ -294,7 +298,7 @@ def _seed_circle(coarse: CoarseSearch, cfg: VisionConfig) -> Circle | str:
         return got
     cs = got[0]
     # on the shrunk frame: the fit is equivariant under scaling and shifts
-    return Circle((cs.x_px + 0.5) * d - 0.5, (cs.y_px + 0.5) * d - 0.5, cs.radius_px * d)
+    return Circle((cs.x_px + 0.5) * d - 0.5, (cs.y_px + 0.5) * d - 0.5, cs.radius_px * d + grow)
 
 
 @quick_init
@@ -313,7 +317,9 @@ class _FirstPass:
 def _first_pass(img: np.ndarray, c0: Circle, n: int, coarse: CoarseSearch, cfg: VisionConfig) -> _FirstPass:
     """Wide windows about ``c0``'s edge, area-balance edges, a first edge width, a robust linear
     circle fit started by least median of squares."""
-    d = coarse.factor
+    # the configured decimation's window also for a seed from the coarser frame: a wider
+    # window's noisier edges start the model pass further off, which leaves more in its result
+    d = cfg.decimation
     half1 = min(max(_PASS1_HALF_WINDOW_PX, 1.5 * d), 0.8 * c0.radius_px)
     m1 = math.ceil(2.0 * half1 + 0.5)  # the length of arange(-half1, half1 + 0.5, 1)
     s1 = sample_spoke_window(img, (c0.x_px, c0.y_px), n, c0.radius_px, -half1, 1.0, m1)
