@@ -56,7 +56,6 @@ from daemon.vision.pipeline import (
     CoarseSearch,
     region_outline,
     relative_step,
-    run_circle_coarse_search,
     run_coarse_search,
 )
 from daemon.vision.result import FiducialResult, Intermediates, SpokePass
@@ -106,7 +105,7 @@ def find_fiducial(
 
 def _find_circle(img: np.ndarray, cfg: VisionConfig, keeping: bool) -> FiducialResult:
     """The circle pipeline (module docstring) on a grey frame from ``as_grey``."""
-    coarse = run_circle_coarse_search(img, cfg, keeping, _one_circle)
+    coarse = run_coarse_search(img, cfg, keeping)
     passes: list[SpokePass] = []
     c0: Circle | None = None
 
@@ -254,42 +253,16 @@ def _pick_circle_region(coarse: CoarseSearch, cfg: VisionConfig) -> CoarseSearch
     return dataclasses.replace(coarse, region=scored[0][1], reason="")
 
 
-def _one_circle(coarse: CoarseSearch) -> bool:
-    """Whether the region's outline (without the pixels on the frame's border) lies within
-    ``_OUTLINE_TOLERANCE_PX`` of its Kåsa circle: the seed needs no RANSAC. On the coarser frame
-    of ``run_circle_coarse_search`` that tolerance is twice as wide in full-resolution pixels,
-    so a structure merged with the mark is left to the finer frame."""
-    assert coarse.region is not None
-    if _kernels.ENABLED:
-        h, w = coarse.decimated.shape
-        status, _, _, _, _, within = _kernels.outline_kasa(coarse.region.outline_px, float(w), float(h),
-                                                           _OUTLINE_TOLERANCE_PX)
-        return bool(status == 0 and within)
-    outline = region_outline(coarse.region, coarse.decimated.shape)
-    if len(outline) < 6:
-        return False
-    try:
-        c = fit_circle_kasa(outline)
-    except FitError:
-        return False
-    res = np.abs(np.hypot(outline[:, 0] - c.x_px, outline[:, 1] - c.y_px) - c.radius_px)
-    return bool(float(res.max()) <= _OUTLINE_TOLERANCE_PX)
-
-
 def _seed_circle(coarse: CoarseSearch, cfg: VisionConfig) -> Circle | str:
     """The coarse circle (full-resolution px) from the region's outline, without the pixels on
     the frame's border; RANSAC when part of the outline is not on one circle."""
     assert coarse.region is not None
     d = coarse.factor
-    # the outline runs through the region's boundary pixels, about half a shrunk pixel inside
-    # the edge: from a frame shrunk more than ``decimation`` the seed grows by the difference,
-    # so that the first pass's windows sit on the edge as from the configured decimation
-    grow = 0.5 * max(d - cfg.decimation, 0)
     if _kernels.ENABLED:
         h, w = coarse.decimated.shape
         status, x, y, r, _, within = _kernels.outline_kasa(coarse.region.outline_px, float(w), float(h), _OUTLINE_TOLERANCE_PX)
         if status == 0 and within:  # else RANSAC or a reason: as below
-            return Circle((x + 0.5) * d - 0.5, (y + 0.5) * d - 0.5, r * d + grow)
+            return Circle((x + 0.5) * d - 0.5, (y + 0.5) * d - 0.5, r * d)
     outline = region_outline(coarse.region, coarse.decimated.shape)
     if len(outline) < 6:
         return "the mark's outline is too short to fit a circle"
@@ -298,7 +271,7 @@ def _seed_circle(coarse: CoarseSearch, cfg: VisionConfig) -> Circle | str:
         return got
     cs = got[0]
     # on the shrunk frame: the fit is equivariant under scaling and shifts
-    return Circle((cs.x_px + 0.5) * d - 0.5, (cs.y_px + 0.5) * d - 0.5, cs.radius_px * d + grow)
+    return Circle((cs.x_px + 0.5) * d - 0.5, (cs.y_px + 0.5) * d - 0.5, cs.radius_px * d)
 
 
 @quick_init
@@ -317,9 +290,7 @@ class _FirstPass:
 def _first_pass(img: np.ndarray, c0: Circle, n: int, coarse: CoarseSearch, cfg: VisionConfig) -> _FirstPass:
     """Wide windows about ``c0``'s edge, area-balance edges, a first edge width, a robust linear
     circle fit started by least median of squares."""
-    # the configured decimation's window also for a seed from the coarser frame: a wider
-    # window's noisier edges start the model pass further off, which leaves more in its result
-    d = cfg.decimation
+    d = coarse.factor
     half1 = min(max(_PASS1_HALF_WINDOW_PX, 1.5 * d), 0.8 * c0.radius_px)
     m1 = math.ceil(2.0 * half1 + 0.5)  # the length of arange(-half1, half1 + 0.5, 1)
     s1 = sample_spoke_window(img, (c0.x_px, c0.y_px), n, c0.radius_px, -half1, 1.0, m1)

@@ -18,7 +18,6 @@ x = factor * (j + 0.5) - 0.5.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -125,25 +124,14 @@ def _quadratic_basis(hc: int, wc: int, h: int, w: int) -> tuple[np.ndarray, np.n
     ones = np.ones((hc, wc))
     basis = np.stack([ones, u * ones, v * ones, u * u * ones, u * v, v * v * ones], axis=2).reshape(-1, 6)
     basis_t = np.ascontiguousarray(basis.T)
-    basis.setflags(write=False)
-    basis_t.setflags(write=False)
-    rows, cols = _pixel_basis(h, w, float(h), float(w))
-    return basis, basis_t, rows, cols
-
-
-@lru_cache(maxsize=16)
-def _pixel_basis(h: int, w: int, h_scale: float, w_scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """The rows [1, v, v^2] (h, 3) and columns [1, u, u^2] (3, w) (float32, read-only) of an
-    (h, w) image's pixels, with u = ((j + 0.5) / w_scale - 0.5) * 2 and v likewise: for
-    ``w_scale = w`` the image's own [-1, 1] scale; another scale evaluates a surface fitted on
-    a frame shrunk by another factor (``_surface_at``)."""
-    u_px = ((np.arange(w) + 0.5) / w_scale - 0.5) * 2.0
-    v_px = ((np.arange(h) + 0.5) / h_scale - 0.5) * 2.0
+    u_px = ((np.arange(w) + 0.5) / w - 0.5) * 2.0
+    v_px = ((np.arange(h) + 0.5) / h - 0.5) * 2.0
     rows = np.stack([np.ones(h), v_px, v_px * v_px], axis=1).astype(np.float32)
     cols = np.stack([np.ones(w), u_px, u_px * u_px], axis=0).astype(np.float32)
-    rows.setflags(write=False)
-    cols.setflags(write=False)
-    return rows, cols
+    out = (basis, basis_t, rows, cols)
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
 @lru_cache(maxsize=16)
@@ -189,32 +177,13 @@ def estimate_background(
         coef = got if ok else None  # else the numpy path, which says what went wrong
     if coef is None:
         coef = _background_coefficients(values, basis, basis_t, ring, iterations)
-    surface = _surface(coef, rows_basis, cols_basis)
-    sd = noise_sd(img) if noise_sd_grey is None else float(noise_sd_grey)
-    return Background(surface=surface, noise_sd=sd, coefficients=coef)
-
-
-def _surface(coef: np.ndarray, rows_basis: np.ndarray, cols_basis: np.ndarray) -> np.ndarray:
-    """The quadratic ``coef`` at the pixels of ``rows_basis`` x ``cols_basis`` (float32)."""
     # c0 + c1 u + c2 v + c3 u^2 + c4 u v + c5 v^2 = [1, v, v^2] M [1, u, u^2]^T,
     # M = [[c0, c1, c3], [c2, c4, 0], [c5, 0, 0]] in float32
     m = np.zeros(9, np.float32)
     m[_SURFACE_SLOTS] = coef
-    return rows_basis @ (m.reshape(3, 3) @ cols_basis)
-
-
-def _surface_at(coef: np.ndarray, fitted_shape: tuple[int, int], ratio: int, shape: tuple[int, int],
-                box: tuple[int, int, int, int] | None = None) -> np.ndarray:
-    """A surface fitted on a frame of ``fitted_shape`` (rows, cols), evaluated on a frame of
-    ``shape`` shrunk ``ratio`` times less (each fitted pixel covers ``ratio`` x ``ratio`` of
-    its pixels), in its box (x0, y0, x1, y1) or all of it: the same illumination at the same
-    places. float32, C-contiguous."""
-    hf, wf = fitted_shape
-    rows, cols = _pixel_basis(shape[0], shape[1], float(ratio * hf), float(ratio * wf))
-    if box is not None:
-        x0, y0, x1, y1 = box
-        rows, cols = rows[y0:y1], cols[:, x0:x1]
-    return _surface(coef, rows, cols)
+    surface = rows_basis @ (m.reshape(3, 3) @ cols_basis)
+    sd = noise_sd(img) if noise_sd_grey is None else float(noise_sd_grey)
+    return Background(surface=surface, noise_sd=sd, coefficients=coef)
 
 
 # where c0..c5 go in the row-major 3 x 3 matrix M of ``estimate_background``
@@ -434,46 +403,17 @@ def coarse_search(
     small_u8 = _shrink(image, factor)
     small = small_u8.astype(np.float32)  # = decimate(image, factor)
     bg = estimate_background(small, iterations=2, noise_sd_grey=noise_sd(small_u8))
-    level = _level(bg.noise_sd, min_contrast, min_contrast_sd)
-    return _coarse_regions(small, bg, level, _standing(small, bg.surface, level, polarity), factor=factor,
-                           min_contrast=min_contrast, min_area_px=min_area_px,
-                           morphology_radius_px=morphology_radius_px, second_area_fraction=second_area_fraction,
-                           intermediates=intermediates)
+    # what counts as "standing out": above the noise and above the configured floor
+    level = max(min_contrast * 0.5, min_contrast_sd * bg.noise_sd)
 
-
-def _level(noise_sd_grey: float, min_contrast: float, min_contrast_sd: float) -> float:
-    """What counts as "standing out": above the noise and above the configured floor."""
-    return max(min_contrast * 0.5, min_contrast_sd * noise_sd_grey)
-
-
-def _standing(small: np.ndarray, surface: np.ndarray, level: float, polarity: str) -> tuple[str, int, float, np.ndarray]:
-    """The pixels of a shrunk frame standing out from ``surface`` beyond ``level``: the
-    polarity (``_standing_out``), their count, the 90th percentile of their excess and the
-    flattened frame (``flatten``)."""
-    if _kernels.ENABLED and small.flags.c_contiguous and surface.flags.c_contiguous:
+    if _kernels.ENABLED and small.flags.c_contiguous and bg.surface.flags.c_contiguous:
         code, count, k90_value, flat = _kernels.standing_out(
-            small, surface, float(level), -1 if polarity == "auto" else (0 if polarity == "dark" else 1))
-        return "dark" if code == 0 else "bright", int(count), float(k90_value), flat
-    polarity, count, k90 = _standing_out(small, surface, level, polarity)
-    flat = cv2.addWeighted(small, FLAT_SCALE, surface, -FLAT_SCALE, FLAT_OFFSET, dtype=cv2.CV_8U)  # = flatten
-    return polarity, count, k90, flat
-
-
-def _coarse_regions(
-    small: np.ndarray,
-    bg: Background,
-    level: float,
-    standing: tuple[str, int, float, np.ndarray],
-    *,
-    factor: int,
-    min_contrast: float,
-    min_area_px: int,
-    morphology_radius_px: int,
-    second_area_fraction: float,
-    intermediates: bool,
-) -> CoarseSearch:
-    """``coarse_search`` from the standing-out pixels on: steps 2-5 and the regions."""
-    polarity, standing_count, standing_k90, flat = standing
+            small, bg.surface, float(level), -1 if polarity == "auto" else (0 if polarity == "dark" else 1))
+        polarity = "dark" if code == 0 else "bright"
+        standing_count, standing_k90 = int(count), float(k90_value)
+    else:
+        polarity, standing_count, standing_k90 = _standing_out(small, bg.surface, level, polarity)
+        flat = flatten(small, bg)
     sign = -1.0 if polarity == "dark" else 1.0
 
     def miss(reason: str, contrast: float = 0.0, **kw: object) -> CoarseSearch:
@@ -547,158 +487,19 @@ def run_coarse_search(image: np.ndarray, config: VisionConfig, intermediates: bo
     """``coarse_search`` with the thresholds of ``config`` (sizes converted to shrunk pixels);
     ``intermediates`` as there."""
     d = config.decimation
+    # a partial mark may show half its area; the morphology erodes a little more
+    min_area = max(4, int(0.25 * math.pi * (config.min_radius_px / d) ** 2))
     return coarse_search(
         image,
         factor=d,
         polarity=config.polarity,
         min_contrast=config.min_contrast,
         min_contrast_sd=config.min_contrast_sd,
-        min_area_px=_min_area_px(config, d),
+        min_area_px=min_area,
         morphology_radius_px=config.morphology_radius_px,
         second_area_fraction=config.second_mark_area_fraction,
         intermediates=intermediates,
     )
-
-
-# The circle's coarse search (``run_circle_coarse_search``) looks first on the frame shrunk by
-# twice ``decimation`` (a quarter of the pixels), where the illumination fit's blocks are 3 px
-# (the same 6 * decimation full-resolution pixels as on the finer frame). Its smaller side must
-# hold this many pixels (six blocks, two of them the ring), else the search runs as before.
-_COARSER_MIN_SIDE_PX = 18
-# A region on the coarser frame seeds the fit when at least this large (its area that of a
-# disk of this radius, coarser px; at decimation 4 a radius of 24 full-resolution px): its
-# outline then follows the edge for 19 or more pixels.
-_COARSER_SEED_RADIUS_PX = 3.0
-# A smaller mark is looked for on the finer frame in a box this far (coarser px) each way from
-# the coarser frame's pixel that stands out most: a mark below the seed radius fits with room.
-_CROP_REACH_PX = 7
-
-
-def run_circle_coarse_search(image: np.ndarray, config: VisionConfig, intermediates: bool = True,
-                             accept: Callable[[CoarseSearch], bool] | None = None) -> CoarseSearch:
-    """``run_coarse_search`` for a circle, first at twice the decimation.
-
-    The frame is shrunk by ``decimation`` and that once more by 2 (the same halvings). On the
-    coarser frame: the illumination fit, the standing-out pixels and, when they are enough for
-    a mark of the seed radius (``_COARSER_SEED_RADIUS_PX``), steps 2-5; one such region is the
-    outcome (its ``factor`` twice the decimation) if ``accept`` (when given) takes it. When the standing-out pixels are fewer (a
-    small mark, or none) and form one group, the search runs on the finer frame in a box around
-    them, with the coarser frame's illumination surface and polarity. Otherwise (several
-    regions, a small or no region, a refusal) the search runs on the whole finer frame as
-    ``run_coarse_search`` does, with the coarser frame's illumination surface. ``intermediates``
-    as there; they never change the outcome.
-    """
-    d = config.decimation
-    h, w = image.shape
-    if min(h, w) // (2 * d) < _COARSER_MIN_SIDE_PX:
-        return run_coarse_search(image, config, intermediates)
-    kw = {"min_contrast": config.min_contrast, "morphology_radius_px": config.morphology_radius_px,
-          "second_area_fraction": config.second_mark_area_fraction, "intermediates": intermediates}
-    fine_u8 = _shrink(image, d)
-    coarse_u8 = _shrink(fine_u8, 2)
-    coarser = coarse_u8.astype(np.float32)
-    bg2 = estimate_background(coarser, iterations=2, cell_px=3, noise_sd_grey=noise_sd(coarse_u8))
-    level2 = _level(bg2.noise_sd, config.min_contrast, config.min_contrast_sd)
-    standing2 = _standing(coarser, bg2.surface, level2, config.polarity)
-    seed_area = math.pi * _COARSER_SEED_RADIUS_PX**2
-    if standing2[1] >= seed_area:
-        found = _coarse_regions(coarser, bg2, level2, standing2, factor=2 * d,
-                                min_area_px=_min_area_px(config, 2 * d), **kw)  # type: ignore[arg-type]
-        if found.region is not None and found.region.area_px >= seed_area and (accept is None or accept(found)):
-            return found
-    elif standing2[1] > 0:
-        found = _crop_search(fine_u8, coarser, bg2, level2, standing2, config, kw)
-        if found is not None:
-            return found
-    fine = fine_u8.astype(np.float32)
-    surface = _surface_at(bg2.coefficients, coarser.shape, 2, fine.shape)
-    bg = Background(surface=surface, noise_sd=noise_sd(fine_u8), coefficients=bg2.coefficients)
-    level = _level(bg.noise_sd, config.min_contrast, config.min_contrast_sd)
-    return _coarse_regions(fine, bg, level, _standing(fine, surface, level, config.polarity), factor=d,
-                           min_area_px=_min_area_px(config, d), **kw)  # type: ignore[arg-type]
-
-
-def _crop_search(fine_u8: np.ndarray, coarser: np.ndarray, bg2: Background, level2: float,
-                 standing2: tuple[str, int, float, np.ndarray], config: VisionConfig,
-                 kw: dict[str, object]) -> CoarseSearch | None:
-    """``run_circle_coarse_search`` for a small mark: when every pixel standing out on the
-    coarser frame lies within ``_CROP_REACH_PX`` of the one standing out most, the search on the
-    finer frame in the box around it (``_CROP_REACH_PX`` coarser px each way), the outcome in the
-    whole finer frame's coordinates. None when some pixel stands out beyond that, or the box
-    shows no single region clear of its inner sides."""
-    polarity, _, _, flat2 = standing2
-    # the standing-out pixels: flat = 128 + (frame - surface) / 2 beyond level / 2 on the mark's side
-    if polarity == "dark":
-        mask = cv2.threshold(flat2, math.ceil(FLAT_OFFSET - FLAT_SCALE * level2) - 1, 1, cv2.THRESH_BINARY_INV)[1]
-        _, _, (px, py), _ = cv2.minMaxLoc(flat2)
-    else:
-        mask = cv2.threshold(flat2, math.floor(FLAT_OFFSET + FLAT_SCALE * level2), 1, cv2.THRESH_BINARY)[1]
-        _, _, _, (px, py) = cv2.minMaxLoc(flat2)
-    h2, w2 = flat2.shape
-    bx0, by0 = max(px - _CROP_REACH_PX, 0), max(py - _CROP_REACH_PX, 0)
-    bx1, by1 = min(px + _CROP_REACH_PX + 1, w2), min(py + _CROP_REACH_PX + 1, h2)
-    total = cv2.countNonZero(mask)
-    if total == 0 or cv2.countNonZero(mask[by0:by1, bx0:bx1]) < total:
-        return None
-    d = config.decimation
-    hf, wf = fine_u8.shape
-    # coarser pixel j covers finer pixels 2j, 2j + 1 (and the finer frame may have a row or
-    # column more)
-    x0, y0 = 2 * bx0, 2 * by0
-    x1, y1 = (2 * bx1 if bx1 < w2 else wf), (2 * by1 if by1 < h2 else hf)
-    box = (x0, y0, x1, y1)
-    crop_u8 = fine_u8[y0:y1, x0:x1]
-    crop = crop_u8.astype(np.float32)
-    surface = _surface_at(bg2.coefficients, coarser.shape, 2, (hf, wf), box)
-    # the noise of the box (the mark's edge is a small part of its neighbour differences)
-    sd = noise_sd(np.ascontiguousarray(crop_u8))
-    bg = Background(surface=surface, noise_sd=sd, coefficients=bg2.coefficients)
-    level = _level(sd, config.min_contrast, config.min_contrast_sd)
-    found = _coarse_regions(crop, bg, level, _standing(crop, surface, level, polarity), factor=d,
-                            min_area_px=_min_area_px(config, d), **kw)  # type: ignore[arg-type]
-    if found.region is None:
-        return None
-    rx, ry, rw, rh = found.region.bbox
-    # a region on a side of the box inside the frame may go on beyond it
-    if (rx == 0 and x0 > 0) or (ry == 0 and y0 > 0) or (rx + rw == x1 - x0 and x1 < wf) or (ry + rh == y1 - y0 and y1 < hf):
-        return None
-    return _uncrop(found, fine_u8, bg2, box)
-
-
-def _uncrop(found: CoarseSearch, fine_u8: np.ndarray, bg2: Background, box: tuple[int, int, int, int]) -> CoarseSearch:
-    """A coarse search in the finer frame's box, in the whole finer frame's coordinates: its
-    region moved there, its images the whole frame's size (the background's code outside the
-    box), its background the coarser frame's (``relative_step`` scales the position)."""
-    x0, y0, x1, y1 = box
-    shape = fine_u8.shape
-    offset = np.array([x0, y0], np.float64)
-
-    def moved(r: Region) -> Region:
-        x, y, bw, bh = r.bbox
-        x, y = x + x0, y + y0
-        border = x == 0 or y == 0 or x + bw == shape[1] or y + bh == shape[0]
-        return Region(r.area_px, (r.centroid_px[0] + x0, r.centroid_px[1] + y0), (x, y, bw, bh), border,
-                      r.outline_px + offset)
-
-    def whole(img: np.ndarray | None, fill: float) -> np.ndarray | None:
-        if img is None:
-            return None
-        out = np.full(shape, fill, img.dtype)
-        out[y0:y1, x0:x1] = img
-        return out
-
-    regions = tuple(moved(r) for r in found.regions)
-    bg = Background(surface=bg2.surface, noise_sd=found.noise_sd, coefficients=bg2.coefficients)
-    return CoarseSearch(found.factor, fine_u8.astype(np.float32), bg, whole(found.flattened, FLAT_OFFSET),
-                        whole(found.stretched, 255 if found.polarity == "dark" else 0), whole(found.binary, 0),
-                        whole(found.cleaned, 0), regions, regions[0], found.polarity, found.contrast,
-                        found.noise_sd, "")
-
-
-def _min_area_px(config: VisionConfig, factor: int) -> int:
-    """The smallest region (pixels of a frame shrunk by ``factor``) that may be the mark: a
-    partial mark may show half its area; the morphology erodes a little more."""
-    return max(4, int(0.25 * math.pi * (config.min_radius_px / factor) ** 2))
 
 
 def relative_step(coarse: CoarseSearch) -> float:
@@ -708,9 +509,6 @@ def relative_step(coarse: CoarseSearch) -> float:
     surface = coarse.background.surface
     h, w = surface.shape
     cx, cy = coarse.region.centroid_px
-    # the surface may be the coarser frame's (``run_circle_coarse_search``): its pixel there
-    k = max(round(coarse.decimated.shape[1] / w), 1)
-    cx, cy = (cx + 0.5) / k - 0.5, (cy + 0.5) / k - 0.5
     background = float(surface[min(max(round(cy), 0), h - 1), min(max(round(cx), 0), w - 1)])
     mark = background + coarse.contrast
     if mark <= 1.0:
