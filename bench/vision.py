@@ -22,7 +22,10 @@ Cramér-Rao bounds: for the simulated camera the Fisher information of its noise
 (``Camera.expected_signal``) with its Gaussian noise (read^2 + gain * signal + 1/12), for
 (cx, cy, r) (circle) or (cx, cy) (cross), levels and illumination known; for the independent
 model ``imagemodel.crlb_px`` (x, y, radius, both levels). The bound on the centre's RMS error
-is sqrt(trace of the (cx, cy) block of I^-1), RMS over the first 8 frames of a condition. For
+is sqrt(trace of the (cx, cy) block of I^-1), RMS over the first ``CRLB_FRAMES`` (64) frames of a
+condition (the frames are drawn independently, so these are a random sample of them; with the
+radius drawn from 60-200 px one frame's bound differs from another's by up to 1.8x, and 8 frames
+left the condition's bound ±15 % uncertain, 64 leave ±2 %). For
 "clean" the only noise is the 8-bit rounding, which is not Gaussian, so the ratio says little.
 
     .venv/bin/python bench/vision.py [--n 100] [--reps 5] [--models sim,model] [--only NAME ...] [--write-docs]
@@ -54,6 +57,9 @@ DOCS = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
 FAIL_PX = 1.0  # an answer further than this from the truth counts as a failure
 
 # name -> (camera overrides, placement); placement "full" keeps the whole mark in the frame
+#: frames of a condition whose Cramér-Rao bounds are computed (module docstring)
+CRLB_FRAMES = 64
+
 CONDITIONS: dict[str, tuple[dict, str]] = {
     "clean": (dict(read_noise=0.0, shot_noise_gain=0.0, illumination_falloff=0.0), "full"),
     "read noise 2": (dict(read_noise=2.0), "full"),
@@ -261,13 +267,13 @@ def sim_frames(name: str, n: int, seed: int) -> tuple[list, float, str]:
     for _ in range(n):
         img, truth = cam.render(place(rng, cfg, how, r_nominal))
         frames.append((img, truth.center_px, truth.radius_px))
-    crlb = crlb_px(Camera(cfg, seed), [f[1] for f in frames[: min(8, n)]])
+    crlb = crlb_px(Camera(cfg, seed), [f[1] for f in frames[: min(CRLB_FRAMES, n)]])
     return frames, crlb, cfg.mark
 
 
 def model_frames(maker, n: int, seed: int) -> tuple[list, float, str]:  # noqa: ANN001
     """Frames of an independent-model condition (``bench/imagemodel.py``), with its CRLB (RMS
-    over the first 8 frames' bounds)."""
+    over the first ``CRLB_FRAMES`` frames' bounds)."""
     rng = np.random.default_rng(seed)
     frames, bounds, mark = [], [], "circle"
     for i in range(n):
@@ -275,7 +281,7 @@ def model_frames(maker, n: int, seed: int) -> tuple[list, float, str]:  # noqa: 
         mark = scene.mark
         mu = imagemodel.expected(scene)
         frames.append((imagemodel.render(scene, rng, mu), scene.center_px, scene.radius_px))
-        if i < 8:
+        if i < CRLB_FRAMES:
             bounds.append(imagemodel.crlb_px(scene) ** 2)
     return frames, math.sqrt(statistics.mean(bounds)), mark
 
