@@ -56,6 +56,11 @@ _MISFIT_RATIO = 1.5
 _NARROW_WINDOW_PX = 3.0
 # A bar needs at least this many profiles across it.
 _MIN_PROFILES = 8
+# A bar that keeps less than this fraction of its planned profiles inside the frame runs along
+# the frame's edge: its windows are narrowed, but reach at least _MIN_FRAME_WINDOW_PX beyond
+# the bars' edges (plus the edge widths).
+_MIN_KEPT = 0.5
+_MIN_FRAME_WINDOW_PX = 1.5
 # A foreign edge in the bars' windows: a step between neighbouring samples of a bar's median
 # profile, beyond the bar's blurred edges, above this fraction of the bar's contrast (and well
 # above the median's noise). The windows then stop this far (px, plus 2 edge widths) short of
@@ -563,6 +568,35 @@ def _model_profiles(
     return profs, hws, kernels
 
 
+def _kept(placed: tuple[list[_PixelProfiles], list[float], np.ndarray | None]) -> float:
+    """The smaller of the two bars' fractions of their planned profiles that lie in the frame."""
+    return min(len(p.pixels) / max(p.n_planned, 1) for p in placed[0])
+
+
+def _profiles_in_frame(
+    geo: _CrossGeometry, first: list[tuple[float, float, float, float]], sigma: float, cfg: VisionConfig,
+) -> tuple[tuple[list[_PixelProfiles], list[float], np.ndarray | None] | str, float]:
+    """``_model_profiles`` with the configured window, and the window used. A bar running along
+    the frame's edge, nearer to it than the window reaches, loses every profile across it (the
+    profiles must lie in the frame) while an arm cut by the edge loses only those beyond it: so
+    while a bar keeps less than ``_MIN_KEPT`` of its planned profiles, the windows are halved
+    (down to ``_MIN_FRAME_WINDOW_PX`` beyond the bars' edges, plus the edge widths) and the
+    narrower windows kept when more of the profiles lie in the frame."""
+    window = cfg.edge_window_px
+    placed = _model_profiles(geo, first, sigma, cfg)
+    used = window
+    while isinstance(placed, str) or _kept(placed) < _MIN_KEPT:
+        window *= 0.5
+        if window < _MIN_FRAME_WINDOW_PX:
+            break
+        narrower = _model_profiles(geo, first, sigma, cfg, window)
+        if isinstance(narrower, str):
+            continue
+        if isinstance(placed, str) or _kept(narrower) > _kept(placed):
+            placed, used = narrower, window
+    return placed, used
+
+
 def _foreign_reach(profs: list[_PixelProfiles], fit: _BarFit, contrast: float) -> float | None:
     """How far beyond the bars' edges (px) the profiles may reach and stop short of the nearest
     foreign straight edge parallel to a bar (a cover's), or None when the windows see none. The edge shows in a bar's median profile (its profiles' pixels by sample,
@@ -759,7 +793,7 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
     # the profiles' width includes the pixel box and the interpolation (~0.3 px^2 together)
     width = 0.5 * (first[0][3] + first[1][3])
     sigma = min(max(math.sqrt(max(width * width - 0.3, 0.0)), 0.15), _MAX_SIGMA_PX)
-    placed = _model_profiles(geo, first, sigma, cfg)
+    placed, frame_window = _profiles_in_frame(geo, first, sigma, cfg)
     if isinstance(placed, str):
         return miss(placed)
     profs, hws, kernels = placed
@@ -782,7 +816,7 @@ def find_cross(image: np.ndarray, cfg: VisionConfig, *, keep_intermediates: bool
         window = _NARROW_WINDOW_PX
     else:
         window = None
-    if window is not None and window < cfg.edge_window_px:
+    if window is not None and window < frame_window:
         narrow = _model_profiles(geo, first, sigma_w, cfg, window)
         if not isinstance(narrow, str):
             profs, hws, kernels = narrow

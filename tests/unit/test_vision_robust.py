@@ -202,6 +202,19 @@ def _cross(rng: np.random.Generator, centre: tuple[float, float], **kw: object) 
     return M.Scene(center_px=centre, mark="cross", radius_px=51.7, cross_angle_rad=float(rng.uniform(-0.04, 0.04)), **kw)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("centre, angle", [((741.13, 280.09), 0.0021), ((25.92, 146.73), 0.0108),
+                                           ((26.04, 289.43), 0.0086)])
+def test_cross_with_a_bar_along_the_frame_edge(centre: tuple[float, float], angle: float) -> None:
+    # half an arm outside: the other bar runs along the frame's edge, nearer to it than the
+    # profiles' windows reach; they are narrowed rather than the bar lost ("bar 1: its profiles
+    # leave the frame" on these scenes of bench/vision.py before)
+    s = M.Scene(center_px=centre, mark="cross", radius_px=51.7, cross_angle_rad=angle)
+    for seed in range(3):
+        r = find_fiducial(shot(s, 60 + seed), VisionConfig(mark="cross"))
+        assert r.found, r.reason
+        assert err(r, s) < BOUND_PX
+
+
 @pytest.mark.parametrize("side", ["left", "right", "top", "bottom"])
 def test_cross_cut_by_the_frame(side: str) -> None:
     rng = np.random.default_rng(21)
