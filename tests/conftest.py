@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import subprocess
 import sys
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -41,6 +43,27 @@ def verify_rrd(rerun_cli_env) -> Callable[[str | Path], None]:
     return verify
 
 
+@contextmanager
+def _kernel_cache_lock() -> Iterator[None]:
+    """An exclusive ``flock`` on ``daemon/vision/__pycache__/nanoalign-warm.lock`` (where numba
+    keeps the kernels' cache), held while the block runs; without a writable ``__pycache__``
+    (numba then caches per user), no lock: each process compiles or loads on its own."""
+    from daemon.vision import _kernels
+
+    cache = Path(_kernels.__file__).resolve().parent / "__pycache__"
+    try:
+        cache.mkdir(exist_ok=True)
+        fd = os.open(cache / "nanoalign-warm.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:
+        yield
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # released when the file is closed, or the process ends
+        yield
+    finally:
+        os.close(fd)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def compiled_vision_kernels() -> Iterator[None]:
     """The compiled vision kernels in their on-disk cache before any test (a fresh checkout
@@ -48,10 +71,16 @@ def compiled_vision_kernels() -> Iterator[None]:
     tests start run vision on numpy (``NANOALIGN_NO_JIT=1``, inherited): loading the kernels
     costs a daemon 1-4 s of start-up on this machine, and the two paths agree to 1e-6 px
     (tests/unit/test_vision_kernels.py); tests/system/test_compiled_vision.py runs a daemon on
-    the compiled kernels end to end."""
+    the compiled kernels end to end.
+
+    The suite runs in parallel workers (pytest-xdist, pyproject.toml): each worker warms the
+    kernels under one file lock beside the cache, so that on a fresh checkout one worker compiles
+    them while the other waits and then loads them from the cache (never two compiles at once
+    of the same kernels, each on half the machine)."""
     from daemon.vision.warmup import warm
 
-    warm()
+    with _kernel_cache_lock():
+        warm()
     before = os.environ.get("NANOALIGN_NO_JIT")
     os.environ["NANOALIGN_NO_JIT"] = "1"
     yield
