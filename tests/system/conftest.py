@@ -17,6 +17,8 @@ def stage_proc() -> Iterator[tuple[object, int]]:
     port = free_port()
     proc = spawn_stage(None, port, station="t1", seed=3)
     try:
+        # its session listens by then: a client connects at once, not on Zenoh's retry a second later
+        proc.output.wait_line("nanoalign stage: station", 30.0)  # type: ignore[attr-defined]
         yield proc, port
     finally:
         end_process(proc)

@@ -57,9 +57,11 @@ def test_stage_with_the_emulated_basler_camera_shows_the_mark_where_it_was_rende
                     f'serial = "0815-0000"\npixel_format = "Mono12"\nwidth = 768\nheight = 494\nimage_folder = "{folder}"\n')
     port = free_port()
     proc = spawn_stage(toml, port, station="bas1")
-    session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
-    client = StageClient(session, "bas1")
+    session = client = None
     try:
+        proc.output.wait_line("nanoalign stage: station", 30.0)  # listening: the client connects at once
+        session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+        client = StageClient(session, "bas1")
         client.wait_alive(timeout_s=30.0)
         info = client.query_info()
         assert info["camera"]["pixel_format"] == "mono8" and info["camera_driver"]["model"].startswith("Basler")
@@ -67,8 +69,10 @@ def test_stage_with_the_emulated_basler_camera_shows_the_mark_where_it_was_rende
         r = find_fiducial(f.image)
         assert r.found and r.center_px == pytest.approx(CENTER_PX, abs=0.05)
     finally:
-        client.close()
-        session.close()
+        if client is not None:
+            client.close()
+        if session is not None:
+            session.close()
         end_process(proc)
 
 

@@ -58,14 +58,18 @@ def opencv_stage(request, tmp_path):
               else write_folder(tmp_path / "frames", frames))
     port = free_port()
     proc = spawn_stage(station_toml(tmp_path, source), port, station="cam1")
-    session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
-    client = StageClient(session, "cam1")
+    session = client = None
     try:
+        proc.output.wait_line("nanoalign stage: station", 30.0)  # listening: the client connects at once
+        session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+        client = StageClient(session, "cam1")
         client.wait_alive(timeout_s=30.0)
         yield client, source
     finally:
-        client.close()
-        session.close()
+        if client is not None:
+            client.close()
+        if session is not None:
+            session.close()
         end_process(proc)
 
 

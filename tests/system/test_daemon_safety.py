@@ -16,9 +16,11 @@ def test_a_second_daemon_on_an_owned_stage_is_refused_at_start(stage_proc, tmp_p
     _, sp = stage_proc
     dp = free_port()
     first = spawn_daemon(None, sp, dp, station="t1", cwd=tmp_path)
-    session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}",)))
-    ctl = DaemonClient(session, "t1")
+    session = ctl = None
     try:
+        first.output.wait_line("nanoalign daemon: station", 60.0)  # its session listens by then
+        session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}",)))
+        ctl = DaemonClient(session, "t1")
         ctl.wait_mode(("idle",), timeout_s=60.0)
         second = spawn_daemon(None, sp, free_port(), station="t1", cwd=tmp_path)
         try:
@@ -29,6 +31,8 @@ def test_a_second_daemon_on_an_owned_stage_is_refused_at_start(stage_proc, tmp_p
         st = ctl.request("status")  # the first one is unharmed
         assert st["mode"] == "idle" and st["stage_alive"]
     finally:
-        ctl.close()
-        session.close()
+        if ctl is not None:
+            ctl.close()
+        if session is not None:
+            session.close()
         end_process(first)

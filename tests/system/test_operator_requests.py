@@ -66,15 +66,18 @@ def op(tmp_path_factory) -> Iterator[Op]:
     stage = spawn_stage(None, sp, station=STATION, seed=4)
     o = Op(None, None, f"tcp/127.0.0.1:{dp}", sp, dp, work, None)  # type: ignore[arg-type]
     o.spawn_daemon()
-    session = open_session(ZenohConfig(connect=(o.endpoint,)))
+    session = None
     try:
+        o.daemon.output.wait_line("nanoalign daemon: station", 60.0)  # its session listens by then
+        session = open_session(ZenohConfig(connect=(o.endpoint,)))
         o.session, o.ctl = session, DaemonClient(session, STATION)
         o.ctl.wait_status(lambda s: s["mode"] == "idle" and s["target_px"] is not None, 60.0, "an idle daemon")
         yield o
     finally:
         if o.ctl is not None:
             o.ctl.close()
-        session.close()
+        if session is not None:
+            session.close()
         for p in (o.daemon, stage):
             end_process(p)
 

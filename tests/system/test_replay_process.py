@@ -33,9 +33,11 @@ def test_a_daemon_killed_mid_alignment_replays_up_to_its_last_tick(tmp_path: Pat
     sp, dp = free_port(), free_port()
     stage = spawn_stage(None, sp, seed=2)
     daemon = spawn_daemon(tmp_path / "daemon.toml", sp, dp, cwd=tmp_path, record=tmp_path / "run.rrd")
-    session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}",)))
-    ctl = DaemonClient(session, "sim1")
+    session = ctl = None
     try:
+        daemon.output.wait_line("nanoalign daemon: station", 60.0)  # its session listens by then
+        session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}",)))
+        ctl = DaemonClient(session, "sim1")
         ctl.wait_mode(("idle",), timeout_s=60.0)
         first = ctl.request("align", {"target_px": [401.25, 238.5]})
         st = ctl.wait_result(first["request"], 60.0)
@@ -47,8 +49,10 @@ def test_a_daemon_killed_mid_alignment_replays_up_to_its_last_tick(tmp_path: Pat
         os.kill(daemon.pid, signal.SIGKILL)
         daemon.wait(10)
     finally:
-        ctl.close()
-        session.close()
+        if ctl is not None:
+            ctl.close()
+        if session is not None:
+            session.close()
         end_process(daemon)
         end_process(stage)
     with pytest.raises(AssertionError):

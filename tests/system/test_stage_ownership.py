@@ -73,9 +73,11 @@ def test_a_restarted_daemon_takes_the_stage_back_and_others_are_refused(stage_pr
         for run in range(2):
             dp = free_port()
             daemon = spawn_daemon(None, sp, dp, station="t1", cwd=tmp_path)
-            dsession = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}",)))
-            ctl = DaemonClient(dsession, "t1")
+            dsession = ctl = None
             try:
+                daemon.output.wait_line("nanoalign daemon: station", 60.0)  # its session listens by then
+                dsession = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}",)))
+                ctl = DaemonClient(dsession, "t1")
                 ctl.wait_mode(("idle",), timeout_s=60.0)
                 st = ctl.wait_result(ctl.request("home")["request"], 30.0)
                 assert st["last_result"]["success"], st
@@ -98,8 +100,10 @@ def test_a_restarted_daemon_takes_the_stage_back_and_others_are_refused(stage_pr
                     daemon.wait(10)
                     other.wait_for(lambda c: c.state.owner == "", 5.0, "the crashed daemon's lease to go")
             finally:
-                ctl.close()
-                dsession.close()
+                if ctl is not None:
+                    ctl.close()
+                if dsession is not None:
+                    dsession.close()
                 end_process(daemon)
     finally:
         other.close()
