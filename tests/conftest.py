@@ -16,6 +16,22 @@ import pytest
 RERUN = str(Path(sys.executable).with_name("rerun"))
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Byte-compile the package once, before any worker starts (pytest-xdist's controller, or the
+    one process of a serial run): the suite starts some 150 Python processes (stages, daemons,
+    the CLI), and where ``PYTHONDONTWRITEBYTECODE`` is set (as on CI's machines) each of them
+    would compile the package's sources again (about 0.1 s of CPU a daemon). Files whose
+    bytecode is up to date are skipped; a read-only checkout is left as it is."""
+    if hasattr(config, "workerinput"):  # a pytest-xdist worker: the controller did it
+        return
+    import compileall
+    import importlib.util
+
+    spec = importlib.util.find_spec("daemon")
+    if spec is not None and spec.submodule_search_locations:
+        compileall.compile_dir(spec.submodule_search_locations[0], quiet=2)
+
+
 @pytest.fixture(scope="session")
 def rerun_cli_env(tmp_path_factory) -> dict[str, str]:
     """Environment for the rerun CLI: its own config dir with analytics switched off.
