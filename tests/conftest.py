@@ -30,47 +30,6 @@ def pytest_configure(config: pytest.Config) -> None:
     spec = importlib.util.find_spec("daemon")
     if spec is not None and spec.submodule_search_locations:
         compileall.compile_dir(spec.submodule_search_locations[0], quiet=2)
-    _start_kernel_warmer()
-
-
-#: the process compiling (or loading) the vision kernels beside the first tests (controller only)
-_WARMER: subprocess.Popen | None = None
-
-
-def _start_kernel_warmer() -> None:
-    """Compile (or load) the vision kernels in a process of their own, holding the cache's lock,
-    while the first tests run: those need no kernels in their own process (see
-    ``pytest_collection_modifyitems``), and ``compiled_vision_kernels`` waits for the lock and
-    then loads them from the cache. On a fresh checkout (CI's every run) the ~35 s compile then
-    overlaps the system tests instead of holding the workers. The lock is taken here and handed
-    to the child (``flock`` belongs to the open file, shared with the child, and goes when the
-    child ends), so that no worker can take it first; held by another run, nothing is started."""
-    global _WARMER
-    fd = _open_kernel_lock()
-    if fd is None:
-        return
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:  # another run of this checkout compiles: the workers wait for it instead
-        os.close(fd)
-        return
-    try:
-        _WARMER = subprocess.Popen([sys.executable, "-c", "from daemon.vision.warmup import warm; warm()"],
-                                   pass_fds=(fd,), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                   stderr=subprocess.DEVNULL)
-    finally:
-        os.close(fd)  # the child's copy holds the lock now
-
-
-def pytest_unconfigure(config: pytest.Config) -> None:
-    """The kernel warmer ended by its PID if it is still running (an interrupted run)."""
-    if _WARMER is not None and _WARMER.poll() is None:
-        _WARMER.terminate()
-        try:
-            _WARMER.wait(10)
-        except subprocess.TimeoutExpired:
-            _WARMER.kill()
-            _WARMER.wait(10)
 
 
 @pytest.fixture(scope="session")
@@ -100,72 +59,44 @@ def verify_rrd(rerun_cli_env) -> Callable[[str | Path], None]:
     return verify
 
 
-def _open_kernel_lock() -> int | None:
-    """A descriptor of ``daemon/vision/__pycache__/nanoalign-warm.lock``, beside numba's cache of
-    the kernels; None without a writable ``__pycache__`` (numba then caches per user)."""
-    import importlib.util
+@contextmanager
+def _kernel_cache_lock() -> Iterator[None]:
+    """An exclusive ``flock`` on ``daemon/vision/__pycache__/nanoalign-warm.lock`` (where numba
+    keeps the kernels' cache), held while the block runs; without a writable ``__pycache__``
+    (numba then caches per user), no lock: each process compiles or loads on its own."""
+    from daemon.vision import _kernels
 
-    spec = importlib.util.find_spec("daemon")
-    if spec is None or not spec.submodule_search_locations:
-        return None
-    cache = Path(spec.submodule_search_locations[0]).resolve() / "vision" / "__pycache__"
+    cache = Path(_kernels.__file__).resolve().parent / "__pycache__"
     try:
         cache.mkdir(exist_ok=True)
-        return os.open(cache / "nanoalign-warm.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        fd = os.open(cache / "nanoalign-warm.lock", os.O_RDWR | os.O_CREAT, 0o644)
     except OSError:
-        return None
-
-
-@contextmanager
-def _kernel_cache_lock(timeout_s: float = 600.0) -> Iterator[None]:
-    """The cache's lock held while the block runs (an exclusive ``flock``, waited for with a
-    deadline: past it, or without a lock file, the block runs anyway and compiles or loads on
-    its own, which is slower but as correct)."""
-    import time
-
-    fd = _open_kernel_lock()
-    if fd is None:
         yield
         return
     try:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except OSError:
-                if time.monotonic() > deadline:
-                    break
-                time.sleep(0.05)  # a lock, not an event: flock has no wait with a deadline
+        fcntl.flock(fd, fcntl.LOCK_EX)  # released when the file is closed, or the process ends
         yield
     finally:
-        os.close(fd)  # releases the lock
+        os.close(fd)
 
 
-@pytest.fixture(scope="session")
-def compiled_vision_kernels() -> None:
-    """The compiled vision kernels in their on-disk cache, for the tests that run vision in this
-    process or start a daemon on the compiled kernels: every test under tests/unit
-    (tests/unit/conftest.py) and the system modules that ask for it (``usefixtures``). A fresh
-    checkout compiles them once (~35 s of one core), in the warmer process started at
-    configuration while the first tests run; this waits for the cache's lock (the warmer's until
-    it is done), then loads them (compiles them itself if no warmer could start: never two
-    compiles of the same kernels at once within a run)."""
+@pytest.fixture(scope="session", autouse=True)
+def compiled_vision_kernels() -> Iterator[None]:
+    """The compiled vision kernels in their on-disk cache before any test (a fresh checkout
+    compiles them once here, ~40 s on 2 cores), for this process's tests. The processes the
+    tests start run vision on numpy (``NANOALIGN_NO_JIT=1``, inherited): loading the kernels
+    costs a daemon 1-4 s of start-up on this machine, and the two paths agree to 1e-6 px
+    (tests/unit/test_vision_kernels.py); tests/system/test_compiled_vision.py runs a daemon on
+    the compiled kernels end to end.
+
+    The suite runs in parallel workers (pytest-xdist, pyproject.toml): each worker warms the
+    kernels under one file lock beside the cache, so that on a fresh checkout one worker compiles
+    them while the other waits and then loads them from the cache (never two compiles at once
+    of the same kernels, each on half the machine)."""
     from daemon.vision.warmup import warm
 
     with _kernel_cache_lock():
         warm()
-
-
-@pytest.fixture(scope="session", autouse=True)
-def processes_run_vision_on_numpy() -> Iterator[None]:
-    """The processes the tests start run vision on numpy (``NANOALIGN_NO_JIT=1``, inherited):
-    loading the kernels costs a daemon 1-4 s of start-up on this machine, and the two paths
-    agree to 1e-6 px (tests/unit/test_vision_kernels.py); tests/system/test_compiled_vision.py
-    runs a daemon on the compiled kernels end to end. This process keeps them: whether it uses
-    them was settled when ``daemon.vision._kernels`` was imported, before the variable is set."""
-    from daemon.vision import _kernels  # noqa: F401 - imported (ENABLED decided) before the variable
-
     before = os.environ.get("NANOALIGN_NO_JIT")
     os.environ["NANOALIGN_NO_JIT"] = "1"
     yield
@@ -173,13 +104,3 @@ def processes_run_vision_on_numpy() -> Iterator[None]:
         os.environ.pop("NANOALIGN_NO_JIT", None)
     else:
         os.environ["NANOALIGN_NO_JIT"] = before
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """The tests that need no compiled kernels in their own process first (most system tests),
-    then the rest, each module's tests together and in their order (a stable sort on a key that
-    is the same for a whole module). Under pytest-xdist (``--dist loadscope``, modules handed out
-    in this order) a fresh checkout's one compile of the kernels then overlaps the other worker's
-    system tests instead of holding both workers, and the many short unit modules come last,
-    where they even out the two workers' ends."""
-    items.sort(key=lambda item: "compiled_vision_kernels" in item.fixturenames)

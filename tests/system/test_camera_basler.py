@@ -23,8 +23,7 @@ from daemon.vision import find_fiducial  # noqa: E402
 
 from test_camera_opencv import CENTER_PX, render, write_folder  # noqa: E402
 
-# vision runs in this process (or a daemon on the compiled kernels): the kernels compiled first
-pytestmark = [pytest.mark.system, pytest.mark.usefixtures("compiled_vision_kernels")]
+pytestmark = pytest.mark.system
 
 
 @pytest.fixture()

@@ -16,8 +16,7 @@ from daemon.io.zenoh_session import free_port, open_session
 from daemon.sim.camera import Camera, CameraConfig
 from daemon.vision import find_fiducial
 
-# vision runs in this process (or a daemon on the compiled kernels): the kernels compiled first
-pytestmark = [pytest.mark.system, pytest.mark.usefixtures("compiled_vision_kernels")]
+pytestmark = pytest.mark.system
 
 CENTER_PX = (400.25, 240.75)
 

@@ -18,8 +18,7 @@ from daemon.io.stage_client import StageClient
 from daemon.io.zenoh_session import free_port, open_session
 from daemon.vision import _kernels
 
-# vision runs in this process (or a daemon on the compiled kernels): the kernels compiled first
-pytestmark = [pytest.mark.system, pytest.mark.usefixtures("compiled_vision_kernels")]
+pytestmark = pytest.mark.system
 A = np.asarray(paper.TABLE4_CASE_I)
 
 
