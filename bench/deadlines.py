@@ -159,7 +159,10 @@ def run_arm(policy: str, seconds: float, idle_s: float, hog: int, record: bool, 
         said = daemon.output.text().splitlines() if getattr(daemon, "output", None) else []
         out["daemon_says"] = [ln for ln in said if any(w in ln for w in ("SCHED", "garbage", "not permitted", "nice", "OpenCV",
                                                                          "CPU", "mlockall", "memory"))]
-        shutil.rmtree(work, ignore_errors=True)
+        if os.environ.get("NANOALIGN_BENCH_KEEP"):
+            out["kept"] = str(work)  # the recording (run.rrd) and the configs, for a look afterwards
+        else:
+            shutil.rmtree(work, ignore_errors=True)
     return out
 
 
@@ -212,7 +215,10 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--extra-toml", default="", help="more [realtime] lines, e.g. 'others_priority = 10'")
     ap.add_argument("--top-toml", default="", help="top-level daemon TOML, e.g. 'switch_interval_s = 0.001'")
+    ap.add_argument("--keep", action="store_true", help="leave each arm's working directory (its recording run.rrd)")
     args = ap.parse_args()
+    if args.keep:
+        os.environ["NANOALIGN_BENCH_KEEP"] = "1"
     if args.hog and shutil.which("stress-ng") is None:
         print("stress-ng not found (Debian package stress-ng)", file=sys.stderr)
         return 2
@@ -224,6 +230,8 @@ def main() -> int:
         o["record"] = not args.no_record
         o["plain"] = args.vision_every_frame
         _print(o)
+        if "kept" in o:
+            print(f"  kept: {o['kept']}")
         sys.stdout.flush()
     return 0
 
