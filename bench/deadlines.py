@@ -77,7 +77,7 @@ def daemon_toml(policy: str, extra: str, top: str = "", less_work: bool = True) 
 
 
 def run_arm(policy: str, seconds: float, idle_s: float, hog: int, record: bool, seed: int, extra: str,
-            top: str = "", less_work: bool = True, stage_priority: int = 0) -> dict:
+            top: str = "", less_work: bool = True, stage_priority: int = 0, keep: bool = False) -> dict:
     work = Path(tempfile.mkdtemp(prefix=f"nanoalign-deadlines-{policy}-"))
     save_characteristic_matrix(work / "nanoalign-matrix.json", _matrix())
     (work / "daemon.toml").write_text(daemon_toml(policy, extra, top, less_work))
@@ -159,7 +159,7 @@ def run_arm(policy: str, seconds: float, idle_s: float, hog: int, record: bool, 
         said = daemon.output.text().splitlines() if getattr(daemon, "output", None) else []
         out["daemon_says"] = [ln for ln in said if any(w in ln for w in ("SCHED", "garbage", "not permitted", "nice", "OpenCV",
                                                                          "CPU", "mlockall", "memory"))]
-        if os.environ.get("NANOALIGN_BENCH_KEEP"):
+        if keep:
             out["kept"] = str(work)  # the recording (run.rrd) and the configs, for a look afterwards
         else:
             shutil.rmtree(work, ignore_errors=True)
@@ -217,8 +217,6 @@ def main() -> int:
     ap.add_argument("--top-toml", default="", help="top-level daemon TOML, e.g. 'switch_interval_s = 0.001'")
     ap.add_argument("--keep", action="store_true", help="leave each arm's working directory (its recording run.rrd)")
     args = ap.parse_args()
-    if args.keep:
-        os.environ["NANOALIGN_BENCH_KEEP"] = "1"
     if args.hog and shutil.which("stress-ng") is None:
         print("stress-ng not found (Debian package stress-ng)", file=sys.stderr)
         return 2
@@ -226,7 +224,7 @@ def main() -> int:
           f"{'off' if args.no_record else 'on'}; {os.cpu_count()} CPUs; Python {sys.version.split()[0]}")
     for policy in args.arms.split(","):
         o = run_arm(policy, args.seconds, args.idle_seconds, args.hog, not args.no_record, args.seed, args.extra_toml,
-                   args.top_toml, not args.vision_every_frame, args.stage_priority)
+                   args.top_toml, not args.vision_every_frame, args.stage_priority, args.keep)
         o["record"] = not args.no_record
         o["plain"] = args.vision_every_frame
         _print(o)
