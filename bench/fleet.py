@@ -37,7 +37,7 @@ from daemon.control import identify_characteristic_matrix  # noqa: E402
 from daemon.io.calibration import save_characteristic_matrix  # noqa: E402
 from daemon.io.config import ZenohConfig  # noqa: E402
 from daemon.io.fleet import Fleet  # noqa: E402
-from daemon.io.processes import OutputDrain, end_process, spawn_daemon, spawn_stage  # noqa: E402
+from daemon.io.processes import OutputDrain, end_process, spawn_daemon, spawn_stage, wait_listening  # noqa: E402
 from daemon.io.zenoh_session import free_port, open_session  # noqa: E402
 
 A = np.asarray(paper.TABLE4_CASE_I)
@@ -71,7 +71,7 @@ def station(work: Path, name: str, endpoint: str, seed: int) -> list[subprocess.
 
 def router(port: int) -> subprocess.Popen:
     r = spawn(["router", "--listen", f"tcp/127.0.0.1:{port}"])
-    r.output.wait_line("nanoalign router: listening", 30.0)  # type: ignore[attr-defined]
+    wait_listening(r, 30.0)
     return r
 
 

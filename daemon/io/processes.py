@@ -2,8 +2,9 @@
 
 A child's output is drained continuously by a thread into memory: a child that prints (the
 daemon logs its events) must never block on a full pipe. ``proc.output.text()`` is everything
-it printed so far; ``proc.output.wait_line(text, timeout_s)`` waits for a line with a deadline.
-Processes are ended by their PID: SIGTERM, then SIGKILL if they do not go in time.
+it printed so far; ``proc.output.wait_line(text, timeout_s)`` waits for a line with a deadline,
+``wait_listening(proc)`` for the start line that says its Zenoh session listens (a client
+connects at once then, not on Zenoh's connect retry a second later). Processes are ended by their PID: SIGTERM, then SIGKILL if they do not go in time.
 """
 
 from __future__ import annotations
@@ -60,6 +61,18 @@ class OutputDrain:
                 self._cond.wait(left)
 
 
+#: the line each process prints once its Zenoh session listens
+LISTENING = {"stage": "nanoalign stage: station", "daemon": "nanoalign daemon: station",
+             "router": "nanoalign router: listening"}
+
+
+def wait_listening(proc: subprocess.Popen, timeout_s: float = 60.0) -> str:
+    """Wait for the start line of a stage, daemon or router process started here (``spawn_stage``,
+    ``spawn_daemon``, ``_spawn``) that says its session listens; AssertionError when the deadline
+    passes first."""
+    return proc.output.wait_line(LISTENING[proc.args[3]], timeout_s)  # type: ignore[attr-defined]
+
+
 def _spawn(args: list[str], cwd: Path | None = None, env: dict[str, str] | None = None) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-m", "daemon.cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, cwd=cwd,
@@ -69,12 +82,13 @@ def _spawn(args: list[str], cwd: Path | None = None, env: dict[str, str] | None 
 
 
 def spawn_stage(config_path: Path | None, port: int, station: str = "sim1", seed: int = 0,
-                extra: list[str] | None = None) -> subprocess.Popen:
-    """Start ``nanoalign stage`` as a child process listening on 127.0.0.1:port."""
+                extra: list[str] | None = None, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """Start ``nanoalign stage`` as a child process listening on 127.0.0.1:port (``env``: more
+    environment variables)."""
     args = ["stage", "--station", station, "--seed", str(seed), "--listen", f"tcp/127.0.0.1:{port}"]
     if config_path is not None:
         args += ["--config", str(config_path)]
-    return _spawn(args + (extra or []))
+    return _spawn(args + (extra or []), env=env)
 
 
 def spawn_daemon(config_path: Path | None, stage_port: int, port: int, station: str = "sim1",

@@ -6,7 +6,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from daemon.io.processes import end_process, spawn_stage
+from daemon.io.processes import end_process, spawn_stage, wait_listening
 from daemon.io.config import ZenohConfig
 from daemon.io.stage_client import StageClient
 from daemon.io.zenoh_session import free_port, open_session
@@ -18,7 +18,7 @@ def stage_proc() -> Iterator[tuple[object, int]]:
     proc = spawn_stage(None, port, station="t1", seed=3)
     try:
         # its session listens by then: a client connects at once, not on Zenoh's retry a second later
-        proc.output.wait_line("nanoalign stage: station", 30.0)  # type: ignore[attr-defined]
+        wait_listening(proc, 30.0)
         yield proc, port
     finally:
         end_process(proc)

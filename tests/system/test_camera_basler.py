@@ -15,7 +15,7 @@ with warnings.catch_warnings():  # pypylon's SWIG modules warn while loading (se
 import cv2  # noqa: E402
 
 from daemon.io.config import ZenohConfig  # noqa: E402
-from daemon.io.processes import end_process, spawn_stage  # noqa: E402
+from daemon.io.processes import end_process, spawn_stage, wait_listening  # noqa: E402
 from daemon.io.stage_client import StageClient  # noqa: E402
 from daemon.io.zenoh_session import free_port, open_session  # noqa: E402
 from daemon.stage.basler_camera import BaslerCamera, BaslerOptions  # noqa: E402
@@ -59,7 +59,7 @@ def test_stage_with_the_emulated_basler_camera_shows_the_mark_where_it_was_rende
     proc = spawn_stage(toml, port, station="bas1")
     session = client = None
     try:
-        proc.output.wait_line("nanoalign stage: station", 30.0)  # listening: the client connects at once
+        wait_listening(proc, 30.0)  # listening: the client connects at once
         session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
         client = StageClient(session, "bas1")
         client.wait_alive(timeout_s=30.0)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from daemon.io.config import ZenohConfig
-from daemon.io.processes import end_process, spawn_stage
+from daemon.io.processes import end_process, spawn_stage, wait_listening
 from daemon.io.stage_client import StageClient
 from daemon.io.zenoh_session import free_port, open_session
 from daemon.sim.camera import Camera, CameraConfig
@@ -60,7 +60,7 @@ def opencv_stage(request, tmp_path):
     proc = spawn_stage(station_toml(tmp_path, source), port, station="cam1")
     session = client = None
     try:
-        proc.output.wait_line("nanoalign stage: station", 30.0)  # listening: the client connects at once
+        wait_listening(proc, 30.0)  # listening: the client connects at once
         session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
         client = StageClient(session, "cam1")
         client.wait_alive(timeout_s=30.0)

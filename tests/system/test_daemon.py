@@ -17,7 +17,7 @@ import pytest
 
 from daemon import paper
 from daemon.control import identify_characteristic_matrix
-from daemon.io.processes import end_process, spawn_daemon, spawn_stage
+from daemon.io.processes import end_process, spawn_daemon, spawn_stage, wait_listening
 from daemon.errors import NanoalignError
 from daemon.io.calibration import save_characteristic_matrix
 from daemon.io.config import ZenohConfig
@@ -323,7 +323,7 @@ def test_station_with_password_authentication(tmp_path: Path) -> None:
     stage = spawn_stage(tmp_path / "sim.toml", sp)
     daemon = spawn_daemon(tmp_path / "daemon.toml", sp, dp, cwd=tmp_path)
     try:
-        daemon.output.wait_line("nanoalign daemon: station", 60.0)  # its session listens by then
+        wait_listening(daemon, 60.0)  # its session listens by then
         session = open_session(ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{dp}",),
                                            config_file=str(tmp_path / "operator.json5")))
         ctl = DaemonClient(session, "sim1")
@@ -373,7 +373,7 @@ def test_operators_reach_the_daemon_over_mutual_tls(tmp_path: Path) -> None:
     # the daemon keeps plain TCP to its stage and listens for operators on TLS only
     daemon = spawn_daemon(tmp_path / "daemon.toml", sp, dp, cwd=tmp_path, listen_scheme="tls")
     try:
-        daemon.output.wait_line("nanoalign daemon: station", 60.0)
+        wait_listening(daemon, 60.0)
         session = open_session(ZenohConfig(mode="client", connect=(f"tls/127.0.0.1:{dp}",),
                                            config_file=str(tmp_path / "operator.json5")))
         ctl = DaemonClient(session, "sim1")

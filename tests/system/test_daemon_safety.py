@@ -6,7 +6,7 @@ import pytest
 
 from daemon.io.config import ZenohConfig
 from daemon.io.ctl import DaemonClient
-from daemon.io.processes import end_process, spawn_daemon
+from daemon.io.processes import end_process, spawn_daemon, wait_listening
 from daemon.io.zenoh_session import free_port, open_session
 
 pytestmark = pytest.mark.system
@@ -18,7 +18,7 @@ def test_a_second_daemon_on_an_owned_stage_is_refused_at_start(stage_proc, tmp_p
     first = spawn_daemon(None, sp, dp, station="t1", cwd=tmp_path)
     session = ctl = None
     try:
-        first.output.wait_line("nanoalign daemon: station", 60.0)  # its session listens by then
+        wait_listening(first, 60.0)  # its session listens by then
         session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}",)))
         ctl = DaemonClient(session, "t1")
         ctl.wait_mode(("idle",), timeout_s=60.0)

@@ -24,7 +24,7 @@ from daemon.control import identify_characteristic_matrix
 from daemon.io.calibration import save_characteristic_matrix
 from daemon.io.config import ZenohConfig
 from daemon.io.fleet import Fleet, LocalStation
-from daemon.io.processes import OutputDrain, end_process
+from daemon.io.processes import OutputDrain, end_process, wait_listening
 from daemon.io.zenoh_session import free_port, open_session
 
 pytestmark = pytest.mark.system
@@ -64,7 +64,7 @@ def spawn_station(work: Path, name: str, endpoint: str, seed: int) -> tuple[subp
 
 def start_router(port: int) -> subprocess.Popen:
     r = spawn(["router", "--listen", f"tcp/127.0.0.1:{port}"])
-    r.output.wait_line("nanoalign router: listening", 30.0)  # type: ignore[attr-defined]
+    wait_listening(r, 30.0)
     return r
 
 

@@ -29,7 +29,7 @@ from daemon.io.calibration import save_characteristic_matrix
 from daemon.io.config import ZenohConfig
 from daemon.io.ctl import DaemonClient
 from daemon.io.keys import StationKeys
-from daemon.io.processes import OutputDrain, end_process, spawn_daemon, spawn_stage
+from daemon.io.processes import OutputDrain, end_process, spawn_daemon, spawn_stage, wait_listening
 from daemon.io.zenoh_session import free_port, open_session
 
 pytestmark = pytest.mark.system
@@ -68,7 +68,7 @@ def op(tmp_path_factory) -> Iterator[Op]:
     o.spawn_daemon()
     session = None
     try:
-        o.daemon.output.wait_line("nanoalign daemon: station", 60.0)  # its session listens by then
+        wait_listening(o.daemon, 60.0)  # its session listens by then
         session = open_session(ZenohConfig(connect=(o.endpoint,)))
         o.session, o.ctl = session, DaemonClient(session, STATION)
         o.ctl.wait_status(lambda s: s["mode"] == "idle" and s["target_px"] is not None, 60.0, "an idle daemon")

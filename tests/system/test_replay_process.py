@@ -16,7 +16,7 @@ from daemon.control import identify_characteristic_matrix
 from daemon.io.calibration import save_characteristic_matrix
 from daemon.io.config import ZenohConfig
 from daemon.io.ctl import DaemonClient
-from daemon.io.processes import end_process, spawn_daemon, spawn_stage
+from daemon.io.processes import end_process, spawn_daemon, spawn_stage, wait_listening
 from daemon.io.replay_record import read_recording
 from daemon.io.zenoh_session import free_port, open_session
 from daemon.replay import replay_recording
@@ -35,7 +35,7 @@ def test_a_daemon_killed_mid_alignment_replays_up_to_its_last_tick(tmp_path: Pat
     daemon = spawn_daemon(tmp_path / "daemon.toml", sp, dp, cwd=tmp_path, record=tmp_path / "run.rrd")
     session = ctl = None
     try:
-        daemon.output.wait_line("nanoalign daemon: station", 60.0)  # its session listens by then
+        wait_listening(daemon, 60.0)  # its session listens by then
         session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}",)))
         ctl = DaemonClient(session, "sim1")
         ctl.wait_mode(("idle",), timeout_s=60.0)

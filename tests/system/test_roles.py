@@ -15,7 +15,7 @@ from daemon.io import messages as msg
 from daemon.io.config import ZenohConfig
 from daemon.io.ctl import DaemonClient
 from daemon.io.keys import StationKeys
-from daemon.io.processes import end_process, spawn_daemon, spawn_stage
+from daemon.io.processes import end_process, spawn_daemon, spawn_stage, wait_listening
 from daemon.io.zenoh_session import free_port, open_session
 
 pytestmark = pytest.mark.system
@@ -47,7 +47,7 @@ def test_each_role_may_do_what_it_is_for_and_nothing_else(tmp_path: Path) -> Non
     daemon = spawn_daemon(tmp_path / "daemon.toml", sp, dp, cwd=tmp_path)
     sessions = []
     try:
-        daemon.output.wait_line("nanoalign daemon: station", 60.0)
+        wait_listening(daemon, 60.0)
         allowed = {}
         for role in ("observer", "operator", "engineer"):
             s = _console(dp, files[role])

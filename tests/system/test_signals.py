@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from daemon.io.processes import _spawn, end_process, spawn_stage
+from daemon.io.processes import _spawn, end_process, spawn_stage, wait_listening
 from daemon.io.zenoh_session import free_port
 
 pytestmark = [pytest.mark.system, pytest.mark.skipif(not Path("/proc/self/task").is_dir(),
@@ -63,7 +63,7 @@ def term_via_thread(proc: subprocess.Popen) -> str:
 def test_stage_ends_on_a_sigterm_landing_on_a_zenoh_thread() -> None:
     proc = spawn_stage(None, free_port(), station="sig1", seed=1)
     try:
-        proc.output.wait_line("nanoalign stage: station", 30.0)  # type: ignore[attr-defined]
+        wait_listening(proc, 30.0)
         assert "nanoalign stage: stopped at 0 V" in term_via_thread(proc)
     finally:
         end_process(proc)
@@ -72,7 +72,7 @@ def test_stage_ends_on_a_sigterm_landing_on_a_zenoh_thread() -> None:
 def test_router_ends_on_a_sigterm_landing_on_a_zenoh_thread() -> None:
     proc = _spawn(["router", "--listen", f"tcp/127.0.0.1:{free_port()}"])
     try:
-        proc.output.wait_line("nanoalign router: listening", 30.0)  # type: ignore[attr-defined]
+        wait_listening(proc, 30.0)
         assert "nanoalign router: stopped" in term_via_thread(proc)
     finally:
         end_process(proc)

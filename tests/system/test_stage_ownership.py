@@ -16,7 +16,7 @@ from daemon.io import messages as msg
 from daemon.io.config import ZenohConfig
 from daemon.io.ctl import DaemonClient
 from daemon.io.keys import StationKeys
-from daemon.io.processes import end_process, spawn_daemon
+from daemon.io.processes import end_process, spawn_daemon, wait_listening
 from daemon.io.stage_client import StageClient, StageOwnedError
 from daemon.io.zenoh_session import free_port, open_session
 
@@ -75,7 +75,7 @@ def test_a_restarted_daemon_takes_the_stage_back_and_others_are_refused(stage_pr
             daemon = spawn_daemon(None, sp, dp, station="t1", cwd=tmp_path)
             dsession = ctl = None
             try:
-                daemon.output.wait_line("nanoalign daemon: station", 60.0)  # its session listens by then
+                wait_listening(daemon, 60.0)  # its session listens by then
                 dsession = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{dp}",)))
                 ctl = DaemonClient(dsession, "t1")
                 ctl.wait_mode(("idle",), timeout_s=60.0)
