@@ -34,7 +34,6 @@ import argparse
 import collections
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -44,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from daemon import paper  # noqa: E402
 from daemon.control import identify_characteristic_matrix  # noqa: E402
@@ -52,12 +52,12 @@ from daemon.io.config import ZenohConfig  # noqa: E402
 from daemon.io.ctl import DaemonClient  # noqa: E402
 from daemon.io.processes import end_process, spawn_daemon, spawn_stage  # noqa: E402
 from daemon.io.zenoh_session import free_port, open_session  # noqa: E402
+from revision import revision_tree  # noqa: E402
 
 A = np.asarray(paper.TABLE4_CASE_I)
 CENTRE = np.array([383.5, 246.5])
 TCK = os.sysconf("SC_CLK_TCK")
 BENCH = Path(__file__).resolve().parent
-ROOT = BENCH.parent
 ARMS = {"defaults": None, "plain": BENCH / "daemon-plain.toml", "nowake": BENCH / "daemon-nowake.toml"}
 
 
@@ -156,18 +156,12 @@ def main() -> int:
                          "aligning intervals together: the same load for every arm, at the price of their "
                          "sharing the CPUs")
     args = ap.parse_args()
-    before_tree = None
-    if "before" in args.arms.split(","):
-        if not args.before:
-            ap.error("the arm 'before' needs --before REV")
-        before_tree = Path(tempfile.mkdtemp(prefix="nanoalign-cpu-before-")) / "tree"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach", str(before_tree), args.before],
-                       check=True)
-    try:
+    if "before" not in args.arms.split(","):
+        return _runs(args, None)
+    if not args.before:
+        ap.error("the arm 'before' needs --before REV")
+    with revision_tree(args.before, prefix="nanoalign-cpu-before-") as before_tree:
         return _runs(args, before_tree)
-    finally:
-        if before_tree is not None:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(before_tree)], check=False)
 
 
 def _runs(args: argparse.Namespace, before_tree: Path | None) -> int:

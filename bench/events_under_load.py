@@ -8,7 +8,7 @@ slowly (``--slow-ms`` of busy work in the frame callback: a consumer that cannot
 11 MB/s of frames, as a loaded daemon is). The client then sends ``--burst`` malformed commands,
 one every 2 ms; the stage must answer each with a ``rejected`` event. Counted: the events that
 arrive within ``--wait-s`` of the burst, and the states per second received meanwhile. With
-``--before REV`` the stage of that revision (its ``daemon/`` from git) runs as a second arm,
+``--before REV`` the stage of that revision (a git worktree, ``bench/revision.py``) runs as a second arm,
 the arms alternating round by round under the same hog (``stress-ng --cpu N``, bounded in time,
 at normal priority).
 """
@@ -16,60 +16,52 @@ at normal priority).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
 import statistics
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from daemon.io.config import ZenohConfig
 from daemon.io.keys import StationKeys
-from daemon.io.processes import end_process
+from daemon.io.processes import end_process, spawn_stage
 from daemon.io.zenoh_session import free_port, open_session
+from revision import revision_tree
+
+#: frames the slow client takes before the burst (the link is congested by then)
+_FRAMES_FIRST = 10
 
 
-def tree_of(rev: str, where: Path) -> Path:
-    """``daemon/`` of git revision ``rev`` under ``where`` (a tree to put first on PYTHONPATH)."""
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "daemon"], check=True, capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(where)], input=archive, check=True)
-    return where
-
-
-def spawn_stage(tree: Path, port: int, station: str) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    return subprocess.Popen([sys.executable, "-m", "daemon.cli", "stage", "--station", station, "--seed", "3",
-                             "--listen", f"tcp/127.0.0.1:{port}"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
-def one_round(tree: Path, station: str, burst: int, slow_s: float, wait_s: float) -> dict:
+def one_round(tree: Path | None, station: str, burst: int, slow_s: float, wait_s: float) -> dict:
     port = free_port()
-    proc = spawn_stage(tree, port, station)
+    proc = spawn_stage(None, port, station=station, seed=3, env={"PYTHONPATH": str(tree)} if tree else None)
     session = None
     try:
         session = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
         k = StationKeys(station)
-        rejected: set[int] = set()
-        states = [0]
-        all_in = threading.Event()
-        alive = threading.Event()
+        rejected, states, frames = [0], [0], [0]  # counts, each written by one Zenoh callback thread
+        all_in, alive, flowing = threading.Event(), threading.Event(), threading.Event()
 
         def on_event(sample) -> None:
             e = json.loads(sample.payload.to_bytes())
             if e.get("kind") == "rejected" and "malformed" in e.get("message", ""):
-                rejected.add(len(rejected))
-                if len(rejected) >= burst:
+                rejected[0] += 1
+                if rejected[0] >= burst:
                     all_in.set()
 
         def on_frame(sample) -> None:
+            frames[0] += 1
+            if frames[0] >= _FRAMES_FIRST:
+                flowing.set()
             t = time.perf_counter()
             while time.perf_counter() - t < slow_s:
                 pass
@@ -80,8 +72,8 @@ def one_round(tree: Path, station: str, burst: int, slow_s: float, wait_s: float
         if not alive.wait(60.0):
             raise RuntimeError("the stage process did not come up")
         subs.append(session.declare_subscriber(k.camera_frame, on_frame))
-        frames_flowing = threading.Event()
-        frames_flowing.wait(1.0)  # let the frame stream fill the link (a deadline, nothing to wait for)
+        if not flowing.wait(30.0):
+            raise RuntimeError(f"fewer than {_FRAMES_FIRST} frames in 30 s")
         pub = session.declare_publisher(k.stage_cmd)
         s0, t0 = states[0], time.monotonic()
         for i in range(burst):
@@ -89,26 +81,15 @@ def one_round(tree: Path, station: str, burst: int, slow_s: float, wait_s: float
             time.sleep(0.002)
         all_in.wait(wait_s)
         dt = time.monotonic() - t0
-        return {"got": len(rejected), "states_hz": (states[0] - s0) / dt}
+        return {"got": rejected[0], "states_hz": (states[0] - s0) / dt}
     finally:
         if session is not None:
             session.close()
         end_process(proc)
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rounds", type=int, default=4)
-    ap.add_argument("--burst", type=int, default=500)
-    ap.add_argument("--slow-ms", type=float, default=50.0)
-    ap.add_argument("--wait-s", type=float, default=10.0)
-    ap.add_argument("--hog", type=int, default=0, help="stress-ng --cpu N meanwhile (0: none)")
-    ap.add_argument("--before", help="git revision whose stage runs as a second arm")
-    args = ap.parse_args()
-    tmp = Path(tempfile.mkdtemp(prefix="events-load-"))
-    arms = {"this": ROOT}
-    if args.before:
-        arms[args.before] = tree_of(args.before, tmp)
+def _rounds(args: argparse.Namespace, arms: dict[str, Path | None]) -> dict[str, list[dict]]:
+    """The rounds, the arms alternating, beside the hog (if any)."""
     hog = None
     if args.hog:
         if shutil.which("stress-ng") is None:
@@ -130,7 +111,23 @@ def main() -> int:
         if hog is not None:
             hog.terminate()
             hog.wait()
-        shutil.rmtree(tmp, ignore_errors=True)
+    return results
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--burst", type=int, default=500)
+    ap.add_argument("--slow-ms", type=float, default=50.0)
+    ap.add_argument("--wait-s", type=float, default=10.0)
+    ap.add_argument("--hog", type=int, default=0, help="stress-ng --cpu N meanwhile (0: none)")
+    ap.add_argument("--before", help="git revision whose stage runs as a second arm")
+    args = ap.parse_args()
+    with contextlib.ExitStack() as stack:
+        arms: dict[str, Path | None] = {"this": None}
+        if args.before:
+            arms[args.before] = stack.enter_context(revision_tree(args.before, prefix="nanoalign-events-before-"))
+        results = _rounds(args, arms)
     print()
     print("| arm | rounds | events lost per round (median, range) | lost in all | states/s received (median) | load |")
     print("| --- | --- | --- | --- | --- | --- |")
